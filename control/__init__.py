@@ -1,0 +1,1 @@
+"""Pure computation on arrays: kinematics, Kriging, error map, joint loop, calibration. No I/O."""

@@ -1,0 +1,1 @@
+"""Emulated hardware speaking the real bytes: robot controller, readheads, adapters, CAN hub."""
