@@ -1,0 +1,236 @@
+"""The encoder driver lifecycle every backend follows, and a polling base class.
+
+configure -> start -> latest()* -> stop, in the ros2_control spirit: a driver's failures
+become flagged samples and counters, never exceptions in its caller. `latest()` never
+blocks: it returns the newest published sample (a single reference swap, so no lock).
+"""
+
+from __future__ import annotations
+
+import abc
+import enum
+import math
+import threading
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable, ClassVar
+
+from drivers.sample import EncoderSample, SampleFlags
+
+
+class DriverState(enum.Enum):
+    UNCONFIGURED = "unconfigured"
+    CONFIGURED = "configured"
+    RUNNING = "running"
+    STOPPED = "stopped"
+
+
+class LinkSilent(OSError):
+    """Raised by a polling driver whose device stopped answering: re-open the link.
+
+    The silent polls were counted as timeouts already, so losing the link this way does not
+    count another one.
+    """
+
+
+class LifecycleError(RuntimeError):
+    """A lifecycle method was called out of order (a programming error, not a device fault)."""
+
+
+@dataclass
+class DriverCounters:
+    """Event counts since start. Written only by the driver's own thread."""
+
+    frames: int = 0  # frames received with a good CRC
+    crc_errors: int = 0
+    malformed: int = 0  # replies that were not a frame at all (short, garbage, wrong shape)
+    timeouts: int = 0
+    error_bits: int = 0  # frames with the readhead's error flag (nE) active
+    warning_bits: int = 0  # frames with the warning flag (nW) active
+    reconnects: int = 0  # successful re-opens after the link was lost
+    seq_gaps: int = 0  # missed frames detected by a sequence counter (bus paths)
+
+    def snapshot(self) -> dict[str, int]:
+        return asdict(self)
+
+
+SampleSink = Callable[[EncoderSample], None]
+
+
+class EncoderDriver(abc.ABC):
+    """Base of every grating driver. Subclasses implement `_start` and `_stop`."""
+
+    type_name: ClassVar[str] = ""
+
+    def __init__(
+        self,
+        *,
+        joint: int = 0,
+        stale_after_ms: float = 20.0,
+        resolution_nm: float = math.nan,
+        sink: SampleSink | None = None,
+    ) -> None:
+        self.joint = joint
+        self.mm_per_count = resolution_nm * 1e-6
+        self.stale_after_ns = int(stale_after_ms * 1e6)
+        self.counters = DriverCounters()
+        self.state = DriverState.UNCONFIGURED
+        self.last_problem: str | None = None  # human-readable reason of the newest fault
+        self._sink = sink
+        self._seq = 0
+        self._latest = EncoderSample.no_data(joint, time.monotonic_ns())
+
+    # --- lifecycle ---------------------------------------------------------------------
+    def configure(self) -> None:
+        if self.state not in (DriverState.UNCONFIGURED, DriverState.STOPPED):
+            raise LifecycleError(f"configure() in state {self.state.value}")
+        self._configure()
+        self.state = DriverState.CONFIGURED
+
+    def start(self) -> None:
+        if self.state is DriverState.UNCONFIGURED:
+            self.configure()
+        if self.state is not DriverState.CONFIGURED:
+            raise LifecycleError(f"start() in state {self.state.value}")
+        self._start()
+        self.state = DriverState.RUNNING
+
+    def stop(self) -> None:
+        if self.state is DriverState.RUNNING:
+            self._stop()
+        self.state = DriverState.STOPPED
+
+    def __enter__(self) -> EncoderDriver:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # --- reading -----------------------------------------------------------------------
+    def latest(self, now_ns: int | None = None) -> EncoderSample:
+        """The newest sample, flagged STALE when older than the age limit. Never blocks."""
+        sample = self._latest
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        if now - sample.time_ns > self.stale_after_ns and not sample.flags & SampleFlags.STALE:
+            return sample.with_flags(SampleFlags.STALE)
+        return sample
+
+    # --- for subclasses ----------------------------------------------------------------
+    def _configure(self) -> None:
+        """Check what can be checked before starting (no device access needed)."""
+
+    @abc.abstractmethod
+    def _start(self) -> None: ...
+
+    @abc.abstractmethod
+    def _stop(self) -> None: ...
+
+    def _publish(self, raw_counts: int, flags: SampleFlags, time_ns: int) -> EncoderSample:
+        self._seq += 1
+        sample = EncoderSample(raw_counts, raw_counts * self.mm_per_count, flags, time_ns, self._seq, self.joint)
+        self._latest = sample
+        if self._sink is not None:
+            self._sink(sample)
+        return sample
+
+    def _publish_failure(self, flags: SampleFlags, time_ns: int, problem: str) -> None:
+        """A poll produced no usable frame: keep the last position but mark it unusable."""
+        self.last_problem = problem
+        self._publish(self._latest.raw_counts, flags, time_ns)
+
+
+class PollingDriver(EncoderDriver):
+    """A driver that asks its device for a frame on its own clock, in its own thread.
+
+    Subclasses implement `_open`, `_close` and `_poll_once`; any OSError from them counts as
+    a lost link: the sample is flagged TIMEOUT, the link is closed and re-opened with
+    back-off until it comes back.
+    """
+
+    def __init__(
+        self,
+        *,
+        poll_hz: float = 1000.0,
+        reconnect_min_s: float = 0.05,
+        reconnect_max_s: float = 2.0,
+        **kwargs: object,
+    ) -> None:
+        super().__init__(**kwargs)  # type: ignore[arg-type]
+        if poll_hz <= 0:
+            raise ValueError(f"poll_hz must be > 0, got {poll_hz}")
+        self.poll_period_ns = int(1e9 / poll_hz)
+        self.reconnect_min_s = reconnect_min_s
+        self.reconnect_max_s = reconnect_max_s
+        self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
+        self.link_up = False
+
+    @abc.abstractmethod
+    def _open(self) -> None:
+        """Open the link; raise OSError when the device is not there."""
+
+    @abc.abstractmethod
+    def _close(self) -> None:
+        """Close the link; must not raise."""
+
+    @abc.abstractmethod
+    def _poll_once(self) -> None:
+        """Ask for one frame and publish a sample (or a failure). OSError = link lost."""
+
+    def _start(self) -> None:
+        self._stopping.clear()
+        self._thread = threading.Thread(target=self._run, name=f"{self.type_name}-j{self.joint}", daemon=True)
+        self._thread.start()
+
+    def _stop(self) -> None:
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    def _run(self) -> None:
+        backoff_s = self.reconnect_min_s
+        ever_connected = False
+        try:
+            while not self._stopping.is_set():
+                if not self.link_up:
+                    try:
+                        self._open()
+                    except OSError as exc:
+                        self._lost(f"cannot open: {exc}")
+                        self._stopping.wait(backoff_s)
+                        backoff_s = min(backoff_s * 2.0, self.reconnect_max_s)
+                        continue
+                    self.link_up = True
+                    backoff_s = self.reconnect_min_s
+                    if ever_connected:
+                        self.counters.reconnects += 1
+                    ever_connected = True
+                    next_ns = time.monotonic_ns()
+                try:
+                    self._poll_once()
+                except LinkSilent as exc:
+                    self._lost(f"device silent: {exc}", count_timeout=False)
+                    continue
+                except OSError as exc:
+                    self._lost(f"link lost: {exc}")
+                    continue
+                next_ns += self.poll_period_ns
+                delay_ns = next_ns - time.monotonic_ns()
+                if delay_ns > 0:
+                    self._stopping.wait(delay_ns / 1e9)
+                elif delay_ns < -10 * self.poll_period_ns:
+                    next_ns = time.monotonic_ns()  # fell far behind: do not burst to catch up
+        finally:
+            if self.link_up:
+                self._close()
+                self.link_up = False
+
+    def _lost(self, problem: str, *, count_timeout: bool = True) -> None:
+        if self.link_up:
+            self._close()
+            self.link_up = False
+        if count_timeout:
+            self.counters.timeouts += 1
+        self._publish_failure(SampleFlags.TIMEOUT, time.monotonic_ns(), problem)

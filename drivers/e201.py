@@ -1,0 +1,197 @@
+"""Grating driver for an RLS E201-style USB BiSS interface, over any pyserial URL.
+
+Polls with command `4` on its own clock. A device path, a pty, `socket://host:port` or any
+other pyserial URL works. Replies that are echoes or empty lines are skipped; other junk
+counts as malformed; a reply that does not come in time is a TIMEOUT; an OSError (USB
+unplug, closed socket, vanished pty) closes the port and re-opens it with back-off.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, ClassVar
+
+import serial
+
+from drivers.base import LinkSilent, PollingDriver
+from drivers.biss import CrcSpec
+from drivers.e201_protocol import POWER_ON, READ_POSITION, E201ReplyError, clock_command, parse_position_reply
+from drivers.options import Option, in_range, positive
+from drivers.sample import SampleFlags
+
+_LINE_ENDS = b"\r\n"
+
+
+def _clock_code(value: str) -> str | None:
+    try:
+        if value:
+            clock_command(value)
+    except ValueError as exc:
+        return str(exc).split(": ", 1)[1]
+    return None
+
+
+class E201Driver(PollingDriver):
+    """Reads one BiSS-C readhead through an E201 adapter."""
+
+    type_name = "e201"
+    OPTIONS: ClassVar[dict[str, Option]] = {
+        "url": Option(str, help="pyserial URL: /dev/ttyACM0, /dev/serial/by-id/..., socket://host:port"),
+        "position_bits": Option(int, help="readhead position width, 18/26/32/36", check=in_range(1, 48)),
+        "poll_hz": Option(float, 1000.0, "polling rate", check=in_range(1.0, 5000.0)),
+        "reply_timeout_ms": Option(float, 5.0, "time to wait for a reply", check=positive),
+        "baudrate": Option(int, 115200, "ignored by USB CDC devices, used by real UARTs", check=positive),
+        "reopen_after_timeouts": Option(int, 50, "re-open the port after this many silent polls",
+                                        check=positive),
+        "ma_clock": Option(str, "", "MA clock code for M<nn> (e.g. '19' = 250 kHz); empty: leave",
+                           check=_clock_code),
+        "crc_poly": Option(int, 0x43, "BiSS CRC polynomial including the top term"),
+        "crc_inverted": Option(bool, True, "the CRC is sent inverted (RESOLUTE)"),
+    }
+
+    def __init__(
+        self,
+        *,
+        url: str,
+        position_bits: int,
+        poll_hz: float = 1000.0,
+        reply_timeout_ms: float = 5.0,
+        baudrate: int = 115200,
+        reopen_after_timeouts: int = 50,
+        ma_clock: str = "",
+        crc_poly: int = 0x43,
+        crc_inverted: bool = True,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(poll_hz=poll_hz, **kwargs)
+        self.url = url
+        self.position_bits = position_bits
+        self.reply_timeout_s = reply_timeout_ms / 1000.0
+        self.baudrate = baudrate
+        self.reopen_after_timeouts = reopen_after_timeouts
+        self.ma_clock = ma_clock
+        self.crc = CrcSpec(crc_poly, crc_inverted)
+        self._port: serial.SerialBase | None = None
+        self._silent_polls = 0
+        self._command = READ_POSITION + b"\r"
+
+    # --- link --------------------------------------------------------------------------
+    def _open(self) -> None:
+        try:
+            port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=self.reply_timeout_s,
+                                         write_timeout=self.reply_timeout_s * 4)
+        except (serial.SerialException, ValueError) as exc:
+            raise OSError(str(exc)) from exc
+        self._port = port
+        self._silent_polls = 0
+        port.reset_input_buffer()
+        self._command_reply(POWER_ON, 0.2)
+        if self.ma_clock:
+            self._command_reply(clock_command(self.ma_clock), 0.2)
+        port.reset_input_buffer()
+
+    def _close(self) -> None:
+        port, self._port = self._port, None
+        if port is not None:
+            try:
+                port.close()
+            except Exception:  # a vanished device may fail to close; it is gone either way
+                pass
+
+    def _command_reply(self, command: bytes, timeout_s: float) -> bytes:
+        """Send a set-up command and return its first non-empty reply line (b'' if none)."""
+        assert self._port is not None
+        self._write(command + b"\r")
+        deadline = time.monotonic() + timeout_s
+        line = self._read_line(deadline)
+        return line or b""
+
+    def _write(self, data: bytes) -> None:
+        assert self._port is not None
+        try:
+            self._port.write(data)
+        except serial.SerialTimeoutException as exc:
+            raise OSError(f"write timed out: {exc}") from exc
+        except serial.SerialException as exc:
+            raise OSError(str(exc)) from exc
+
+    def _read_line(self, deadline: float) -> bytes | None:
+        """The next non-empty line before the deadline, without its terminator; None on timeout."""
+        port = self._port
+        assert port is not None
+        line = bytearray()
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            port.timeout = remaining
+            try:
+                chunk = port.read_until(b"\r", 64)
+            except serial.SerialException as exc:
+                raise OSError(str(exc)) from exc
+            if not chunk:
+                return None
+            line += chunk
+            if line.endswith(b"\r") or len(line) >= 64:
+                text = bytes(line).strip(_LINE_ENDS)  # CRLF: the LF arrives at the next line's start
+                if text:
+                    return text
+                line.clear()
+
+    # --- polling -------------------------------------------------------------------------
+    def _poll_once(self) -> None:
+        port = self._port
+        assert port is not None
+        try:
+            if port.in_waiting:
+                port.reset_input_buffer()  # a late reply to an earlier poll must not pass as this one
+        except serial.SerialException as exc:
+            raise OSError(str(exc)) from exc
+        self._write(self._command)
+        sent_ns = time.monotonic_ns()
+        deadline = time.monotonic() + self.reply_timeout_s
+        junk = 0
+        while True:
+            line = self._read_line(deadline)
+            if line is None:
+                break
+            if line == READ_POSITION:
+                continue  # the adapter echoed our command
+            try:
+                reading = parse_position_reply(line, self.position_bits, self.crc)
+            except E201ReplyError as exc:
+                junk += 1
+                self.counters.malformed += 1
+                self.last_problem = str(exc)
+                continue
+            self._silent_polls = 0
+            self._accept(reading, time.monotonic_ns())
+            return
+        now_ns = time.monotonic_ns()
+        if junk:
+            self._silent_polls = 0
+            self._publish_failure(SampleFlags.CRC_ERROR, now_ns, f"malformed reply ({junk} line(s))")
+            return
+        self.counters.timeouts += 1
+        self._silent_polls += 1
+        self._publish_failure(SampleFlags.TIMEOUT, now_ns,
+                              f"no reply within {(now_ns - sent_ns) / 1e6:.1f} ms")
+        if self._silent_polls >= self.reopen_after_timeouts:
+            raise LinkSilent(f"{self._silent_polls} polls without a reply")
+
+    def _accept(self, reading: Any, time_ns: int) -> None:
+        counters = self.counters
+        if not reading.crc_ok:
+            counters.crc_errors += 1
+            self._publish_failure(SampleFlags.CRC_ERROR, time_ns, "CRC error")
+            return
+        counters.frames += 1
+        flags = SampleFlags.NONE
+        if reading.error:
+            counters.error_bits += 1
+            flags |= SampleFlags.ERROR
+            self.last_problem = "readhead error bit (nE) active"
+        if reading.warning:
+            counters.warning_bits += 1
+            flags |= SampleFlags.WARNING
+        self._publish(reading.position, flags, time_ns)

@@ -1,0 +1,121 @@
+"""A readhead on a linear scale glued around a joint arc: joint angle in, BiSS counts out.
+
+The reading follows the digital twin's grating model (docs/architecture.md, error budget):
+
+    s(q) = r (1 + k) (1 + cte dT) q + e sin(q - phi_e) + o sin(2 q - phi_o)   [metres]
+    counts = floor(s / resolution) + zero_counts + noise, wrapped at 2^N
+
+with r the true arc radius, k a scale-factor error, e the arc-centre eccentricity (once per
+revolution), o the ovality (twice per revolution) and dT the scale's temperature change.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+
+@dataclass
+class ReadheadParams:
+    """What the grating and readhead are like. Lengths carry their unit in the name."""
+
+    radius_mm: float = 400.0
+    resolution_nm: float = 50.0
+    position_bits: int = 26
+    zero_counts: int = 1 << 24  # reading at joint angle 0: scales are mounted mid-range
+    scale_factor_ppm: float = 0.0
+    eccentricity_um: float = 0.0
+    eccentricity_phase_deg: float = 0.0
+    ovality_um: float = 0.0
+    ovality_phase_deg: float = 0.0
+    cte_ppm_K: float = 10.1
+    delta_T_K: float = 0.0
+    noise_counts: float = 0.0  # 1-sigma electronic noise, in counts
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.radius_mm <= 0:
+            raise ValueError(f"radius_mm must be > 0, got {self.radius_mm}")
+        if self.resolution_nm <= 0:
+            raise ValueError(f"resolution_nm must be > 0, got {self.resolution_nm}")
+        if not 1 <= self.position_bits <= 48:
+            raise ValueError(f"position_bits must be 1..48, got {self.position_bits}")
+
+
+AngleSource = Callable[[], float]
+
+
+@dataclass
+class ReadheadStatus:
+    """Readhead-internal conditions a fault injector may set (nE, nW)."""
+
+    error: bool = False
+    warning: bool = False
+    frozen_counts: int | None = None  # a stuck readhead keeps sending this value
+
+
+class Readhead:
+    """Turns the joint angle of an `AngleSource` (or a set value) into scale counts."""
+
+    def __init__(self, params: ReadheadParams | None = None, angle_source: AngleSource | None = None) -> None:
+        self.params = params or ReadheadParams()
+        self._angle_deg = 0.0
+        self._angle_source = angle_source
+        self.status = ReadheadStatus()
+        self._rng = np.random.default_rng(self.params.seed)
+        self._lock = threading.Lock()
+
+    def set_angle_deg(self, angle_deg: float) -> None:
+        """Fix the joint angle (used when no angle source is attached)."""
+        self._angle_deg = float(angle_deg)
+
+    def attach(self, angle_source: AngleSource | None) -> None:
+        self._angle_source = angle_source
+
+    def angle_deg(self) -> float:
+        return self._angle_source() if self._angle_source is not None else self._angle_deg
+
+    def scale_m(self, angle_deg: float) -> float:
+        """Arc length under the readhead at a joint angle, in metres (no quantisation)."""
+        p = self.params
+        q = math.radians(angle_deg)
+        radius_m = p.radius_mm * 1e-3 * (1.0 + p.scale_factor_ppm * 1e-6) * (1.0 + p.cte_ppm_K * 1e-6 * p.delta_T_K)
+        ecc = p.eccentricity_um * 1e-6 * math.sin(q - math.radians(p.eccentricity_phase_deg))
+        ova = p.ovality_um * 1e-6 * math.sin(2.0 * q - math.radians(p.ovality_phase_deg))
+        return radius_m * q + ecc + ova
+
+    def counts_at(self, angle_deg: float) -> int:
+        """The count the readhead reports at a joint angle, noise included, wrapped to N bits."""
+        p = self.params
+        counts = math.floor(self.scale_m(angle_deg) / (p.resolution_nm * 1e-9))
+        if p.noise_counts > 0.0:
+            with self._lock:  # numpy generators are not thread-safe
+                counts += int(round(self._rng.normal(0.0, p.noise_counts)))
+        return (counts + p.zero_counts) % (1 << p.position_bits)
+
+    def read(self) -> tuple[int, bool, bool]:
+        """One acquisition: (counts, error, warning), honouring injected readhead faults."""
+        status = self.status
+        counts = status.frozen_counts if status.frozen_counts is not None else self.counts_at(self.angle_deg())
+        return counts, status.error, status.warning
+
+
+@dataclass
+class SineMotion:
+    """A scripted joint motion: centre + amplitude * sin(2 pi t / period), t from creation."""
+
+    center_deg: float = 0.0
+    amplitude_deg: float = 0.0
+    period_s: float = 10.0
+    start_ns: int = field(default_factory=time.monotonic_ns)
+
+    def __call__(self) -> float:
+        if self.amplitude_deg == 0.0:
+            return self.center_deg
+        t_s = (time.monotonic_ns() - self.start_ns) * 1e-9
+        return self.center_deg + self.amplitude_deg * math.sin(2.0 * math.pi * t_s / self.period_s)
