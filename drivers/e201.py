@@ -73,6 +73,7 @@ class E201Driver(PollingDriver):
         self.crc = CrcSpec(crc_poly, crc_inverted)
         self._port: serial.SerialBase | None = None
         self._silent_polls = 0
+        self._resync_until = 0.0  # after a timeout, replies before this moment are late ones
         self._command = READ_POSITION + b"\r"
 
     # --- link --------------------------------------------------------------------------
@@ -142,9 +143,16 @@ class E201Driver(PollingDriver):
     def _poll_once(self) -> None:
         port = self._port
         assert port is not None
+        # The adapter has no sequence numbers: a reply that comes after its poll timed out
+        # would pass as the answer to the next poll, with old data. So after a timeout, wait
+        # out a quiet period and throw away whatever arrives in it.
+        if self._resync_until:
+            while self._read_line(self._resync_until) is not None:
+                pass
+            self._resync_until = 0.0
         try:
             if port.in_waiting:
-                port.reset_input_buffer()  # a late reply to an earlier poll must not pass as this one
+                port.reset_input_buffer()
         except serial.SerialException as exc:
             raise OSError(str(exc)) from exc
         self._write(self._command)
@@ -174,6 +182,7 @@ class E201Driver(PollingDriver):
             return
         self.counters.timeouts += 1
         self._silent_polls += 1
+        self._resync_until = time.monotonic() + 2.0 * self.reply_timeout_s
         self._publish_failure(SampleFlags.TIMEOUT, now_ns,
                               f"no reply within {(now_ns - sent_ns) / 1e6:.1f} ms")
         if self._silent_polls >= self.reopen_after_timeouts:
