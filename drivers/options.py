@@ -19,7 +19,7 @@ class ConfigError(ValueError):
         self.key = key
         self.value = value
         self.expected = expected
-        shown = "(missing)" if value is REQUIRED else repr(value)
+        shown = "(missing)" if value is REQUIRED or value is None else repr(value)
         super().__init__(f"{key} = {shown}: expected {expected}")
 
 

@@ -26,6 +26,7 @@ COMMON_OPTIONS: dict[str, Option] = {
     "counts_per_deg": Option(float, 0.0, "counts per joint degree, from grating calibration"),
     "radius_mm": Option(float, 0.0, "nominal arc radius of the scale"),
     "resolution_nm": Option(float, 50.0, "length of one count", check=positive),
+    "zero_counts": Option(int, 0, "reading at joint angle 0 (installation zero / calibration)"),
     "name": Option(str, "", "a label for status and traces"),
 }
 

@@ -1,9 +1,132 @@
-"""The `hilgw` command line (placeholder until the foundation CLI lands)."""
+"""The `hilgw` command line. Each subcommand lives in its own module; this file only routes.
+
+Exit status: 0 success, 1 runtime failure, 2 bad input (configuration, arguments).
+"""
+
+from __future__ import annotations
 
 import argparse
+import sys
+from typing import Callable
+
+from gateway import __version__
+
+DESCRIPTION = """\
+hil-gateway: closes a loop on absolute joint gratings of a KUKA robot through RSI.
+
+Start with `hilgw demo` (everything on emulated hardware), then `hilgw config check` your
+cell file and `hilgw stream` its gratings before going live.
+"""
+
+EPILOG = """\
+examples:
+  hilgw demo                                  emulated adapters streaming through the real drivers
+  hilgw config check deploy/examples/cell.toml
+  hilgw stream --config cell.toml --seconds 10
+  hilgw emulate e201 --listen tcp://127.0.0.1:5201 --sine-amplitude-deg 3
+
+every command has its own --help.
+"""
+
+
+def _config_check(args: argparse.Namespace) -> int:
+    from drivers.options import ConfigError
+    from gateway.config import load_config
+
+    try:
+        config = load_config(args.file)
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        return 2
+    joints = ", ".join(f"J{e.joint} {e.type}" for e in config.encoders) or "none"
+    print(f"{args.file}: ok (rsi {config.rsi.mode} {config.rsi.cycle_ms} ms on port {config.rsi.port}, "
+          f"robot {config.rsi.robot_ip}; gratings: {joints}; sha256 {config.sha256[:12]})")
+    return 0
+
+
+def _stream(args: argparse.Namespace) -> int:
+    from drivers.options import ConfigError
+    from gateway.config import load_config
+    from gateway.stream import stream
+
+    try:
+        config = load_config(args.config)
+        joints = [int(j) for j in args.joints.split(",")] if args.joints else None
+        drivers = stream(config, seconds=args.seconds, joints=joints)
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"hilgw stream: {exc}", file=sys.stderr)
+        return 2
+    return 0 if drivers and all(d.counters.frames for d in drivers) else 1
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from gateway.demo import run_demo
+
+    return run_demo(seconds=args.seconds, with_faults=not args.no_faults)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hilgw", description=DESCRIPTION, epilog=EPILOG,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"hil-gateway {__version__}")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    demo = commands.add_parser("demo", help="run the main job on emulated hardware",
+                               description="Emulated E201 adapters in their own processes, streamed through "
+                                           "the real drivers with a live status line and timed faults.")
+    demo.add_argument("--seconds", type=float, default=12.0, help="how long to stream")
+    demo.add_argument("--no-faults", action="store_true", help="no fault injection")
+    demo.set_defaults(handler=_demo)
+
+    config = commands.add_parser("config", help="work with cell files")
+    config_commands = config.add_subparsers(dest="config_command", metavar="ACTION", required=True)
+    check = config_commands.add_parser("check", help="validate a cell file and exit (status 2 on errors)",
+                                       description="Validate a cell TOML file: every error names the key, "
+                                                   "the value and what was expected.")
+    check.add_argument("file", help="the cell file, e.g. deploy/examples/cell.toml")
+    check.set_defaults(handler=_config_check)
+
+    stream = commands.add_parser("stream", help="show the cell's gratings live through their drivers",
+                                 description="Open every [[encoders]] entry of the cell file with its real "
+                                             "driver and show angle, rate, age and flags; counters at the end.")
+    stream.add_argument("--config", required=True, help="cell file")
+    stream.add_argument("--seconds", type=float, default=0.0, help="stop after this long (0 = on Ctrl-C)")
+    stream.add_argument("--joints", default="", help="only these joints, e.g. 1,2")
+    stream.set_defaults(handler=_stream)
+
+    emulate = commands.add_parser("emulate", help="run an emulated device (no hardware needed)")
+    devices = emulate.add_subparsers(dest="device", metavar="DEVICE", required=True)
+    for name, module, help_text in EMULATORS:
+        sub = devices.add_parser(name, help=help_text)
+        add_arguments, run = _load_emulator(module)
+        add_arguments(sub)
+        sub.set_defaults(handler=run)
+    return parser
+
+
+#: (device name, module with add_arguments/run, help)
+EMULATORS: list[tuple[str, str, str]] = [
+    ("e201", "sim_devices.e201_cli", "RLS E201 USB BiSS interface with a readhead (pty or TCP)"),
+]
+
+
+def _load_emulator(module_name: str) -> tuple[Callable, Callable]:
+    import importlib
+
+    module = importlib.import_module(module_name)
+    return module.add_arguments, module.run
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="hilgw")
-    parser.parse_args(argv)
-    return 0
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "handler", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.handler(args) or 0)
+    except KeyboardInterrupt:
+        return 130

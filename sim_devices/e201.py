@@ -24,7 +24,8 @@ from drivers.e201_protocol import (
     format_formatted_reply,
     format_position_reply,
 )
-from sim_devices.readhead import Readhead
+from sim_devices.fault_script import parse_assignment
+from sim_devices.readhead import Readhead, ReadheadStatus
 
 
 @dataclass
@@ -38,6 +39,12 @@ class E201Faults:
     echo: bool = False  # echo each command line back first
     crlf: bool = False  # terminate replies with CR LF instead of CR
     silent: bool = False  # answer nothing at all (a hung adapter)
+
+
+_FAULT_KEYS: dict[str, type] = {
+    "crc_error_rate": float, "no_reply_rate": float, "garbage_rate": float, "slow_reply_ms": float,
+    "echo": bool, "crlf": bool, "silent": bool, "error": bool, "warning": bool, "frozen": bool,
+}
 
 
 class E201Device:
@@ -157,6 +164,25 @@ class E201Emulator:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def apply_fault(self, action: str) -> None:
+        """A fault-script action: unplug, replug, clear, or key=value on faults / readhead."""
+        if action == "unplug":
+            self.unplug()
+        elif action == "replug":
+            self.replug()
+        elif action == "clear":
+            self.device.faults = E201Faults()
+            self.device.readhead.status = ReadheadStatus()
+        else:
+            key, value = parse_assignment(action, _FAULT_KEYS)
+            if key in ("error", "warning"):
+                setattr(self.device.readhead.status, key, value)
+            elif key == "frozen":
+                status = self.device.readhead.status
+                status.frozen_counts = self.device.readhead.read()[0] if value else None
+            else:
+                setattr(self.device.faults, key, value)
 
     def unplug(self) -> None:
         """Drop the link as a USB unplug does: the pty vanishes / the TCP peer is closed."""

@@ -1,0 +1,256 @@
+"""The cell file: one TOML document describing a cell, validated at load into typed objects.
+
+Every error names the key, the value and what was expected (`ConfigError`); the CLI turns it
+into exit status 2. `deploy/examples/cell.toml` is the commented reference.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from drivers.options import ConfigError, Option, in_range, non_negative, parse_options, positive
+from drivers.registry import validate_encoder
+
+SECTIONS = ("rsi", "limits", "encoders", "control", "trace", "rt")
+
+
+def _ipv4_or_host(value: str) -> str | None:
+    return None if value and " " not in value else "an IP address or host name"
+
+
+RSI_OPTIONS: dict[str, Option] = {
+    "ethernet_config": Option(str, "", "path of the robot's RSI_EthernetConfig.xml (relative to this file)"),
+    "listen": Option(str, "0.0.0.0", "address to bind the RSI port on", check=_ipv4_or_host),
+    "port": Option(int, 59152, "UDP port the robot sends to", check=in_range(1, 65535)),
+    "robot_ip": Option(str, help="the only source address accepted", check=_ipv4_or_host),
+    "mode": Option(str, "absolute", choices=("absolute", "relative")),
+    "cycle_ms": Option(int, 4, choices=(4, 12)),
+    "sentype": Option(str, "ImFree", "SENTYPE of the Ethernet config"),
+    "correction_tag": Option(str, "AKorr", choices=("AKorr", "AK", "RKorr", "EKorr", "EK")),
+    "timeout_packets": Option(int, 100, "the robot's ETHERNET Timeout (late replies before it stops)",
+                              check=positive),
+    "lost_after_cycles": Option(int, 25, "cycles without a valid packet before the state is LOST",
+                                check=positive),
+}
+
+LIMITS_OPTIONS: dict[str, Option] = {
+    "step_deg": Option(float, 0.005, "largest change of a correction in one cycle", check=positive),
+    "total_deg": Option(float, 0.5, "largest total correction of an axis", check=positive),
+    "joint_margin_deg": Option(float, 1.0, "keep corrected joints this far inside their limits",
+                               check=non_negative),
+    "axiscorr_deg": Option(float, 5.0, "the RSI context's AXISCORR limit (robot side)", check=positive),
+    "axiscorrmon_deg": Option(float, 6.0, "the RSI context's AXISCORRMON MaxAx (robot side)", check=positive),
+}
+
+CONTROL_OPTIONS: dict[str, Option] = {
+    "mode": Option(str, "feedback+kriging", choices=("none", "similarity", "feedback", "feedback+kriging")),
+    "model": Option(str, "", "fitted Kriging model file (relative to this file)"),
+    "calibration": Option(str, "", "grating calibration file (relative to this file)"),
+    "coarse_step_deg": Option(float, 0.003, "coarse-phase step per cycle", check=positive),
+    "coarse_threshold_deg": Option(float, 0.01, "switch to PD below this error", check=positive),
+    "kp": Option(float, 0.05, "PD proportional gain", check=non_negative),
+    "kd": Option(float, 0.05, "PD derivative gain", check=non_negative),
+    "tolerance_deg": Option(float, 0.0005, "a joint is settled inside this error", check=positive),
+    "settle_cycles": Option(int, 25, "cycles inside tolerance before Settled", check=positive),
+    "standstill_cycles": Option(int, 10, "constant setpoints for this many cycles = arrived", check=positive),
+}
+
+TRACE_OPTIONS: dict[str, Option] = {
+    "enabled": Option(bool, True),
+    "dir": Option(str, "traces", "directory for CSV segments (relative to this file)"),
+    "flush_ms": Option(float, 250.0, "flush interval; a crash loses at most this much",
+                       check=in_range(10.0, 250.0)),
+    "segment_s": Option(float, 600.0, "start a new segment after this long", check=positive),
+    "segment_mb": Option(float, 256.0, "... or this size", check=positive),
+    "flight_recorder_s": Option(float, 10.0, "cycles kept in memory and dumped on FAULT", check=non_negative),
+}
+
+RT_OPTIONS: dict[str, Option] = {
+    "sched_fifo_priority": Option(int, 0, "SCHED_FIFO priority of the loop, 0 = normal scheduling",
+                                  check=in_range(0, 99)),
+    "cpu_affinity": Option(list, [], "CPUs the loop process may run on, [] = any"),
+    "mlockall": Option(bool, False, "lock the loop's memory"),
+    "gc_freeze": Option(bool, True, "collect and freeze the heap after start-up"),
+    "timer_slack_ns": Option(int, 1, "PR_SET_TIMERSLACK for the loop", check=non_negative),
+}
+
+
+@dataclass(frozen=True)
+class RsiConfig:
+    ethernet_config: str
+    listen: str
+    port: int
+    robot_ip: str
+    mode: str
+    cycle_ms: int
+    sentype: str
+    correction_tag: str
+    timeout_packets: int
+    lost_after_cycles: int
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    step_deg: float
+    total_deg: float
+    joint_margin_deg: float
+    axiscorr_deg: float
+    axiscorrmon_deg: float
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """One grating: its joint, driver type and the validated driver options."""
+
+    joint: int
+    type: str
+    options: Mapping[str, Any]
+
+    @property
+    def counts_per_deg(self) -> float:
+        """Nominal scale: from the file, else from radius and resolution (before calibration)."""
+        if self.options["counts_per_deg"] > 0:
+            return float(self.options["counts_per_deg"])
+        from drivers.biss import counts_per_deg
+
+        return counts_per_deg(self.options["radius_mm"], self.options["resolution_nm"])
+
+    def nominal_angle_deg(self, raw_counts: int, position_bits: int | None = None) -> float:
+        """Joint angle from a raw count with the nominal scale and the configured zero.
+
+        The difference to the zero is taken modulo 2^N when the width is known, so a scale
+        that wraps between the zero and the reading still gives the short way round.
+        """
+        delta = raw_counts - self.options["zero_counts"]
+        bits = position_bits or self.options.get("position_bits")
+        if bits:
+            from drivers.biss import to_signed, wrap_counts
+
+            delta = to_signed(wrap_counts(delta, bits), bits)
+        return delta / self.counts_per_deg
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    mode: str
+    model: str
+    calibration: str
+    coarse_step_deg: float
+    coarse_threshold_deg: float
+    kp: float
+    kd: float
+    tolerance_deg: float
+    settle_cycles: int
+    standstill_cycles: int
+
+
+@dataclass(frozen=True)
+class TraceConfig:
+    enabled: bool
+    dir: str
+    flush_ms: float
+    segment_s: float
+    segment_mb: float
+    flight_recorder_s: float
+
+
+@dataclass(frozen=True)
+class RtConfig:
+    sched_fifo_priority: int
+    cpu_affinity: tuple[int, ...]
+    mlockall: bool
+    gc_freeze: bool
+    timer_slack_ns: int
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    rsi: RsiConfig
+    limits: LimitsConfig
+    encoders: tuple[EncoderConfig, ...]
+    control: ControlConfig
+    trace: TraceConfig
+    rt: RtConfig
+    source: Path | None = None
+    sha256: str = ""
+    raw: Mapping[str, Any] = field(default_factory=dict, repr=False)
+
+    def resolve(self, relative: str) -> Path:
+        """A path from the file, taken relative to the file's own directory."""
+        path = Path(relative)
+        if path.is_absolute() or self.source is None:
+            return path
+        return self.source.parent / path
+
+    def encoder_for_joint(self, joint: int) -> EncoderConfig | None:
+        return next((e for e in self.encoders if e.joint == joint), None)
+
+
+def _section(document: Mapping[str, Any], name: str, spec: dict[str, Option]) -> dict[str, Any]:
+    return parse_options(name, spec, document.get(name, {}))
+
+
+def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256: str = "") -> CellConfig:
+    """Validate a parsed TOML document into a CellConfig (raises ConfigError)."""
+    for key in document:
+        if key not in SECTIONS:
+            raise ConfigError(key, document[key], "a section: one of " + ", ".join(SECTIONS))
+    if "rsi" not in document:
+        raise ConfigError("rsi", None, "an [rsi] section (robot_ip at least)")
+    rsi = RsiConfig(**_section(document, "rsi", RSI_OPTIONS))
+    limits = LimitsConfig(**_section(document, "limits", LIMITS_OPTIONS))
+    control = ControlConfig(**_section(document, "control", CONTROL_OPTIONS))
+    trace = TraceConfig(**_section(document, "trace", TRACE_OPTIONS))
+    rt_values = _section(document, "rt", RT_OPTIONS)
+    cpus = rt_values["cpu_affinity"]
+    if not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in cpus):
+        raise ConfigError("rt.cpu_affinity", cpus, "a list of CPU numbers >= 0")
+    rt_values["cpu_affinity"] = tuple(cpus)
+    rt = RtConfig(**rt_values)
+
+    raw_encoders = document.get("encoders", [])
+    if not isinstance(raw_encoders, list):
+        raise ConfigError("encoders", raw_encoders, "an array of tables: [[encoders]]")
+    encoders = []
+    seen_joints: dict[int, int] = {}
+    for index, entry in enumerate(raw_encoders):
+        where = f"encoders[{index}]"
+        values = validate_encoder(entry, where)
+        joint = values["joint"]
+        if joint in seen_joints:
+            raise ConfigError(f"{where}.joint", joint, f"a joint without a grating yet (encoders[{seen_joints[joint]}] has it)")
+        seen_joints[joint] = index
+        encoders.append(EncoderConfig(joint=joint, type=values["type"], options=values))
+
+    _check_limits(limits)
+    return CellConfig(rsi, limits, tuple(encoders), control, trace, rt, source, sha256, dict(document))
+
+
+def _check_limits(limits: LimitsConfig) -> None:
+    # The gateway's limits must sit inside the robot's, so the robot never has to clamp or stop.
+    if limits.total_deg >= limits.axiscorr_deg:
+        raise ConfigError("limits.total_deg", limits.total_deg,
+                          f"less than limits.axiscorr_deg ({limits.axiscorr_deg}), the robot's own clamp")
+    if limits.axiscorr_deg > limits.axiscorrmon_deg:
+        raise ConfigError("limits.axiscorr_deg", limits.axiscorr_deg,
+                          f"at most limits.axiscorrmon_deg ({limits.axiscorrmon_deg}), where the robot stops")
+    if limits.step_deg > limits.total_deg:
+        raise ConfigError("limits.step_deg", limits.step_deg, f"at most limits.total_deg ({limits.total_deg})")
+
+
+def load_config(path: str | Path) -> CellConfig:
+    """Read and validate a cell file. Raises ConfigError (also for a missing file or bad TOML)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(str(path), None, f"a readable cell file ({exc.strerror})") from exc
+    try:
+        document = tomllib.loads(data.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(str(path), "(file)", f"valid TOML: {exc}") from exc
+    return parse_config(document, source=path.resolve(), sha256=hashlib.sha256(data).hexdigest())
