@@ -153,7 +153,7 @@ class PollingDriver(EncoderDriver):
         *,
         poll_hz: float = 1000.0,
         reconnect_min_s: float = 0.05,
-        reconnect_max_s: float = 2.0,
+        reconnect_max_s: float = 1.0,
         **kwargs: object,
     ) -> None:
         super().__init__(**kwargs)  # type: ignore[arg-type]

@@ -1,0 +1,104 @@
+"""The hilgw command line, run as a user runs it: in subprocesses."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from drivers import open_encoder
+
+HILGW = [sys.executable, "-m", "gateway"]
+
+
+def run(*args, timeout=60, **kwargs):
+    return subprocess.run([*HILGW, *args], capture_output=True, text=True, timeout=timeout, **kwargs)
+
+
+def test_help_teaches():
+    result = run("--help")
+    assert result.returncode == 0
+    for word in ("demo", "config", "stream", "emulate", "examples:"):
+        assert word in result.stdout
+    sub = run("emulate", "e201", "--help")
+    assert sub.returncode == 0 and "fault actions" in sub.stdout and "--listen" in sub.stdout
+
+
+def test_no_command_prints_help_and_fails():
+    result = run()
+    assert result.returncode == 2 and "COMMAND" in result.stdout
+
+
+def test_config_check_good_file():
+    result = run("config", "check", "deploy/examples/cell.toml")
+    assert result.returncode == 0, result.stderr
+    assert "ok" in result.stdout and "J1 e201" in result.stdout
+
+
+def test_config_check_bad_file_exits_2_and_names_the_key(tmp_path):
+    bad = tmp_path / "cell.toml"
+    bad.write_text('[rsi]\nrobot_ip = "10.0.0.2"\ncycle_ms = 8\n')
+    result = run("config", "check", str(bad))
+    assert result.returncode == 2
+    assert "rsi.cycle_ms = 8: expected one of 4, 12" in result.stderr
+
+
+def test_emulate_rejects_bad_listen_address():
+    result = run("emulate", "e201", "--listen", "udp://x")
+    assert result.returncode == 2 and "tcp://HOST:PORT" in result.stderr
+
+
+@pytest.fixture
+def emulator_process():
+    process = subprocess.Popen([*HILGW, "emulate", "e201", "--listen", "tcp://127.0.0.1:0", "--angle-deg", "3.0",
+                                "--radius-mm", "400"], stdout=subprocess.PIPE, text=True)
+    line = process.stdout.readline()
+    assert " at socket://127.0.0.1:" in line, line
+    yield process, line.rsplit(" at ", 1)[1].strip()
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+        process.wait(10)
+
+
+def test_emulator_process_serves_the_real_driver_and_stops_on_ctrl_c(emulator_process):
+    process, address = emulator_process
+    driver = open_encoder({"type": "e201", "joint": 1, "url": address, "position_bits": 26, "radius_mm": 400.0})
+    with driver:
+        deadline = time.monotonic() + 5
+        while driver.counters.frames < 20 and time.monotonic() < deadline:
+            time.sleep(0.02)
+    assert driver.counters.frames >= 20
+    expected = round(3.0 * 139_626.34) + (1 << 24)
+    assert abs(driver.latest().raw_counts - expected) <= 1
+    process.send_signal(signal.SIGINT)
+    out, _ = process.communicate(timeout=10)
+    assert process.returncode == 0 and "stopped after" in out
+
+
+def test_stream_command_against_an_emulator(emulator_process, tmp_path):
+    _, address = emulator_process
+    cell = tmp_path / "cell.toml"
+    cell.write_text(f'[rsi]\nrobot_ip = "127.0.0.1"\n\n[[encoders]]\ntype = "e201"\njoint = 2\nurl = "{address}"\n'
+                    f'position_bits = 26\nradius_mm = 400.0\nzero_counts = {1 << 24}\n')
+    result = run("stream", "--config", str(cell), "--seconds", "1.5")
+    assert result.returncode == 0, result.stderr
+    assert "J2    3.00000deg" in result.stdout
+    assert "frames" in result.stdout  # the summary table
+
+
+@pytest.mark.slow
+def test_demo_runs_end_to_end():
+    result = run("demo", "--seconds", "10", timeout=90, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    assert result.returncode == 0, result.stderr
+    out = result.stdout
+    assert "fault script t=3s: crc_error_rate=0.3" in out
+    assert "demo finished" in out
+    # Summary rows: joint type frames crc_errors malformed timeouts error_bits warning_bits reconnects
+    rows = {line.split()[0]: [int(v) for v in line.split()[2:]] for line in out.splitlines()
+            if line[:2] in ("J1", "J2", "J3") and line.split()[1] == "e201"}
+    assert rows["J2"][1] > 0  # the CRC storm was caught
+    assert rows["J1"][5] > 0  # nW was reported
+    assert rows["J3"][3] > 0 and rows["J3"][6] >= 1  # unplugged, timed out, came back
+    assert all(r[0] > 1000 for r in rows.values())

@@ -1,0 +1,91 @@
+"""The cell file: the example loads, and every error names the key, the value and the expectation."""
+
+import pytest
+
+from drivers.options import ConfigError
+from gateway.config import load_config, parse_config
+
+EXAMPLE = "deploy/examples/cell.toml"
+
+
+def minimal(**sections):
+    document = {"rsi": {"robot_ip": "10.0.0.2"}}
+    document.update(sections)
+    return document
+
+
+def encoder(**overrides):
+    entry = {"type": "e201", "joint": 1, "url": "socket://127.0.0.1:1", "position_bits": 26, "radius_mm": 400.0}
+    entry.update(overrides)
+    return entry
+
+
+def test_example_cell_file_loads_into_typed_objects():
+    config = load_config(EXAMPLE)
+    assert config.rsi.mode == "absolute" and config.rsi.cycle_ms == 4 and config.rsi.port == 59152
+    assert [e.joint for e in config.encoders] == [1, 2, 3]
+    assert config.encoders[1].options["position_bits"] == 26
+    assert config.encoders[1].counts_per_deg == pytest.approx(139_626.34, abs=0.01)
+    assert config.rt.cpu_affinity == (1,)
+    assert len(config.sha256) == 64
+    assert config.resolve("x.xml").parent == config.source.parent
+
+
+def test_defaults_fill_in():
+    config = parse_config(minimal(encoders=[encoder()]))
+    assert config.limits.step_deg == 0.005
+    assert config.control.kp == 0.05 and config.control.coarse_step_deg == 0.003
+    assert config.encoders[0].options["poll_hz"] == 1000.0
+
+
+def test_nominal_angle_uses_zero_and_wraps_the_short_way():
+    config = parse_config(minimal(encoders=[encoder(counts_per_deg=1000.0, zero_counts=100)]))
+    enc = config.encoders[0]
+    assert enc.nominal_angle_deg(1100) == pytest.approx(1.0)
+    assert enc.nominal_angle_deg((1 << 26) - 900) == pytest.approx(-1.0)
+
+
+@pytest.mark.parametrize(
+    "document,key,fragment",
+    [
+        ({}, "rsi", "[rsi]"),
+        ({"rsi": {}}, "rsi.robot_ip", "(missing)"),
+        (minimal(rsi={"robot_ip": "10.0.0.2", "cycle_ms": 5}), "rsi.cycle_ms", "one of 4, 12"),
+        (minimal(rsi={"robot_ip": "10.0.0.2", "mode": "abs"}), "rsi.mode", "'absolute', 'relative'"),
+        (minimal(rsi={"robot_ip": "10.0.0.2", "port": 70000}), "rsi.port", "1..65535"),
+        (minimal(rsi={"robot_ip": "10.0.0.2", "port": "59152"}), "rsi.port", "an integer"),
+        (minimal(rsi={"robot_ip": "10.0.0.2", "prot": 1}), "rsi.prot", "no such key"),
+        (minimal(limit={}), "limit", "a section"),
+        (minimal(limits={"total_deg": 5.5}), "limits.total_deg", "axiscorr_deg"),
+        (minimal(limits={"step_deg": 1.0, "total_deg": 0.5}), "limits.step_deg", "total_deg"),
+        (minimal(limits={"axiscorr_deg": 7.0}), "limits.axiscorr_deg", "axiscorrmon"),
+        (minimal(limits={"step_deg": True}), "limits.step_deg", "a number"),
+        (minimal(encoders={"type": "e201"}), "encoders", "[[encoders]]"),
+        (minimal(encoders=[{"joint": 1}]), "encoders[0].type", "one of"),
+        (minimal(encoders=[encoder(type="e202")]), "encoders[0].type", "e201"),
+        (minimal(encoders=[encoder(joint=7)]), "encoders[0].joint", "1..6"),
+        (minimal(encoders=[encoder(url=None) | {"url": 3}]), "encoders[0].url", "a string"),
+        (minimal(encoders=[{k: v for k, v in encoder().items() if k != "url"}]), "encoders[0].url", "(missing)"),
+        (minimal(encoders=[encoder(position_bits=50)]), "encoders[0].position_bits", "1..48"),
+        (minimal(encoders=[encoder(radius_mm=0.0)]), "encoders[0].counts_per_deg", "a scale"),
+        (minimal(encoders=[encoder(), encoder()]), "encoders[1].joint", "encoders[0] has it"),
+        (minimal(encoders=[encoder(ma_clock="99")]), "encoders[0].ma_clock", "one of"),
+        (minimal(rt={"cpu_affinity": [1, -1]}), "rt.cpu_affinity", "CPU numbers"),
+        (minimal(trace={"flush_ms": 1000.0}), "trace.flush_ms", "10.0..250.0"),
+    ],
+)
+def test_errors_name_key_value_and_expectation(document, key, fragment):
+    with pytest.raises(ConfigError) as caught:
+        parse_config(document)
+    assert caught.value.key == key
+    assert str(caught.value).startswith(f"{key} = ")
+    assert fragment in str(caught.value)
+
+
+def test_missing_file_and_bad_toml(tmp_path):
+    with pytest.raises(ConfigError, match="readable cell file"):
+        load_config(tmp_path / "nope.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[rsi\nrobot_ip = 1\n")
+    with pytest.raises(ConfigError, match="valid TOML"):
+        load_config(bad)
