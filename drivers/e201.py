@@ -74,6 +74,7 @@ class E201Driver(PollingDriver):
         self._port: serial.SerialBase | None = None
         self._silent_polls = 0
         self._resync_until = 0.0  # after a timeout, replies before this moment are late ones
+        self.last_round_trip_ns = 0  # command written -> reply parsed, of the newest good poll
         self._command = READ_POSITION + b"\r"
 
     # --- link --------------------------------------------------------------------------
@@ -173,7 +174,9 @@ class E201Driver(PollingDriver):
                 self.last_problem = str(exc)
                 continue
             self._silent_polls = 0
-            self._accept(reading, time.monotonic_ns())
+            received_ns = time.monotonic_ns()
+            self.last_round_trip_ns = received_ns - sent_ns
+            self._accept(reading, received_ns)
             return
         now_ns = time.monotonic_ns()
         if junk:

@@ -1,0 +1,1 @@
+"""Benchmark scripts (`make bench`). Each writes JSON to bench/results/ and prints a table."""
