@@ -1,0 +1,103 @@
+"""The safety stage after the controller: every cycle, before a correction leaves.
+
+Works on the total axis correction (the offset from the pose at RSI start, deg), whatever
+the RSI mode: the gateway derives RELATIVE increments from consecutive totals afterwards.
+Checks, in order: finite (else hold everything), total per axis, joint-limit margin, and
+last the per-cycle step, so that no clamp can make the correction jump. Every clamp is reported per axis so the trace shows what was changed and why.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+#: KR210 R2700 extra joint limits (deg), from kr210.md.
+KR210_JOINT_MIN_DEG = (-185.0, -140.0, -120.0, -350.0, -125.0, -350.0)
+KR210_JOINT_MAX_DEG = (185.0, -5.0, 155.0, 350.0, 125.0, 350.0)
+
+
+class Clamp(enum.IntFlag):
+    NONE = 0
+    NONFINITE = 1  # the controller produced NaN/inf: the whole vector is held
+    STEP = 2  # the change this cycle was limited
+    TOTAL = 4  # the total correction was limited
+    JOINT_LIMIT = 8  # the corrected joint would leave its limits minus the margin
+
+
+CLAMP_BITS_PER_AXIS = 4
+
+
+def pack_clamps(flags: Sequence[int]) -> int:
+    """Six per-axis Clamp values in one integer, 4 bits per axis (axis 1 lowest)."""
+    packed = 0
+    for axis, value in enumerate(flags):
+        packed |= int(value) << (CLAMP_BITS_PER_AXIS * axis)
+    return packed
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    step_deg: float
+    total_deg: float
+    joint_margin_deg: float = 1.0
+    joint_min_deg: tuple[float, ...] = KR210_JOINT_MIN_DEG
+    joint_max_deg: tuple[float, ...] = KR210_JOINT_MAX_DEG
+
+    def __post_init__(self) -> None:
+        if not (self.step_deg > 0 and self.total_deg > 0 and self.joint_margin_deg >= 0):
+            raise ValueError(f"safety limits must be positive: {self}")
+
+
+class SafetyStage:
+    """Stateless between calls except for what the caller passes in; allocation-light."""
+
+    def __init__(self, limits: SafetyLimits) -> None:
+        self.limits = limits
+        self.flags = [0] * 6  # per-axis Clamp of the last call (reused, not reallocated)
+
+    def apply(self, desired_total_deg: Sequence[float], previous_total_deg: Sequence[float],
+              commanded_deg: Sequence[float] | None, out_total_deg: list[float]) -> int:
+        """Write the allowed totals into `out_total_deg`; returns the packed clamp flags.
+
+        `commanded_deg` is the joint setpoint the correction is added to (ASPos); when it is
+        unknown the joint-limit check cannot be made and the axis is held.
+        """
+        limits = self.limits
+        flags = self.flags
+        for axis in range(6):
+            if not math.isfinite(desired_total_deg[axis]):
+                for a in range(6):
+                    out_total_deg[a] = previous_total_deg[a]
+                    flags[a] = Clamp.NONFINITE
+                return pack_clamps(flags)
+        step, total, margin = limits.step_deg, limits.total_deg, limits.joint_margin_deg
+        for axis in range(6):
+            flag = 0
+            previous = previous_total_deg[axis]
+            value = desired_total_deg[axis]
+            if value > total:
+                value, flag = total, flag | Clamp.TOTAL
+            elif value < -total:
+                value, flag = -total, flag | Clamp.TOTAL
+            if value != 0.0:
+                joint = commanded_deg[axis] if commanded_deg is not None else math.nan
+                if not math.isfinite(joint):
+                    value, flag = previous, flag | Clamp.JOINT_LIMIT
+                else:
+                    # Zero correction is always allowed: the robot keeps its own setpoint legal.
+                    high = max(limits.joint_max_deg[axis] - margin - joint, 0.0)
+                    low = min(limits.joint_min_deg[axis] + margin - joint, 0.0)
+                    if value > high:
+                        value, flag = high, flag | Clamp.JOINT_LIMIT
+                    elif value < low:
+                        value, flag = low, flag | Clamp.JOINT_LIMIT
+            # The step limit comes last so that no other clamp can ever make the robot jump.
+            if value > previous + step:
+                value, flag = previous + step, flag | Clamp.STEP
+            elif value < previous - step:
+                value, flag = previous - step, flag | Clamp.STEP
+            out_total_deg[axis] = value
+            flags[axis] = flag
+        return pack_clamps(flags)

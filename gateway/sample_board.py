@@ -1,0 +1,77 @@
+"""Shared-memory slots through which driver processes hand EncoderSamples to the loop.
+
+One slot per joint, one writer per slot, any number of readers, no locks: a seqlock. The
+writer makes the slot's sequence odd, writes the record, then makes it even again; a reader
+copies the record between two reads of the sequence and retries when they differ or are odd.
+A reader therefore never blocks and never sees a torn sample.
+"""
+
+from __future__ import annotations
+
+import struct
+from multiprocessing import shared_memory
+
+from drivers.sample import EncoderSample
+
+N_SLOTS = 6
+_SEQ = struct.Struct("<Q")
+_SLOT_SIZE = 8 + EncoderSample.RECORD_SIZE  # sequence word + record (48 bytes, 8-aligned)
+_MAX_RETRIES = 50
+
+
+class SampleBoard:
+    """Slots for joints 1..6 in one shared-memory block. Create once; attach from other processes."""
+
+    def __init__(self, shm: shared_memory.SharedMemory, owner: bool) -> None:
+        self._shm = shm
+        self._owner = owner
+        self._buf = shm.buf
+        self._local_seq = [0] * N_SLOTS  # writer side: this process's last sequence per slot
+
+    @classmethod
+    def create(cls, name: str | None = None) -> SampleBoard:
+        shm = shared_memory.SharedMemory(name=name, create=True, size=_SLOT_SIZE * N_SLOTS)
+        shm.buf[: _SLOT_SIZE * N_SLOTS] = bytes(_SLOT_SIZE * N_SLOTS)
+        return cls(shm, owner=True)
+
+    @classmethod
+    def attach(cls, name: str) -> SampleBoard:
+        return cls(shared_memory.SharedMemory(name=name), owner=False)
+
+    @property
+    def name(self) -> str:
+        return self._shm.name
+
+    def publish(self, sample: EncoderSample) -> None:
+        """Write `sample` into its joint's slot (joint 1..6). One writer per joint."""
+        index = sample.joint - 1
+        offset = index * _SLOT_SIZE
+        seq = _SEQ.unpack_from(self._buf, offset)[0]
+        _SEQ.pack_into(self._buf, offset, seq + 1 | 1)  # odd: write in progress
+        sample.pack_into(self._buf, offset + 8)
+        _SEQ.pack_into(self._buf, offset, (seq | 1) + 1)  # even again: stable
+
+    def read(self, joint: int) -> EncoderSample | None:
+        """The joint's newest sample, or None if nothing was ever published (or it is being
+        rewritten faster than it can be copied, which a healthy driver never does)."""
+        offset = (joint - 1) * _SLOT_SIZE
+        buf = self._buf
+        for _ in range(_MAX_RETRIES):
+            before = _SEQ.unpack_from(buf, offset)[0]
+            if before & 1:
+                continue
+            if before == 0:
+                return None
+            sample = EncoderSample.unpack_from(buf, offset + 8)
+            if _SEQ.unpack_from(buf, offset)[0] == before:
+                return sample
+        return None
+
+    def close(self) -> None:
+        self._buf = None  # type: ignore[assignment]
+        self._shm.close()
+        if self._owner:
+            try:
+                self._shm.unlink()
+            except FileNotFoundError:
+                pass

@@ -1,0 +1,51 @@
+"""Shared-memory sample slots: across processes, never torn."""
+
+import multiprocessing as mp
+
+from drivers.sample import EncoderSample, SampleFlags
+from gateway.sample_board import SampleBoard
+
+
+def _writer(name: str, joint: int, count: int) -> None:
+    board = SampleBoard.attach(name)
+    for i in range(1, count + 1):
+        # Every field derives from i, so a torn read shows up as fields that disagree.
+        board.publish(EncoderSample(i * 7, i * 0.5, SampleFlags(i % 2 * SampleFlags.WARNING), i * 1000, i, joint))
+    board.close()
+
+
+def test_empty_slot_reads_none_and_round_trip():
+    board = SampleBoard.create()
+    try:
+        assert board.read(3) is None
+        sample = EncoderSample(123, 6.15e-3, SampleFlags.CRC_ERROR, 99, 5, 3)
+        board.publish(sample)
+        assert board.read(3) == sample
+        assert board.read(2) is None
+    finally:
+        board.close()
+
+
+def test_concurrent_writer_process_is_never_torn():
+    board = SampleBoard.create()
+    try:
+        process = mp.get_context("spawn").Process(target=_writer, args=(board.name, 2, 200_000))
+        process.start()
+        reads = 0
+        last_seq = 0
+        while process.is_alive() or reads == 0:
+            sample = board.read(2)
+            if sample is None:
+                continue
+            i = sample.seq
+            assert sample.raw_counts == 7 * i and sample.position_mm == 0.5 * i and sample.time_ns == 1000 * i
+            assert sample.flags == SampleFlags(i % 2 * SampleFlags.WARNING)
+            assert i >= last_seq
+            last_seq = i
+            reads += 1
+        process.join()
+        assert process.exitcode == 0
+        assert board.read(2).seq == 200_000
+        assert reads > 100
+    finally:
+        board.close()
