@@ -75,3 +75,51 @@ class SampleBoard:
                 self._shm.unlink()
             except FileNotFoundError:
                 pass
+
+
+_COUNTER_FIELDS = ("frames", "crc_errors", "malformed", "timeouts", "error_bits", "warning_bits",
+                   "reconnects", "seq_gaps")
+_COUNTERS = struct.Struct(f"<{len(_COUNTER_FIELDS)}Q")
+
+
+class CounterBoard:
+    """Each joint's DriverCounters, published by its driver host for status and traces.
+
+    Counters only grow and are read for display, so a plain copy is enough (no seqlock).
+    """
+
+    FIELDS = _COUNTER_FIELDS
+
+    def __init__(self, shm: shared_memory.SharedMemory, owner: bool) -> None:
+        self._shm = shm
+        self._owner = owner
+
+    @classmethod
+    def create(cls) -> CounterBoard:
+        size = _COUNTERS.size * N_SLOTS
+        shm = shared_memory.SharedMemory(create=True, size=size)
+        shm.buf[:size] = bytes(size)
+        return cls(shm, owner=True)
+
+    @classmethod
+    def attach(cls, name: str) -> CounterBoard:
+        return cls(shared_memory.SharedMemory(name=name), owner=False)
+
+    @property
+    def name(self) -> str:
+        return self._shm.name
+
+    def publish(self, joint: int, counters: dict[str, int]) -> None:
+        _COUNTERS.pack_into(self._shm.buf, (joint - 1) * _COUNTERS.size, *(counters[f] for f in _COUNTER_FIELDS))
+
+    def read(self, joint: int) -> dict[str, int]:
+        values = _COUNTERS.unpack_from(self._shm.buf, (joint - 1) * _COUNTERS.size)
+        return dict(zip(_COUNTER_FIELDS, values))
+
+    def close(self) -> None:
+        self._shm.close()
+        if self._owner:
+            try:
+                self._shm.unlink()
+            except FileNotFoundError:
+                pass

@@ -1,0 +1,96 @@
+"""A process that runs encoder drivers and publishes their samples into shared memory.
+
+The loop process never runs a driver: drivers poll serial lines and buses on their own
+clocks, and their Python threads would steal the GIL from the reply path (realtime.md).
+One host runs the drivers of one adapter or bus; the supervisor starts and watches it.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import signal
+import time
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
+
+from drivers.registry import open_encoder
+from gateway.sample_board import CounterBoard, SampleBoard
+
+COUNTER_PERIOD_S = 0.2
+
+
+def host_main(board_name: str, counters_name: str, encoders: Sequence[Mapping[str, Any]],
+              stop: Any, ready: Any) -> None:
+    """Entry point of the host process: build, start, publish until `stop` is set."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the supervisor decides when hosts stop
+    board = SampleBoard.attach(board_name)
+    counters = CounterBoard.attach(counters_name)
+    drivers = [open_encoder(options, sink=board.publish, where=f"encoders(joint {options['joint']})")
+               for options in encoders]
+    for driver in drivers:
+        driver.start()
+    ready.set()
+    try:
+        while not stop.wait(COUNTER_PERIOD_S):
+            for driver in drivers:
+                counters.publish(driver.joint, driver.counters.snapshot())
+    finally:
+        for driver in drivers:
+            driver.stop()
+            counters.publish(driver.joint, driver.counters.snapshot())
+        board.close()
+        counters.close()
+
+
+@dataclass
+class DriverHost:
+    """Handle on one running host process."""
+
+    name: str
+    encoders: tuple[Mapping[str, Any], ...]
+    process: mp.process.BaseProcess
+    stop_event: Any
+    ready_event: Any
+
+    @property
+    def joints(self) -> tuple[int, ...]:
+        return tuple(int(e["joint"]) for e in self.encoders)
+
+    def alive(self) -> bool:
+        return self.process.is_alive()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self.stop_event.set()
+        self.process.join(timeout_s)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join(1.0)
+
+
+def start_host(name: str, board: SampleBoard, counters: CounterBoard, encoders: Sequence[Mapping[str, Any]],
+               *, ready_timeout_s: float = 30.0) -> DriverHost:
+    """Start a host process for `encoders` (validated option mappings) and wait until it runs."""
+    context = mp.get_context("spawn")
+    stop, ready = context.Event(), context.Event()
+    process = context.Process(target=host_main, name=f"hilgw-drivers-{name}",
+                              args=(board.name, counters.name, [dict(e) for e in encoders], stop, ready),
+                              daemon=True)
+    process.start()
+    deadline = time.monotonic() + ready_timeout_s
+    while not ready.wait(0.05):
+        if not process.is_alive() or time.monotonic() > deadline:
+            process.kill()
+            raise RuntimeError(f"driver host {name!r} did not start (exit code {process.exitcode})")
+    return DriverHost(name, tuple(encoders), process, stop, ready)
+
+
+def group_by_link(encoders: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:
+    """One host per adapter or bus: CAN encoders on the same channel share a host."""
+    groups: dict[str, list[Mapping[str, Any]]] = {}
+    for options in encoders:
+        if options.get("channel"):
+            key = f"{options.get('interface', 'can')}:{options['channel']}"
+        else:
+            key = f"{options['type']}-j{options['joint']}"
+        groups.setdefault(key, []).append(options)
+    return groups
