@@ -1,0 +1,1193 @@
+"""KUKA RSI codec: strict parsing and building of `<Rob>` and `<Sen>` datagrams (no sockets).
+
+Both directions live here so the gateway and the emulated controller share one grammar:
+
+* gateway side: :func:`parse_rob` and :class:`SenBuilder` / :func:`build_sen`;
+* robot side (emulator): :class:`RobBuilder` / :func:`build_rob` and :func:`parse_sen`.
+
+Parsing is a strict hand-written scanner over a deliberately small XML subset: one root
+element whose children carry attributes and/or plain text, nothing deeper, no DTD, entity,
+character reference, comment, CDATA or processing instruction, printable ASCII only. That is
+everything RSI sends, and it lets the common packet go through a few compiled regular
+expressions without building a DOM. Anything outside that subset raises
+:class:`RsiRejected` carrying a :class:`RejectReason`; no other exception escapes the parsers.
+Numbers must match a strict ASCII decimal pattern (``float()`` alone would accept "nan",
+"inf", "1_0", " 1" and non-ASCII digits) and must be finite.
+"""
+
+from __future__ import annotations
+
+import enum
+import re
+from functools import lru_cache
+from math import isfinite
+from typing import Iterable, Mapping, NamedTuple, Sequence
+
+__all__ = [
+    "AXIS_ATTRIBUTES",
+    "CARTESIAN_ATTRIBUTES",
+    "CORRECTION_ATTRIBUTES",
+    "DEFAULT_MAX_DATAGRAM_BYTES",
+    "EXTERNAL_ATTRIBUTES",
+    "EmptyRobFrame",
+    "RejectReason",
+    "RobBuilder",
+    "RobLayout",
+    "RobParser",
+    "RobotFrame",
+    "RsiDataType",
+    "RsiRejected",
+    "SenBuilder",
+    "SenLayout",
+    "SensorReply",
+    "TextElementSpec",
+    "UINT64_MAX",
+    "UserElement",
+    "UserElementSpec",
+    "build_rob",
+    "build_sen",
+    "parse_rob",
+    "parse_sen",
+    "parse_strict_float",
+]
+
+DEFAULT_MAX_DATAGRAM_BYTES = 4096
+UINT64_MAX = 2**64 - 1
+
+AXIS_ATTRIBUTES: tuple[str, ...] = ("A1", "A2", "A3", "A4", "A5", "A6")
+CARTESIAN_ATTRIBUTES: tuple[str, ...] = ("X", "Y", "Z", "A", "B", "C")
+EXTERNAL_ATTRIBUTES: tuple[str, ...] = ("E1", "E2", "E3", "E4", "E5", "E6")
+
+#: Correction elements the robot understands and their attribute names.
+CORRECTION_ATTRIBUTES: Mapping[str, tuple[str, ...]] = {
+    "AKorr": AXIS_ATTRIBUTES,
+    "AK": AXIS_ATTRIBUTES,
+    "RKorr": CARTESIAN_ATTRIBUTES,
+    "EKorr": EXTERNAL_ATTRIBUTES,
+    "EK": EXTERNAL_ATTRIBUTES,
+}
+
+# Elements of <Rob> with a fixed numeric attribute set.
+_ROB_NUMERIC_ELEMENTS: Mapping[str, tuple[str, ...]] = {
+    "RIst": CARTESIAN_ATTRIBUTES,
+    "RSol": CARTESIAN_ATTRIBUTES,
+    "AIPos": AXIS_ATTRIBUTES,
+    "ASPos": AXIS_ATTRIBUTES,
+    "EIPos": EXTERNAL_ATTRIBUTES,
+}
+
+
+class RejectReason(enum.Enum):
+    """Why a datagram was refused. The value is a stable lower-case token for counters/traces."""
+
+    OVERSIZE = "oversize"
+    EMPTY = "empty"
+    NON_ASCII = "non_ascii"
+    CONTROL_CHARACTER = "control_character"
+    DTD = "dtd"
+    ENTITY = "entity"
+    PROCESSING_INSTRUCTION = "processing_instruction"
+    COMMENT = "comment"
+    CDATA = "cdata"
+    MALFORMED = "malformed"
+    WRONG_ROOT = "wrong_root"
+    NESTING_TOO_DEEP = "nesting_too_deep"
+    DUPLICATE_ELEMENT = "duplicate_element"
+    DUPLICATE_ATTRIBUTE = "duplicate_attribute"
+    MISSING_ATTRIBUTE = "missing_attribute"
+    UNEXPECTED_ATTRIBUTE = "unexpected_attribute"
+    UNEXPECTED_TEXT = "unexpected_text"
+    UNKNOWN_ELEMENT = "unknown_element"
+    BAD_NUMBER = "bad_number"
+    NON_FINITE = "non_finite"
+    MISSING_IPOC = "missing_ipoc"
+    BAD_IPOC = "bad_ipoc"
+    # Only from parse_sen (robot side checking a reply):
+    WRONG_SENTYPE = "wrong_sentype"
+    MISSING_ELEMENT = "missing_element"
+    IPOC_MISMATCH = "ipoc_mismatch"
+
+
+class RsiRejected(ValueError):
+    """A datagram refused by the codec; ``reason`` is typed, ``detail`` names the bad input."""
+
+    def __init__(self, reason: RejectReason, detail: str) -> None:
+        super().__init__(f"{reason.value}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+class RsiDataType(enum.Enum):
+    """TYPE of an RSI Ethernet channel."""
+
+    BOOL = "BOOL"
+    STRING = "STRING"
+    LONG = "LONG"
+    DOUBLE = "DOUBLE"
+
+
+class UserElement(NamedTuple):
+    """An element of a datagram the codec has no fixed meaning for: raw attribute text and text."""
+
+    attributes: Mapping[str, str]
+    text: str | None
+
+
+class RobotFrame(NamedTuple):
+    """One parsed `<Rob>` datagram. Absent elements are None.
+
+    Cartesian tuples are (X, Y, Z, A, B, C) in mm and deg; axis tuples are A1..A6 in deg;
+    external axes E1..E6 in deg or mm depending on the axis kind.
+    """
+
+    type_name: str
+    ipoc: int
+    ipoc_text: str
+    rist_mm_deg: tuple[float, ...] | None
+    rsol_mm_deg: tuple[float, ...] | None
+    aipos_deg: tuple[float, ...] | None
+    aspos_deg: tuple[float, ...] | None
+    eipos_deg_or_mm: tuple[float, ...] | None
+    delay_count: int | None
+    user_elements: Mapping[str, UserElement]
+
+
+class EmptyRobFrame(NamedTuple):
+    """The nearly empty first `<Rob>` of RSI <= 2.3: well formed, no IPOC, no robot data.
+
+    Not an error: the endpoint skips it (answering is neither needed nor possible, there is
+    no IPOC to echo).
+    """
+
+    type_name: str | None
+    user_elements: Mapping[str, UserElement]
+
+
+class SensorReply(NamedTuple):
+    """One parsed `<Sen>` reply as the robot side sees it."""
+
+    sentype: str
+    correction: tuple[float, ...]
+    ipoc: int
+    ipoc_text: str
+    text_values: Mapping[str, bool | int | float | str]
+    user_elements: Mapping[str, UserElement]
+
+
+# --------------------------------------------------------------------------------------
+# Grammar. Everything is printable ASCII; whitespace is the XML set only.
+
+_WS = r"[ \t\r\n]"
+_NAME = r"[A-Za-z_][A-Za-z0-9_.\-]*"
+# Printable ASCII without the quote in use, '&' and '<'.
+_DQ_CHARS = r"[ !#-%'-;=-~]"
+_SQ_CHARS = r"[ -%(-;=-~]"
+# Text content: printable ASCII and XML whitespace without '&' and '<'.
+_TEXT_CHARS = r"[\t\n\r !-%'-;=-~]"
+_ATTR_LIST = rf"(?:{_WS}+{_NAME}{_WS}*={_WS}*(?:\"{_DQ_CHARS}*\"|'{_SQ_CHARS}*'))*"
+_NUMBER = r"[+-]?[0-9]+(?:\.[0-9]+)?(?:[eE][+-]?[0-9]+)?"
+
+_ROOT_OPEN = re.compile(rf"{_WS}*<({_NAME})({_ATTR_LIST}){_WS}*(/?)>", re.ASCII)
+_CHILD = re.compile(
+    rf"{_WS}*<({_NAME})({_ATTR_LIST}){_WS}*(?:/>|>({_TEXT_CHARS}*)</({_NAME}){_WS}*>)",
+    re.ASCII,
+)
+_ROOT_CLOSE = re.compile(rf"{_WS}*</({_NAME}){_WS}*>{_WS}*", re.ASCII)
+_TRAILING_WS = re.compile(rf"{_WS}*", re.ASCII)
+_ATTR = re.compile(
+    rf"({_NAME}){_WS}*={_WS}*(?:\"({_DQ_CHARS}*)\"|'({_SQ_CHARS}*)')", re.ASCII
+)
+# Fast path for the shape controllers send: double-quoted strict numbers only.
+_NUM_ATTR_LIST = re.compile(rf"(?:{_WS}+{_NAME}{_WS}*={_WS}*\"{_NUMBER}\")*", re.ASCII)
+_NUM_ATTR = re.compile(rf"({_NAME}){_WS}*={_WS}*\"({_NUMBER})\"", re.ASCII)
+_NUMBER_RE = re.compile(_NUMBER, re.ASCII)
+_UNSIGNED_RE = re.compile(r"0|[1-9][0-9]{0,19}", re.ASCII)
+_LONG_RE = re.compile(r"[+-]?(?:0|[1-9][0-9]{0,18})", re.ASCII)
+_NAME_RE = re.compile(_NAME, re.ASCII)
+_TEXT_RE = re.compile(rf"{_TEXT_CHARS}*", re.ASCII)
+_CONTROL_RE = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")
+_OPEN_TAG = re.compile(rf"{_WS}*<({_NAME})({_ATTR_LIST}){_WS}*>({_TEXT_CHARS}*)<", re.ASCII)
+
+
+def _snippet(text: str, pos: int) -> str:
+    return repr(text[max(0, pos - 10) : pos + 30])
+
+
+def _checked_text(datagram: bytes | bytearray, max_bytes: int) -> str:
+    """Size and character-set gate; returns the datagram as str."""
+    if not isinstance(datagram, (bytes, bytearray)):
+        raise RsiRejected(
+            RejectReason.MALFORMED, f"datagram must be bytes, got {type(datagram).__name__}"
+        )
+    size = len(datagram)
+    if size > max_bytes:
+        raise RsiRejected(
+            RejectReason.OVERSIZE, f"datagram of {size} bytes exceeds the cap of {max_bytes}"
+        )
+    if size == 0:
+        raise RsiRejected(RejectReason.EMPTY, "zero-length datagram")
+    if not datagram.isascii():
+        offset = next(i for i, byte in enumerate(datagram) if byte > 0x7F)
+        raise RsiRejected(
+            RejectReason.NON_ASCII,
+            f"byte 0x{datagram[offset]:02x} at offset {offset} is not ASCII",
+        )
+    return datagram.decode("ascii")
+
+
+def _diagnose(text: str, pos: int) -> None:
+    """Slow path: the fast scanner failed at `pos`; raise the most specific reason."""
+    control = _CONTROL_RE.search(text)
+    if control is not None:
+        raise RsiRejected(
+            RejectReason.CONTROL_CHARACTER,
+            f"control character 0x{ord(control.group()):02x} at offset {control.start()}",
+        )
+    markup = text.find("<!")
+    if markup >= 0:
+        head = text[markup : markup + 9]
+        if head.startswith("<!--"):
+            raise RsiRejected(RejectReason.COMMENT, f"comment at offset {markup}")
+        if head.startswith("<![CDATA["):
+            raise RsiRejected(RejectReason.CDATA, f"CDATA section at offset {markup}")
+        raise RsiRejected(
+            RejectReason.DTD, f"markup declaration {head!r} at offset {markup} (DTD)"
+        )
+    pi = text.find("<?")
+    if pi >= 0:
+        raise RsiRejected(
+            RejectReason.PROCESSING_INSTRUCTION,
+            f"processing instruction or XML declaration at offset {pi}",
+        )
+    amp = text.find("&")
+    if amp >= 0:
+        raise RsiRejected(
+            RejectReason.ENTITY, f"entity or character reference at offset {amp}: "
+            f"{_snippet(text, amp)}"
+        )
+    nested = _OPEN_TAG.match(text, pos)
+    if nested is not None and pos > 0:
+        inner_end = nested.end()
+        if inner_end < len(text) and text[inner_end] != "/":
+            raise RsiRejected(
+                RejectReason.NESTING_TOO_DEEP,
+                f"element <{nested.group(1)}> contains a child element at offset "
+                f"{inner_end - 1}; RSI sends only root and one level of children",
+            )
+    raise RsiRejected(
+        RejectReason.MALFORMED, f"not a well-formed RSI datagram at offset {pos}: "
+        f"{_snippet(text, pos)}"
+    )
+
+
+def _attribute_pairs(element: str, attr_text: str) -> dict[str, str]:
+    """All attributes of one element as raw text, refusing duplicates."""
+    pairs = _ATTR.findall(attr_text)
+    attributes = {name: dq or sq for name, dq, sq in pairs}
+    if len(attributes) != len(pairs):
+        _raise_duplicate_attribute(element, [name for name, _, _ in pairs])
+    return attributes
+
+
+def _raise_duplicate_attribute(element: str, names: Sequence[str]) -> None:
+    seen: set[str] = set()
+    for name in names:
+        if name in seen:
+            break
+        seen.add(name)
+    else:  # pragma: no cover - only called when a duplicate exists
+        name = "?"
+    raise RsiRejected(
+        RejectReason.DUPLICATE_ATTRIBUTE, f"attribute {name!r} repeated in <{element}>"
+    )
+
+
+def _check_number(element: str, name: str, value: str) -> float:
+    if _NUMBER_RE.fullmatch(value) is None:
+        raise RsiRejected(
+            RejectReason.BAD_NUMBER,
+            f"<{element}> {name}={value!r} is not a strict ASCII decimal number",
+        )
+    number = float(value)
+    if not isfinite(number):
+        raise RsiRejected(RejectReason.NON_FINITE, f"<{element}> {name}={value!r} is not finite")
+    return number
+
+
+def _numeric_attributes(element: str, attr_text: str, names: tuple[str, ...]) -> tuple[float, ...]:
+    """The values of exactly the attributes `names` (any order), as finite floats."""
+    if _NUM_ATTR_LIST.fullmatch(attr_text) is not None:
+        pairs = _NUM_ATTR.findall(attr_text)
+        attributes = dict(pairs)
+        if len(attributes) != len(pairs):
+            _raise_duplicate_attribute(element, [name for name, _ in pairs])
+    else:
+        attributes = _attribute_pairs(element, attr_text)
+        for name, value in attributes.items():
+            _check_number(element, name, value)
+    try:
+        raw = [attributes[name] for name in names]
+    except KeyError:
+        missing = [name for name in names if name not in attributes]
+        raise RsiRejected(
+            RejectReason.MISSING_ATTRIBUTE,
+            f"<{element}> lacks attribute(s) {', '.join(missing)}; expected {' '.join(names)}",
+        ) from None
+    if len(attributes) != len(names):
+        extra = [name for name in attributes if name not in names]
+        raise RsiRejected(
+            RejectReason.UNEXPECTED_ATTRIBUTE,
+            f"<{element}> has unexpected attribute(s) {', '.join(extra)}",
+        )
+    values = tuple(map(float, raw))
+    if not all(map(isfinite, values)):
+        for name, value in zip(names, raw):
+            _check_number(element, name, value)
+    return values
+
+
+def _ipoc(element: str, attr_text: str, body: str | None) -> tuple[int, str]:
+    if attr_text:
+        raise RsiRejected(RejectReason.UNEXPECTED_ATTRIBUTE, f"<{element}> takes no attributes")
+    if not body or _UNSIGNED_RE.fullmatch(body) is None:
+        raise RsiRejected(
+            RejectReason.BAD_IPOC,
+            f"IPOC {body!r} is not a plain unsigned decimal integer (no sign, spaces or "
+            "leading zeros)",
+        )
+    value = int(body)
+    if value > UINT64_MAX:
+        raise RsiRejected(RejectReason.BAD_IPOC, f"IPOC {body} exceeds 2**64-1")
+    return value, body
+
+
+def _root_type(root: str, attr_text: str, *, required: bool) -> str | None:
+    """The value of the root's Type (or TYPE) attribute; nothing else is allowed there."""
+    if not attr_text:
+        if required:
+            raise RsiRejected(RejectReason.MISSING_ATTRIBUTE, f"<{root}> lacks attribute Type")
+        return None
+    attributes = _attribute_pairs(root, attr_text)
+    if "Type" in attributes and "TYPE" in attributes:
+        raise RsiRejected(
+            RejectReason.DUPLICATE_ATTRIBUTE, f"<{root}> carries both Type and TYPE"
+        )
+    value = attributes.get("Type", attributes.get("TYPE"))
+    if len(attributes) != (value is not None):
+        extra = [name for name in attributes if name not in ("Type", "TYPE")]
+        raise RsiRejected(
+            RejectReason.UNEXPECTED_ATTRIBUTE,
+            f"<{root}> has unexpected attribute(s) {', '.join(extra)}",
+        )
+    if value is None and required:
+        raise RsiRejected(RejectReason.MISSING_ATTRIBUTE, f"<{root}> lacks attribute Type")
+    return value
+
+
+def _no_text(element: str, body: str | None) -> None:
+    if body:
+        raise RsiRejected(
+            RejectReason.UNEXPECTED_TEXT, f"<{element}> must not carry text, got {body[:20]!r}"
+        )
+
+
+def _duplicate(element: str) -> RsiRejected:
+    return RsiRejected(RejectReason.DUPLICATE_ELEMENT, f"element <{element}> appears twice")
+
+
+def parse_strict_float(text: str, what: str = "value") -> float:
+    """`text` as a finite float if it matches the strict ASCII decimal pattern.
+
+    Raises RsiRejected (BAD_NUMBER or NON_FINITE) naming `what` otherwise.
+    """
+    if not isinstance(text, str) or not text.isascii():
+        raise RsiRejected(RejectReason.BAD_NUMBER, f"{what}={text!r} is not ASCII text")
+    if _NUMBER_RE.fullmatch(text) is None:
+        raise RsiRejected(
+            RejectReason.BAD_NUMBER, f"{what}={text!r} is not a strict ASCII decimal number"
+        )
+    number = float(text)
+    if not isfinite(number):
+        raise RsiRejected(RejectReason.NON_FINITE, f"{what}={text!r} is not finite")
+    return number
+
+
+def _parse_rob_generic(
+    text: str, reject_unknown_elements: bool
+) -> RobotFrame | EmptyRobFrame:
+    """The strict general scanner (any attribute order, quoting and spacing)."""
+    root_match = _ROOT_OPEN.match(text)
+    if root_match is None:
+        _diagnose(text, 0)
+    root, root_attrs, self_closing = root_match.groups()
+    if root != "Rob":
+        raise RsiRejected(RejectReason.WRONG_ROOT, f"root element is <{root}>, expected <Rob>")
+    pos = root_match.end()
+
+    rist = rsol = aipos = aspos = eipos = None
+    delay: int | None = None
+    ipoc = -1
+    ipoc_text: str | None = None
+    user: dict[str, UserElement] | None = None
+    if not self_closing:
+        match_child = _CHILD.match
+        while True:
+            child = match_child(text, pos)
+            if child is None:
+                break
+            name, attrs, body, close = child.groups()
+            pos = child.end()
+            if close is not None and close != name:
+                raise RsiRejected(
+                    RejectReason.MALFORMED, f"<{name}> closed by </{close}> at offset {pos}"
+                )
+            if name == "AIPos":
+                if aipos is not None:
+                    raise _duplicate(name)
+                _no_text(name, body)
+                aipos = _numeric_attributes(name, attrs, AXIS_ATTRIBUTES)
+            elif name == "ASPos":
+                if aspos is not None:
+                    raise _duplicate(name)
+                _no_text(name, body)
+                aspos = _numeric_attributes(name, attrs, AXIS_ATTRIBUTES)
+            elif name == "RIst":
+                if rist is not None:
+                    raise _duplicate(name)
+                _no_text(name, body)
+                rist = _numeric_attributes(name, attrs, CARTESIAN_ATTRIBUTES)
+            elif name == "RSol":
+                if rsol is not None:
+                    raise _duplicate(name)
+                _no_text(name, body)
+                rsol = _numeric_attributes(name, attrs, CARTESIAN_ATTRIBUTES)
+            elif name == "EIPos":
+                if eipos is not None:
+                    raise _duplicate(name)
+                _no_text(name, body)
+                eipos = _numeric_attributes(name, attrs, EXTERNAL_ATTRIBUTES)
+            elif name == "Delay":
+                if delay is not None:
+                    raise _duplicate(name)
+                _no_text(name, body)
+                delay = _delay_count(attrs)
+            elif name == "IPOC":
+                if ipoc_text is not None:
+                    raise _duplicate(name)
+                ipoc, ipoc_text = _ipoc(name, attrs, body)
+            else:
+                if reject_unknown_elements:
+                    raise RsiRejected(
+                        RejectReason.UNKNOWN_ELEMENT, f"unknown element <{name}> in <Rob>"
+                    )
+                if user is None:
+                    user = {}
+                elif name in user:
+                    raise _duplicate(name)
+                user[name] = UserElement(_attribute_pairs(name, attrs), body)
+        close_match = _ROOT_CLOSE.fullmatch(text, pos)
+        if close_match is None:
+            _diagnose(text, pos)
+        if close_match.group(1) != root:
+            raise RsiRejected(
+                RejectReason.MALFORMED, f"<{root}> closed by </{close_match.group(1)}>"
+            )
+    elif _TRAILING_WS.fullmatch(text, pos) is None:
+        _diagnose(text, pos)
+
+    user_elements: Mapping[str, UserElement] = user if user is not None else _NO_USER
+    if ipoc_text is None:
+        if rist is None and rsol is None and aipos is None and aspos is None and (
+            eipos is None and delay is None
+        ):
+            return EmptyRobFrame(_root_type(root, root_attrs, required=False), user_elements)
+        raise RsiRejected(RejectReason.MISSING_IPOC, "<Rob> carries robot data but no <IPOC>")
+    return RobotFrame(
+        _root_type(root, root_attrs, required=True),
+        ipoc,
+        ipoc_text,
+        rist,
+        rsol,
+        aipos,
+        aspos,
+        eipos,
+        delay,
+        user_elements,
+    )
+
+
+# A subset of _NUMBER that cannot overflow to inf (at most 200 integer digits, 2 exponent
+# digits: below 1e300), possessive so the learned regex never backtracks into numbers.
+_FINITE_NUMBER = r"[+-]?+[0-9]{1,200}+(?:\.[0-9]++)?+(?:[eE][+-]?+[0-9]{1,2}+)?+"
+
+# Field positions in RobotFrame of the numeric elements (after type_name, ipoc, ipoc_text).
+_NUMERIC_FIELD_INDEX = {"RIst": 0, "RSol": 1, "AIPos": 2, "ASPos": 3, "EIPos": 4}
+
+
+class _LearnedLayout:
+    """One full-datagram regex for a layout already accepted by the generic scanner.
+
+    Built from an accepted datagram: every value (numbers, Delay, IPOC, user values) becomes
+    a capture group with the pattern the generic scanner enforces there, everything between
+    values stays literal (exact names, order, quoting and spacing). So it accepts a subset
+    of what the generic scanner accepts and yields the same frame; a miss simply falls back
+    to the generic path.
+    """
+
+    __slots__ = ("regex", "type_name", "number_groups", "slices", "ipoc_group", "delay_group",
+                 "user_groups")
+
+    def __init__(self, text: str, frame: RobotFrame) -> None:
+        root_match = _ROOT_OPEN.match(text)
+        if root_match is None:
+            raise ValueError("not a datagram")
+        pieces: list[str] = []
+        last = 0
+        group = 0
+
+        def capture(span: tuple[int, int], pattern: str) -> int:
+            nonlocal last, group
+            pieces.append(re.escape(text[last : span[0]]))
+            pieces.append(f"({pattern})")
+            last = span[1]
+            group += 1
+            return group
+
+        number_groups: list[int] = []
+        slices: list[tuple[int, slice]] = []
+        user_groups: list[tuple[str, tuple[tuple[str, int], ...], int | None]] = []
+        ipoc_group = delay_group = None
+        pos = root_match.end()
+        while True:
+            child = _CHILD.match(text, pos)
+            if child is None:
+                break
+            name = child.group(1)
+            body = child.group(3)
+            pos = child.end()
+            attributes = list(_ATTR.finditer(text, child.start(2), child.end(2)))
+            if any(match.group(3) is not None for match in attributes):
+                raise ValueError("single-quoted attributes are not learned")
+            if name in _ROB_NUMERIC_ELEMENTS:
+                start = len(number_groups)
+                group_of = {m.group(1): capture(m.span(2), _FINITE_NUMBER) for m in attributes}
+                # Extraction order is the natural one whatever order the attributes came in.
+                number_groups.extend(group_of[n] for n in _ROB_NUMERIC_ELEMENTS[name])
+                slices.append((_NUMERIC_FIELD_INDEX[name], slice(start, len(number_groups))))
+            elif name == "Delay":
+                delay_group = capture(attributes[0].span(2), "0|[1-9][0-9]{0,19}")
+            elif name == "IPOC":
+                ipoc_group = capture(child.span(3), "0|[1-9][0-9]{0,19}")
+            else:
+                attr_groups = tuple(
+                    (m.group(1), capture(m.span(2), f"{_DQ_CHARS}*")) for m in attributes
+                )
+                text_group = None if body is None else capture(child.span(3), f"{_TEXT_CHARS}*")
+                user_groups.append((name, attr_groups, text_group))
+        pieces.append(re.escape(text[last:]))
+        if ipoc_group is None:
+            raise ValueError("no IPOC")
+        self.regex = re.compile("".join(pieces), re.ASCII)
+        self.type_name = frame.type_name
+        self.number_groups = tuple(number_groups)
+        self.slices = tuple(slices)
+        self.ipoc_group = ipoc_group
+        self.delay_group = delay_group
+        self.user_groups = tuple(user_groups)
+
+    def frame(self, match: re.Match[str]) -> RobotFrame | None:
+        """The frame for a full match, or None when a value needs the generic path's verdict."""
+        # Numeric elements carry 6 attributes each, so group(*ids) always returns a tuple;
+        # _FINITE_NUMBER guarantees finite floats.
+        numbers = tuple(map(float, match.group(*self.number_groups))) if self.number_groups else ()
+        ipoc_text = match.group(self.ipoc_group)
+        ipoc = int(ipoc_text)
+        if ipoc > UINT64_MAX:
+            return None
+        fields: list[tuple[float, ...] | None] = [None] * 5
+        for index, span in self.slices:
+            fields[index] = numbers[span]
+        delay = None if self.delay_group is None else int(match.group(self.delay_group))
+        user: Mapping[str, UserElement] = _NO_USER
+        if self.user_groups:
+            user = {
+                name: UserElement(
+                    {attr: match.group(g) for attr, g in attr_groups},
+                    None if text_group is None else match.group(text_group),
+                )
+                for name, attr_groups, text_group in self.user_groups
+            }
+        return RobotFrame(self.type_name, ipoc, ipoc_text, fields[0], fields[1], fields[2],
+                          fields[3], fields[4], delay, user)
+
+
+class RobParser:
+    """Strict `<Rob>` parser that learns the layout the controller sends.
+
+    The first datagram of a layout goes through the general strict scanner; once accepted,
+    a full-datagram regex for that exact layout is compiled (at most `max_layouts`, and at
+    most twice that many attempts, so hostile traffic cannot make it compile without bound)
+    and serves later datagrams in one match. Call :meth:`prepare` with a sample datagram at
+    start-up to pay the compile cost off the reply path.
+    """
+
+    def __init__(
+        self,
+        *,
+        max_bytes: int = DEFAULT_MAX_DATAGRAM_BYTES,
+        reject_unknown_elements: bool = False,
+        max_layouts: int = 4,
+        learn: bool = True,
+    ) -> None:
+        self.max_bytes = max_bytes
+        self.reject_unknown_elements = reject_unknown_elements
+        self.max_layouts = max_layouts
+        self.learn = learn
+        self._layouts: list[_LearnedLayout] = []
+        self._learn_attempts = 0
+
+    def parse(self, datagram: bytes | bytearray) -> RobotFrame | EmptyRobFrame:
+        """Parse one `<Rob>` datagram (see :func:`parse_rob`)."""
+        text = _checked_text(datagram, self.max_bytes)
+        for layout in self._layouts:
+            match = layout.regex.fullmatch(text)
+            if match is not None:
+                frame = layout.frame(match)
+                if frame is not None:
+                    return frame
+        frame = _parse_rob_generic(text, self.reject_unknown_elements)
+        if (
+            self.learn
+            and type(frame) is RobotFrame
+            and len(self._layouts) < self.max_layouts
+            and self._learn_attempts < 2 * self.max_layouts
+        ):
+            self._learn(text, frame)
+        return frame
+
+    def prepare(self, datagram: bytes | bytearray) -> RobotFrame | EmptyRobFrame:
+        """Parse a representative datagram now so its layout is compiled before the loop."""
+        return self.parse(datagram)
+
+    @property
+    def learned_layouts(self) -> int:
+        """How many layouts have a compiled fast path."""
+        return len(self._layouts)
+
+    def _learn(self, text: str, frame: RobotFrame) -> None:
+        self._learn_attempts += 1
+        try:
+            layout = _LearnedLayout(text, frame)
+        except (ValueError, re.error):
+            return
+        match = layout.regex.fullmatch(text)
+        if match is not None and layout.frame(match) == frame:
+            self._layouts.append(layout)
+
+
+_DEFAULT_PARSERS: dict[tuple[int, bool], RobParser] = {}
+
+
+def parse_rob(
+    datagram: bytes | bytearray,
+    *,
+    max_bytes: int = DEFAULT_MAX_DATAGRAM_BYTES,
+    reject_unknown_elements: bool = False,
+) -> RobotFrame | EmptyRobFrame:
+    """Parse one `<Rob>` datagram strictly.
+
+    Returns a RobotFrame, or an EmptyRobFrame for the nearly empty first frame of old RSI
+    versions (no IPOC and none of RIst/RSol/AIPos/ASPos/EIPos/Delay). Raises RsiRejected
+    for anything else. Unknown elements are kept in `user_elements` by name unless
+    `reject_unknown_elements` is set. Uses a shared :class:`RobParser` per option set; the
+    loop should own its own RobParser.
+    """
+    key = (max_bytes, reject_unknown_elements)
+    parser = _DEFAULT_PARSERS.get(key)
+    if parser is None:
+        parser = _DEFAULT_PARSERS.setdefault(
+            key, RobParser(max_bytes=max_bytes, reject_unknown_elements=reject_unknown_elements)
+        )
+    return parser.parse(datagram)
+
+
+_NO_USER: Mapping[str, UserElement] = {}
+
+
+def _delay_count(attr_text: str) -> int:
+    attributes = _attribute_pairs("Delay", attr_text)
+    value = attributes.get("D")
+    if value is None:
+        raise RsiRejected(RejectReason.MISSING_ATTRIBUTE, "<Delay> lacks attribute D")
+    if len(attributes) != 1:
+        extra = [name for name in attributes if name != "D"]
+        raise RsiRejected(
+            RejectReason.UNEXPECTED_ATTRIBUTE, f"<Delay> has unexpected attribute(s) {extra}"
+        )
+    if _UNSIGNED_RE.fullmatch(value) is None:
+        raise RsiRejected(
+            RejectReason.BAD_NUMBER, f"<Delay> D={value!r} is not an unsigned decimal integer"
+        )
+    return int(value)
+
+
+# --------------------------------------------------------------------------------------
+# <Sen> building (gateway side)
+
+
+class TextElementSpec(NamedTuple):
+    """A text-content element (`<Tag>value</Tag>`) and the RSI TYPE of its value."""
+
+    tag: str
+    data_type: RsiDataType
+
+
+def _check_name(what: str, name: str) -> str:
+    if not isinstance(name, str) or _NAME_RE.fullmatch(name) is None:
+        raise ValueError(f"{what} {name!r} is not a valid RSI element/attribute name")
+    return name
+
+
+def _default_correction_attributes(tag: str) -> tuple[str, ...]:
+    try:
+        return CORRECTION_ATTRIBUTES[tag]
+    except KeyError:
+        raise ValueError(
+            f"correction tag {tag!r} has no default attribute names; known: "
+            f"{', '.join(CORRECTION_ATTRIBUTES)} (or pass correction_attributes)"
+        ) from None
+
+
+class SenLayout(NamedTuple):
+    """What a `<Sen>` reply contains, fixed per configuration.
+
+    `stop_tag` / `settled_tag`, when set, are sent every cycle as 0 or 1. `text_elements`
+    are further text-content channels whose values the caller passes per cycle.
+    """
+
+    sentype: str
+    correction_tag: str = "AKorr"
+    correction_attributes: tuple[str, ...] | None = None
+    decimals: int = 6
+    stop_tag: str | None = None
+    settled_tag: str | None = None
+    text_elements: tuple[TextElementSpec, ...] = ()
+
+
+_FORMAT_BY_TYPE = {RsiDataType.BOOL: "%d", RsiDataType.LONG: "%d", RsiDataType.STRING: "%s"}
+
+
+class SenBuilder:
+    """Builds `<Sen>` replies from a format string prepared once per layout."""
+
+    __slots__ = ("layout", "correction_attributes", "_template", "_count", "_has_stop",
+                 "_has_settled", "_text_types")
+
+    def __init__(self, layout: SenLayout) -> None:
+        if not isinstance(layout.decimals, int) or not 0 <= layout.decimals <= 12:
+            raise ValueError(f"decimals must be an int in 0..12, got {layout.decimals!r}")
+        sentype = _check_name("SENTYPE", layout.sentype)
+        tag = _check_name("correction tag", layout.correction_tag)
+        attributes = (
+            tuple(layout.correction_attributes)
+            if layout.correction_attributes is not None
+            else _default_correction_attributes(tag)
+        )
+        if not attributes or len(set(attributes)) != len(attributes):
+            raise ValueError(f"correction attributes {attributes!r} must be non-empty and unique")
+        number = f"%.{layout.decimals}f"
+        parts = [f'<Sen Type="{sentype}"><{tag}']
+        for name in attributes:
+            parts.append(f' {_check_name("correction attribute", name)}="{number}"')
+        parts.append("/>")
+        tags_used = {tag}
+        for extra in (layout.stop_tag, layout.settled_tag):
+            if extra is not None:
+                parts.append(f"<{_check_name('text element', extra)}>%d</{extra}>")
+                tags_used.add(extra)
+        for spec in layout.text_elements:
+            name = _check_name("text element", spec.tag)
+            fmt = _FORMAT_BY_TYPE.get(spec.data_type, number)
+            parts.append(f"<{name}>{fmt}</{name}>")
+            tags_used.add(name)
+        if len(tags_used) != 1 + (layout.stop_tag is not None) + (
+            layout.settled_tag is not None
+        ) + len(layout.text_elements) or "IPOC" in tags_used:
+            raise ValueError(f"element names in {layout!r} must be unique and not IPOC")
+        parts.append("<IPOC>%s</IPOC></Sen>")
+        self.layout = layout
+        self.correction_attributes = attributes
+        self._template = "".join(parts)
+        self._count = len(attributes)
+        self._has_stop = layout.stop_tag is not None
+        self._has_settled = layout.settled_tag is not None
+        self._text_types = tuple(spec.data_type for spec in layout.text_elements)
+
+    def build(
+        self,
+        correction: Sequence[float],
+        ipoc_text: str,
+        *,
+        stop: bool = False,
+        settled: bool = False,
+        text_values: Sequence[bool | int | float | str] = (),
+    ) -> bytes:
+        """One reply datagram. `correction` has one value per correction attribute.
+
+        Raises ValueError (naming the input) for a wrong count, a non-finite correction, an
+        IPOC that is not plain digits, or bad text-element values; never emits such bytes.
+        """
+        if len(correction) != self._count:
+            raise ValueError(
+                f"correction has {len(correction)} values, layout "
+                f"{self.layout.correction_tag} expects {self._count}"
+            )
+        if not all(map(isfinite, correction)):
+            bad = [f"{n}={v!r}" for n, v in zip(self.correction_attributes, correction)
+                   if not isfinite(v)]
+            raise ValueError(f"non-finite correction value(s): {', '.join(bad)}")
+        if not (ipoc_text.isdigit() and ipoc_text.isascii()):
+            raise ValueError(f"IPOC text {ipoc_text!r} must be plain ASCII digits")
+        args = list(correction)
+        if self._has_stop:
+            args.append(1 if stop else 0)
+        if self._has_settled:
+            args.append(1 if settled else 0)
+        if self._text_types:
+            args.extend(self._checked_text_values(text_values))
+        args.append(ipoc_text)
+        return (self._template % tuple(args)).encode("ascii")
+
+    def _checked_text_values(self, values: Sequence[bool | int | float | str]) -> list:
+        if len(values) != len(self._text_types):
+            raise ValueError(
+                f"{len(values)} text values given, layout has {len(self._text_types)} "
+                "text elements"
+            )
+        checked = []
+        for spec, value in zip(self.layout.text_elements, values):
+            checked.append(_checked_channel_value(spec.tag, spec.data_type, value))
+        return checked
+
+
+def _checked_channel_value(tag: str, data_type: RsiDataType, value: object) -> object:
+    if data_type is RsiDataType.STRING:
+        if not isinstance(value, str) or _TEXT_RE.fullmatch(value) is None:
+            raise ValueError(f"<{tag}> value {value!r} must be printable ASCII without < or &")
+        return value
+    if data_type is RsiDataType.DOUBLE:
+        if not isinstance(value, (int, float)) or not isfinite(value):
+            raise ValueError(f"<{tag}> value {value!r} must be a finite number")
+        return value
+    if data_type is RsiDataType.BOOL:
+        return 1 if value else 0
+    if not isinstance(value, int):
+        raise ValueError(f"<{tag}> value {value!r} must be an integer (LONG)")
+    return value
+
+
+@lru_cache(maxsize=32)
+def _cached_sen_builder(layout: SenLayout) -> SenBuilder:
+    return SenBuilder(layout)
+
+
+def build_sen(
+    sentype: str,
+    correction: Sequence[float],
+    ipoc_text: str,
+    *,
+    correction_tag: str = "AKorr",
+    correction_attributes: tuple[str, ...] | None = None,
+    decimals: int = 6,
+    stop_tag: str | None = None,
+    stop: bool = False,
+    settled_tag: str | None = None,
+    settled: bool = False,
+) -> bytes:
+    """Convenience form of SenBuilder(...).build(...); the builder is cached per layout.
+
+    The loop should hold a SenBuilder itself to skip the cache lookup.
+    """
+    layout = SenLayout(sentype, correction_tag, correction_attributes, decimals, stop_tag,
+                       settled_tag)
+    return _cached_sen_builder(layout).build(correction, ipoc_text, stop=stop, settled=settled)
+
+
+# --------------------------------------------------------------------------------------
+# <Sen> parsing (robot side)
+
+
+def _typed_text(tag: str, data_type: RsiDataType, body: str | None) -> bool | int | float | str:
+    text = body or ""
+    if data_type is RsiDataType.STRING:
+        return text
+    if data_type is RsiDataType.BOOL:
+        if text == "1":
+            return True
+        if text == "0":
+            return False
+        raise RsiRejected(RejectReason.BAD_NUMBER, f"<{tag}> {text!r} is not a BOOL (0 or 1)")
+    if data_type is RsiDataType.LONG:
+        if _LONG_RE.fullmatch(text) is None:
+            raise RsiRejected(RejectReason.BAD_NUMBER, f"<{tag}> {text!r} is not a LONG")
+        return int(text)
+    return _check_number(tag, "text", text)
+
+
+def parse_sen(
+    datagram: bytes | bytearray,
+    expected_sentype: str,
+    correction_tag: str = "AKorr",
+    correction_attributes: tuple[str, ...] | None = None,
+    *,
+    text_elements: Mapping[str, RsiDataType] | Iterable[TextElementSpec] = (),
+    expected_ipoc_text: str | None = None,
+    max_bytes: int = DEFAULT_MAX_DATAGRAM_BYTES,
+    reject_unknown_elements: bool = True,
+) -> SensorReply:
+    """Validate one `<Sen>` reply strictly, as a picky controller would.
+
+    Requires root `<Sen Type=expected_sentype>`, the correction element with exactly its
+    attributes as strict finite numbers, and a plain IPOC (equal to `expected_ipoc_text` when
+    given). `text_elements` (tag -> TYPE) are optional text channels, typed on the way out.
+    Raises RsiRejected for any fault.
+    """
+    attributes_expected = (
+        tuple(correction_attributes)
+        if correction_attributes is not None
+        else _default_correction_attributes(correction_tag)
+    )
+    if isinstance(text_elements, Mapping):
+        text_types = dict(text_elements)
+    else:
+        text_types = {spec.tag: spec.data_type for spec in text_elements}
+    text = _checked_text(datagram, max_bytes)
+    root_match = _ROOT_OPEN.match(text)
+    if root_match is None:
+        _diagnose(text, 0)
+    root, root_attrs, self_closing = root_match.groups()
+    if root != "Sen":
+        raise RsiRejected(RejectReason.WRONG_ROOT, f"root element is <{root}>, expected <Sen>")
+    root_attributes = _attribute_pairs(root, root_attrs)
+    sentype = root_attributes.get("Type")
+    if sentype is None:
+        raise RsiRejected(RejectReason.MISSING_ATTRIBUTE, "<Sen> lacks attribute Type")
+    if len(root_attributes) != 1:
+        extra = [name for name in root_attributes if name != "Type"]
+        raise RsiRejected(
+            RejectReason.UNEXPECTED_ATTRIBUTE, f"<Sen> has unexpected attribute(s) {extra}"
+        )
+    if sentype != expected_sentype:
+        raise RsiRejected(
+            RejectReason.WRONG_SENTYPE, f"<Sen Type={sentype!r}>, expected {expected_sentype!r}"
+        )
+    pos = root_match.end()
+    correction: tuple[float, ...] | None = None
+    ipoc = -1
+    ipoc_text: str | None = None
+    values: dict[str, bool | int | float | str] = {}
+    user: dict[str, UserElement] = {}
+    if not self_closing:
+        while True:
+            child = _CHILD.match(text, pos)
+            if child is None:
+                break
+            name, attrs, body, close = child.groups()
+            pos = child.end()
+            if close is not None and close != name:
+                raise RsiRejected(
+                    RejectReason.MALFORMED, f"<{name}> closed by </{close}> at offset {pos}"
+                )
+            if name in values or name in user:
+                raise _duplicate(name)
+            if name == correction_tag:
+                if correction is not None:
+                    raise _duplicate(name)
+                _no_text(name, body)
+                correction = _numeric_attributes(name, attrs, attributes_expected)
+            elif name == "IPOC":
+                if ipoc_text is not None:
+                    raise _duplicate(name)
+                ipoc, ipoc_text = _ipoc(name, attrs, body)
+            elif name in text_types:
+                if attrs:
+                    raise RsiRejected(
+                        RejectReason.UNEXPECTED_ATTRIBUTE, f"<{name}> takes no attributes"
+                    )
+                values[name] = _typed_text(name, text_types[name], body)
+            elif reject_unknown_elements:
+                raise RsiRejected(
+                    RejectReason.UNKNOWN_ELEMENT, f"unknown element <{name}> in <Sen>"
+                )
+            else:
+                user[name] = UserElement(_attribute_pairs(name, attrs), body)
+        close_match = _ROOT_CLOSE.fullmatch(text, pos)
+        if close_match is None:
+            _diagnose(text, pos)
+        if close_match.group(1) != root:
+            raise RsiRejected(
+                RejectReason.MALFORMED, f"<{root}> closed by </{close_match.group(1)}>"
+            )
+    elif _TRAILING_WS.fullmatch(text, pos) is None:
+        _diagnose(text, pos)
+    if correction is None:
+        raise RsiRejected(
+            RejectReason.MISSING_ELEMENT, f"<Sen> lacks the correction element <{correction_tag}>"
+        )
+    if ipoc_text is None:
+        raise RsiRejected(RejectReason.MISSING_IPOC, "<Sen> carries no <IPOC>")
+    if expected_ipoc_text is not None and ipoc_text != expected_ipoc_text:
+        raise RsiRejected(
+            RejectReason.IPOC_MISMATCH, f"IPOC {ipoc_text} echoed, expected {expected_ipoc_text}"
+        )
+    return SensorReply(sentype, correction, ipoc, ipoc_text, values, user)
+
+
+# --------------------------------------------------------------------------------------
+# <Rob> building (robot side, for the emulated controller)
+
+
+class UserElementSpec(NamedTuple):
+    """A user channel of <Rob>: `Elem` with attributes (TAG "Elem.Attr") or text (TAG "Elem")."""
+
+    element: str
+    attributes: tuple[TextElementSpec, ...] = ()  # attribute name + TYPE
+    text_type: RsiDataType | None = None
+
+
+class RobLayout(NamedTuple):
+    """The shape of `<Rob>` a controller sends: element order follows the SEND list.
+
+    `elements` names built-in elements (RIst, RSol, AIPos, ASPos, EIPos, Delay) and user
+    element names from `user_elements`, in send order; IPOC always goes last.
+    `attribute_order` is "natural" (A1..A6, X..C) or "alphabetical" (as one simulator
+    does). `decimals=None` writes the shortest round-trip repr of each float.
+    """
+
+    elements: tuple[str, ...] = ("RIst", "AIPos", "ASPos", "Delay")
+    user_elements: tuple[UserElementSpec, ...] = ()
+    type_attribute: str = "Type"
+    type_name: str = "KUKA"
+    attribute_order: str = "natural"
+    decimals: int | None = 6
+
+
+class RobBuilder:
+    """Builds `<Rob>` datagrams from a format string prepared once per layout."""
+
+    def __init__(self, layout: RobLayout) -> None:
+        if layout.type_attribute not in ("Type", "TYPE"):
+            raise ValueError(f"type_attribute must be 'Type' or 'TYPE', got {layout.type_attribute!r}")
+        if layout.attribute_order not in ("natural", "alphabetical"):
+            raise ValueError(
+                f"attribute_order must be 'natural' or 'alphabetical', got "
+                f"{layout.attribute_order!r}"
+            )
+        if layout.decimals is not None and not 0 <= layout.decimals <= 12:
+            raise ValueError(f"decimals must be None or 0..12, got {layout.decimals!r}")
+        _check_name("Type value", layout.type_name)
+        number = "%r" if layout.decimals is None else f"%.{layout.decimals}f"
+        user_by_name = {spec.element: spec for spec in layout.user_elements}
+        if len(user_by_name) != len(layout.user_elements):
+            raise ValueError("user element names must be unique")
+        if len(set(layout.elements)) != len(layout.elements):
+            raise ValueError(f"element list {layout.elements!r} repeats a name")
+        parts = [f'<Rob {layout.type_attribute}="{layout.type_name}">']
+        # Each slot: (kind, element, attribute index permutation) so build() can order args.
+        self._slots: list[tuple[str, str, tuple[int, ...]]] = []
+        for element in layout.elements:
+            if element in _ROB_NUMERIC_ELEMENTS:
+                names = _ROB_NUMERIC_ELEMENTS[element]
+                order = self._order(names, layout.attribute_order)
+                attrs = "".join(f' {names[i]}="{number}"' for i in order)
+                parts.append(f"<{element}{attrs}/>")
+                self._slots.append(("numeric", element, order))
+            elif element == "Delay":
+                parts.append('<Delay D="%d"/>')
+                self._slots.append(("delay", element, ()))
+            elif element in user_by_name:
+                spec = user_by_name[element]
+                _check_name("user element", element)
+                names = tuple(a.tag for a in spec.attributes)
+                order = self._order(names, layout.attribute_order)
+                attrs = "".join(
+                    f' {_check_name("attribute", names[i])}="'
+                    f'{_FORMAT_BY_TYPE.get(spec.attributes[i].data_type, number)}"'
+                    for i in order
+                )
+                if spec.text_type is None:
+                    parts.append(f"<{element}{attrs}/>")
+                else:
+                    text_fmt = _FORMAT_BY_TYPE.get(spec.text_type, number)
+                    parts.append(f"<{element}{attrs}>{text_fmt}</{element}>")
+                self._slots.append(("user", element, order))
+            else:
+                raise ValueError(
+                    f"element {element!r} is neither built in "
+                    f"({', '.join([*_ROB_NUMERIC_ELEMENTS, 'Delay'])}) nor a user element"
+                )
+        parts.append("<IPOC>%d</IPOC></Rob>")
+        self.layout = layout
+        self._user_specs = user_by_name
+        self._template = "".join(parts)
+
+    @staticmethod
+    def _order(names: Sequence[str], attribute_order: str) -> tuple[int, ...]:
+        indices = range(len(names))
+        if attribute_order == "alphabetical":
+            return tuple(sorted(indices, key=lambda i: names[i]))
+        return tuple(indices)
+
+    def build(
+        self,
+        ipoc: int,
+        *,
+        rist_mm_deg: Sequence[float] | None = None,
+        rsol_mm_deg: Sequence[float] | None = None,
+        aipos_deg: Sequence[float] | None = None,
+        aspos_deg: Sequence[float] | None = None,
+        eipos_deg_or_mm: Sequence[float] | None = None,
+        delay_count: int = 0,
+        user_values: Mapping[str, object] | None = None,
+    ) -> bytes:
+        """One `<Rob>` datagram; every element in the layout needs its values.
+
+        `user_values` maps "Elem.Attr" (or "Elem" for the text) to a value; missing ones are 0.
+        """
+        if not 0 <= ipoc <= UINT64_MAX:
+            raise ValueError(f"IPOC {ipoc} outside 0..2**64-1")
+        numeric = {"RIst": rist_mm_deg, "RSol": rsol_mm_deg, "AIPos": aipos_deg,
+                   "ASPos": aspos_deg, "EIPos": eipos_deg_or_mm}
+        args: list[object] = []
+        for kind, element, order in self._slots:
+            if kind == "numeric":
+                values = numeric[element]
+                if values is None or len(values) != 6:
+                    raise ValueError(f"<{element}> needs 6 values, got {values!r}")
+                if not all(map(isfinite, values)):
+                    raise ValueError(f"<{element}> values must be finite, got {values!r}")
+                args.extend(float(values[i]) for i in order)
+            elif kind == "delay":
+                args.append(int(delay_count))
+            else:
+                spec = self._user_specs[element]
+                given = user_values or {}
+                for i in order:
+                    attribute = spec.attributes[i]
+                    args.append(_checked_channel_value(
+                        f"{element}.{attribute.tag}", attribute.data_type,
+                        given.get(f"{element}.{attribute.tag}", _zero(attribute.data_type))))
+                if spec.text_type is not None:
+                    args.append(_checked_channel_value(
+                        element, spec.text_type, given.get(element, _zero(spec.text_type))))
+        args.append(ipoc)
+        return (self._template % tuple(args)).encode("ascii")
+
+
+def _zero(data_type: RsiDataType) -> object:
+    return "" if data_type is RsiDataType.STRING else 0
+
+
+def build_rob(layout: RobLayout, ipoc: int, **values: object) -> bytes:
+    """Convenience form of RobBuilder(layout).build(ipoc, **values) (builds the template each call)."""
+    return RobBuilder(layout).build(ipoc, **values)  # type: ignore[arg-type]
