@@ -27,6 +27,7 @@ __all__ = [
     "AXIS_ATTRIBUTES",
     "CARTESIAN_ATTRIBUTES",
     "CORRECTION_ATTRIBUTES",
+    "CorrectionMode",
     "DEFAULT_MAX_DATAGRAM_BYTES",
     "EXTERNAL_ATTRIBUTES",
     "EmptyRobFrame",
@@ -115,6 +116,13 @@ class RsiRejected(ValueError):
         super().__init__(f"{reason.value}: {detail}")
         self.reason = reason
         self.detail = detail
+
+
+class CorrectionMode(enum.Enum):
+    """How the robot applies corrections (the RSI_ON argument)."""
+
+    ABSOLUTE = "absolute"  # each correction is the total offset from the pose at RSI start
+    RELATIVE = "relative"  # each correction is this cycle's increment
 
 
 class RsiDataType(enum.Enum):
