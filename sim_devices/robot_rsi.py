@@ -1,0 +1,685 @@
+"""Emulated KUKA controller: the client side of RSI over real UDP.
+
+Configured from the same RSI_EthernetConfig.xml the gateway reads. Every cycle it sends one
+`<Rob>` datagram to the gateway and validates the `<Sen>` reply strictly (SENTYPE, correction
+element, number format, IPOC echo). Late and faulty replies are counted cumulatively and
+reported in `<Delay D>`; reaching `timeout_count` stops RSI (RSITimeout). Corrections are
+applied in ABSOLUTE or RELATIVE mode, with each RECEIVE element's HOLDON deciding what a
+late/faulty cycle uses, clamped by AXISCORR and monitored by AXISCORRMON; `<Stop>1</Stop>`
+ends the run. The axes follow their setpoints through an :class:`AxisPlant` (a first-order
+lag with dead time by default) so a physically honest twin can be plugged in later.
+
+Two timing modes:
+* wall clock: `<Rob>` at absolute deadlines every `cycle_s`; a reply must arrive before the
+  next deadline or the cycle counts as late;
+* lockstep: the next `<Rob>` goes out as soon as the reply came (virtual time advances one
+  cycle per exchange); `reply_timeout_s` bounds the wait so a dead peer cannot hang it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import enum
+import math
+import socket
+import sys
+import threading
+import time
+from array import array
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Protocol, Sequence
+
+import numpy as np
+
+from gateway.ethernet_config import EthernetConfig, EthernetConfigError, load_ethernet_config
+from gateway.rsi import (
+    AXIS_ATTRIBUTES,
+    CorrectionMode,
+    RejectReason,
+    RobBuilder,
+    RsiDataType,
+    RsiRejected,
+    parse_sen,
+)
+
+__all__ = [
+    "AxisPlant",
+    "EmulatedRobotController",
+    "HoldPosition",
+    "LagDeadTimeServo",
+    "ProgramExecutor",
+    "RobotRsiSettings",
+    "RobotRsiStats",
+    "SensorInputs",
+    "StopReason",
+    "add_arguments",
+    "kr210_flange_pose_mm_deg",
+    "run",
+]
+
+HOME_AXES_DEG = (0.0, -90.0, 90.0, 0.0, 0.0, 0.0)
+AXIS_COUNT = 6
+
+
+# --------------------------------------------------------------------------------------
+# Plant and program interfaces
+
+
+class AxisPlant(Protocol):
+    """The robot's axes as the controller sees them (motor side)."""
+
+    @property
+    def actual_deg(self) -> np.ndarray:
+        """Current axis positions, deg (what the controller believes: AIPos)."""
+        ...
+
+    def step(self, command_deg: np.ndarray, dt_s: float) -> None:
+        """Advance by `dt_s` with `command_deg` as this cycle's setpoint."""
+        ...
+
+
+class LagDeadTimeServo:
+    """Axes following their setpoint with a pure dead time then a first-order lag."""
+
+    def __init__(
+        self,
+        start_deg: Sequence[float],
+        *,
+        time_constant_s: float = 0.012,
+        dead_time_s: float = 0.008,
+    ) -> None:
+        if time_constant_s < 0 or dead_time_s < 0:
+            raise ValueError(
+                f"time_constant_s={time_constant_s} and dead_time_s={dead_time_s} must be >= 0"
+            )
+        self._actual = np.array(start_deg, dtype=float)
+        self.time_constant_s = time_constant_s
+        self.dead_time_s = dead_time_s
+        self._time_s = 0.0
+        self._pending: deque[tuple[float, np.ndarray]] = deque()
+        self._target = self._actual.copy()
+
+    @property
+    def actual_deg(self) -> np.ndarray:
+        return self._actual
+
+    def step(self, command_deg: np.ndarray, dt_s: float) -> None:
+        self._pending.append((self._time_s + self.dead_time_s, np.array(command_deg, float)))
+        self._time_s += dt_s
+        # A command takes effect once its dead time has elapsed (small epsilon for float sums).
+        while self._pending and self._pending[0][0] <= self._time_s + 1e-12:
+            self._target = self._pending.popleft()[1]
+        if self.time_constant_s == 0:
+            self._actual[:] = self._target
+        else:
+            self._actual += (1.0 - math.exp(-dt_s / self.time_constant_s)) * (
+                self._target - self._actual
+            )
+
+
+@dataclass(frozen=True)
+class SensorInputs:
+    """What the robot program can see of the sensor side after a cycle."""
+
+    settled: bool | None  # None when the RECEIVE list has no Settled channel
+    text_values: Mapping[str, bool | int | float | str]
+
+
+class ProgramExecutor(Protocol):
+    """The robot program: yields the interpolated axis setpoint (without RSI correction)."""
+
+    def setpoint_deg(self, time_s: float, inputs: SensorInputs) -> np.ndarray:
+        ...
+
+
+class HoldPosition:
+    """A program that holds the start position."""
+
+    def __init__(self, position_deg: Sequence[float]) -> None:
+        self._position = np.array(position_deg, dtype=float)
+
+    def setpoint_deg(self, time_s: float, inputs: SensorInputs) -> np.ndarray:
+        return self._position
+
+
+# --------------------------------------------------------------------------------------
+# Forward kinematics for RIst/RSol (KR210 R2700 extra, from the URDF joint table)
+
+_KR210_ORIGINS_M = np.array([
+    (0.0, 0.0, 0.675), (0.350, 0.0, 0.0), (1.150, 0.0, 0.0),
+    (0.0, 0.0, -0.041), (1.200, 0.0, 0.0), (0.215, 0.0, 0.0),
+])
+_KR210_AXES = np.array([
+    (0.0, 0.0, -1.0), (0.0, 1.0, 0.0), (0.0, 1.0, 0.0),
+    (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (-1.0, 0.0, 0.0),
+])
+
+
+def _rotation(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    x, y, z = axis
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + s * k + (1.0 - c) * (k @ k)
+
+
+_FLANGE_ROTATION = _rotation(np.array([0.0, 1.0, 0.0]), math.pi / 2)
+
+
+def kr210_flange_pose_mm_deg(axes_deg: Sequence[float]) -> tuple[float, ...]:
+    """Flange pose (X, Y, Z mm; A, B, C deg, KUKA ZYX Euler) of a KR210 R2700 extra."""
+    rotation = np.eye(3)
+    position = np.zeros(3)
+    for origin, axis, angle_deg in zip(_KR210_ORIGINS_M, _KR210_AXES, axes_deg):
+        position = position + rotation @ origin
+        rotation = rotation @ _rotation(axis, math.radians(angle_deg))
+    rotation = rotation @ _FLANGE_ROTATION
+    cos_b = math.hypot(rotation[0, 0], rotation[1, 0])
+    b = math.atan2(-rotation[2, 0], cos_b)
+    if cos_b > 1e-9:
+        a = math.atan2(rotation[1, 0], rotation[0, 0])
+        c = math.atan2(rotation[2, 1], rotation[2, 2])
+    else:  # gimbal lock at B = +-90 deg: put all of the remaining rotation into A
+        a = math.atan2(-rotation[0, 1], rotation[1, 1])
+        c = 0.0
+    x, y, z = (float(v) for v in position * 1000.0)
+    return (x, y, z, math.degrees(a), math.degrees(b), math.degrees(c))
+
+
+# --------------------------------------------------------------------------------------
+# Settings and statistics
+
+
+class StopReason(enum.Enum):
+    """Why the emulated controller ended RSI."""
+
+    CYCLE_LIMIT = "cycle limit reached"
+    USER = "stopped by user"
+    RSI_TIMEOUT = "RSITimeout: late/faulty replies reached Timeout"
+    AXISCORRMON = "AXISCORRMON: total axis correction exceeded MaxAx"
+    SENSOR_STOP = "Stop requested by the sensor (<Stop>1</Stop>)"
+    FAULTY_REPLY = "faulty reply (stop_on_faulty_reply)"
+
+
+@dataclass(frozen=True)
+class RobotRsiSettings:
+    """Parameters of the emulated controller that are not in the Ethernet config."""
+
+    gateway_host: str | None = None  # None: IP_NUMBER from the Ethernet config
+    gateway_port: int | None = None  # None: PORT from the Ethernet config
+    bind_host: str = "127.0.0.1"
+    cycle_s: float = 0.004
+    lockstep: bool = False
+    reply_timeout_s: float = 0.5  # lockstep: wait this long before counting a reply late
+    ipoc_start: int = 1000
+    ipoc_step: int = 1
+    timeout_count: int = 100  # the ETHERNET object's Timeout
+    correction_mode: CorrectionMode = CorrectionMode.ABSOLUTE
+    axis_corr_lower_deg: tuple[float, ...] = (-5.0,) * AXIS_COUNT  # AXISCORR LowerLimAx
+    axis_corr_upper_deg: tuple[float, ...] = (5.0,) * AXIS_COUNT  # AXISCORR UpperLimAx
+    axis_corr_mon_max_deg: float = 6.0  # AXISCORRMON MaxAx
+    start_axes_deg: tuple[float, ...] = HOME_AXES_DEG
+    correction_tag: str | None = None  # None: the single correction element of the config
+    stop_tag: str = "Stop"
+    settled_tag: str = "Settled"
+    stop_on_faulty_reply: bool = False
+    type_attribute: str = "Type"  # or "TYPE" as some simulators send
+    type_name: str = "KUKA"
+    attribute_order: str = "natural"  # or "alphabetical"
+    decimals: int | None = 6
+    record_round_trips: bool = False
+
+
+@dataclass
+class RobotRsiStats:
+    """Counters of one emulated RSI session."""
+
+    cycles: int = 0  # <Rob> datagrams sent
+    replies_ok: int = 0
+    late: int = 0  # cycles without a valid reply in time
+    faulty: int = 0  # cycles whose reply was refused
+    stale_replies: int = 0  # replies for an earlier cycle, arriving after it was counted late
+    foreign_datagrams: int = 0  # datagrams from an address other than the gateway's
+    send_overruns: int = 0  # wall clock: the emulator itself missed a deadline
+    reject_counts: dict[RejectReason, int] = field(default_factory=dict)
+    last_reject: RsiRejected | None = None
+    stopped: bool = False
+    stop_reason: StopReason | None = None
+    round_trip_ns: array = field(default_factory=lambda: array("q"))
+
+    @property
+    def delay_count(self) -> int:
+        """What the controller reports in <Delay D>: late plus faulty, cumulative."""
+        return self.late + self.faulty
+
+    def summary(self) -> str:
+        """One human-readable paragraph."""
+        lines = [
+            f"cycles={self.cycles} ok={self.replies_ok} late={self.late} "
+            f"faulty={self.faulty} stale={self.stale_replies} "
+            f"foreign={self.foreign_datagrams} overruns={self.send_overruns}",
+            f"stopped={self.stopped} reason={self.stop_reason.value if self.stop_reason else '-'}",
+        ]
+        if self.reject_counts:
+            lines.append("rejects: " + ", ".join(
+                f"{reason.value}={count}" for reason, count in self.reject_counts.items()))
+        if self.last_reject is not None:
+            lines.append(f"last reject: {self.last_reject}")
+        if len(self.round_trip_ns):
+            rtt = np.sort(np.frombuffer(self.round_trip_ns, dtype=np.int64)) / 1000.0
+            lines.append(
+                f"round trip us: p50={np.percentile(rtt, 50):.0f} "
+                f"p99={np.percentile(rtt, 99):.0f} max={rtt[-1]:.0f}"
+            )
+        return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------
+# The controller
+
+
+class EmulatedRobotController:
+    """The RSI client: sends `<Rob>`, checks `<Sen>`, applies corrections to its axes.
+
+    Use `run_cycles(n)` in-process (blocking), or `start()`/`stop()` for a background
+    thread; `stats` holds the counters. Call `close()` (or use as a context manager) to
+    release the socket.
+    """
+
+    def __init__(
+        self,
+        ethernet_config: EthernetConfig,
+        settings: RobotRsiSettings = RobotRsiSettings(),
+        *,
+        plant: AxisPlant | None = None,
+        program: ProgramExecutor | None = None,
+        pose_from_axes: Callable[[Sequence[float]], Sequence[float]] = kr210_flange_pose_mm_deg,
+    ) -> None:
+        if ethernet_config.only_send:
+            raise EthernetConfigError(
+                f"{ethernet_config.source}: ONLYSEND=TRUE, the controller would expect no "
+                "replies; the emulator only models closed-loop RSI"
+            )
+        if settings.cycle_s <= 0 or settings.reply_timeout_s <= 0:
+            raise ValueError(
+                f"cycle_s={settings.cycle_s} and reply_timeout_s={settings.reply_timeout_s} "
+                "must be > 0"
+            )
+        if settings.ipoc_step <= 0 or settings.ipoc_start < 0:
+            raise ValueError(
+                f"ipoc_start={settings.ipoc_start} must be >= 0 and ipoc_step="
+                f"{settings.ipoc_step} > 0"
+            )
+        if settings.timeout_count < 1:
+            raise ValueError(f"timeout_count={settings.timeout_count} must be >= 1")
+        lower = np.array(settings.axis_corr_lower_deg, float)
+        upper = np.array(settings.axis_corr_upper_deg, float)
+        if lower.shape != (AXIS_COUNT,) or upper.shape != (AXIS_COUNT,) or np.any(lower > upper):
+            raise ValueError(
+                f"AXISCORR limits lower={settings.axis_corr_lower_deg} upper="
+                f"{settings.axis_corr_upper_deg} need 6 values each with lower <= upper"
+            )
+        self.config = ethernet_config
+        self.settings = settings
+        self.correction_tag = settings.correction_tag or ethernet_config.correction_tag
+        if self.correction_tag not in ("AKorr", "AK"):
+            raise EthernetConfigError(
+                f"{ethernet_config.source}: correction element {self.correction_tag!r} is not "
+                "emulated (axis correction AKorr/AK only)"
+            )
+        self.correction_attributes = ethernet_config.correction_attributes(self.correction_tag)
+        holdon = ethernet_config.holdon(self.correction_tag)
+        # HOLDON absent is taken as 0 (the channel falls back to zero).
+        self._holdon = np.array([bool(holdon[a]) for a in self.correction_attributes])
+        self._axis_index = np.array([AXIS_ATTRIBUTES.index(a) for a in self.correction_attributes])
+        self._text_types = ethernet_config.receive_text_types()
+        self._text_holdon = {
+            e.tag[4:] if e.is_builtin else e.tag: bool(e.holdon)
+            for e in ethernet_config.receive_text_elements()
+        }
+        self._layout = ethernet_config.rob_layout(
+            type_attribute=settings.type_attribute, type_name=settings.type_name,
+            attribute_order=settings.attribute_order, decimals=settings.decimals,
+        )
+        self._builder = RobBuilder(self._layout)
+        self._lower = lower
+        self._upper = upper
+        self._start = np.array(settings.start_axes_deg, float)
+        if self._start.shape != (AXIS_COUNT,):
+            raise ValueError(f"start_axes_deg needs 6 values, got {settings.start_axes_deg}")
+        self.plant: AxisPlant = plant or LagDeadTimeServo(self._start)
+        self.program: ProgramExecutor = program or HoldPosition(self._start)
+        self._pose = pose_from_axes
+        self.gateway_address = (
+            settings.gateway_host or ethernet_config.ip_number,
+            settings.gateway_port or ethernet_config.port,
+        )
+        self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._socket.bind((settings.bind_host, 0))
+        self._resolved_gateway: tuple[str, int] | None = None
+
+        self.stats = RobotRsiStats()
+        self._ipoc = settings.ipoc_start
+        self._sent_ipocs: deque[str] = deque(maxlen=64)
+        self._last_values = np.zeros(len(self.correction_attributes))
+        self._total_correction = np.zeros(AXIS_COUNT)
+        self._text_values: dict[str, bool | int | float | str] = {}
+        self._time_s = 0.0
+        self._command = self._start.copy()
+        self._stop_event = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # ---- public state ------------------------------------------------------------------
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        """The controller's own (ephemeral) UDP address."""
+        return self._socket.getsockname()
+
+    @property
+    def total_correction_deg(self) -> np.ndarray:
+        """Current total axis correction (after AXISCORR), deg, relative to the start pose."""
+        return self._total_correction.copy()
+
+    @property
+    def command_deg(self) -> np.ndarray:
+        """Current axis setpoint including correction (ASPos), deg."""
+        return self._command.copy()
+
+    @property
+    def next_ipoc(self) -> int:
+        """The IPOC the next `<Rob>` will carry."""
+        return self._ipoc
+
+    @property
+    def sensor_inputs(self) -> SensorInputs:
+        """What the robot program currently sees of the sensor (Settled and text channels)."""
+        settled = self._text_values.get(self.settings.settled_tag)
+        return SensorInputs(
+            None if self.settings.settled_tag not in self._text_types else bool(settled),
+            dict(self._text_values),
+        )
+
+    # ---- running -----------------------------------------------------------------------
+
+    def run_cycles(self, count: int | None, *, finish: bool = False) -> RobotRsiStats:
+        """Run up to `count` cycles (None: until stopped). Returns the stats.
+
+        Reaching `count` ends the RSI session (stop reason CYCLE_LIMIT) only with `finish`;
+        otherwise a later call continues the same session (IPOC, Delay, corrections).
+        """
+        self._stop_event.clear()
+        self._resolve_gateway()
+        lockstep = self.settings.lockstep
+        cycle_ns = round(self.settings.cycle_s * 1e9)
+        deadline_ns = time.perf_counter_ns()
+        done = 0
+        while not self.stats.stopped and (count is None or done < count):
+            if self._stop_event.is_set():
+                self._finish(StopReason.USER)
+                break
+            if not lockstep:
+                now = time.perf_counter_ns()
+                if now < deadline_ns:
+                    time.sleep((deadline_ns - now) / 1e9)
+                elif now - deadline_ns > cycle_ns:
+                    # The emulator itself fell behind: count it and re-anchor.
+                    self.stats.send_overruns += 1
+                    deadline_ns = now
+                deadline_ns += cycle_ns
+            self._cycle(None if lockstep else deadline_ns)
+            done += 1
+        if finish and not self.stats.stopped and count is not None and done >= count:
+            self._finish(StopReason.CYCLE_LIMIT)
+        return self.stats
+
+    def start(self, count: int | None = None) -> None:
+        """Run in a background thread until `count` cycles, a stop condition, or stop()."""
+        if self._thread is not None and self._thread.is_alive():
+            raise RuntimeError("emulated controller already running")
+        self._thread = threading.Thread(target=self.run_cycles, args=(count,),
+                                        kwargs={"finish": True}, name="robot-rsi", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 2.0) -> RobotRsiStats:
+        """Ask the background run to end and wait for it."""
+        self._stop_event.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+        return self.stats
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Wait for the background run to end; True if it did."""
+        if self._thread is None:
+            return True
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+    def halt(self, reason: StopReason = StopReason.USER) -> None:
+        """Mark the session stopped (e.g. after Ctrl-C interrupted `run_cycles`)."""
+        self._finish(reason)
+
+    def close(self) -> None:
+        """Stop and release the socket."""
+        self.stop()
+        self._socket.close()
+
+    def __enter__(self) -> "EmulatedRobotController":
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    # ---- one cycle ---------------------------------------------------------------------
+
+    def _resolve_gateway(self) -> None:
+        if self._resolved_gateway is None:
+            host, port = self.gateway_address
+            self._resolved_gateway = (socket.gethostbyname(host), port)
+
+    def _cycle(self, deadline_ns: int | None) -> None:
+        """Send one <Rob>, take the reply (or its absence), apply it, step the axes."""
+        actual = self.plant.actual_deg
+        ipoc_text = str(self._ipoc)
+        datagram = self._builder.build(
+            self._ipoc,
+            rist_mm_deg=self._pose(actual) if "RIst" in self._layout.elements else None,
+            rsol_mm_deg=self._pose(self._command) if "RSol" in self._layout.elements else None,
+            aipos_deg=actual,
+            aspos_deg=self._command,
+            eipos_deg_or_mm=(0.0,) * 6,
+            delay_count=self.stats.delay_count,
+        )
+        sent_ns = time.perf_counter_ns()
+        self._socket.sendto(datagram, self._resolved_gateway)
+        self._sent_ipocs.append(ipoc_text)
+        self.stats.cycles += 1
+        self._ipoc += self.settings.ipoc_step
+        if self._ipoc > 2**64 - 1:
+            self._ipoc = self.settings.ipoc_start  # wraps like a controller restart would
+
+        reply = self._receive(ipoc_text, sent_ns, deadline_ns)
+        if reply is None:
+            self._apply_missing()
+        else:
+            self.stats.replies_ok += 1
+            self._apply_reply(reply.correction, reply.text_values)
+        if self.stats.stopped:
+            return
+        if self.stats.delay_count >= self.settings.timeout_count:
+            self._finish(StopReason.RSI_TIMEOUT)
+            return
+        self._time_s += self.settings.cycle_s
+        setpoint = self.program.setpoint_deg(self._time_s, self.sensor_inputs)
+        self._command = np.asarray(setpoint, float) + self._total_correction
+        self.plant.step(self._command, self.settings.cycle_s)
+
+    def _receive(self, ipoc_text: str, sent_ns: int, deadline_ns: int | None):
+        """The valid reply to `ipoc_text`, or None after counting the cycle late/faulty."""
+        limit_ns = deadline_ns if deadline_ns is not None else (
+            sent_ns + round(self.settings.reply_timeout_s * 1e9))
+        while True:
+            remaining_s = (limit_ns - time.perf_counter_ns()) / 1e9
+            if remaining_s <= 0:
+                self.stats.late += 1
+                return None
+            self._socket.settimeout(remaining_s)
+            try:
+                data, source = self._socket.recvfrom(65535)
+            except (socket.timeout, BlockingIOError):
+                continue
+            except OSError:
+                # e.g. ICMP port unreachable surfacing as ECONNREFUSED: nothing arrived.
+                continue
+            received_ns = time.perf_counter_ns()
+            if source != self._resolved_gateway:
+                self.stats.foreign_datagrams += 1
+                continue
+            try:
+                reply = parse_sen(
+                    data, self.config.sentype, self.correction_tag, self.correction_attributes,
+                    text_elements=self._text_types,
+                )
+            except RsiRejected as rejected:
+                self._count_faulty(rejected)
+                return None
+            if reply.ipoc_text != ipoc_text:
+                if reply.ipoc_text in self._sent_ipocs:
+                    self.stats.stale_replies += 1  # answer to a cycle already counted late
+                    continue
+                self._count_faulty(RsiRejected(
+                    RejectReason.IPOC_MISMATCH,
+                    f"reply carries IPOC {reply.ipoc_text}, expected {ipoc_text}"))
+                return None
+            if self.settings.record_round_trips:
+                self.stats.round_trip_ns.append(received_ns - sent_ns)
+            return reply
+
+    def _count_faulty(self, rejected: RsiRejected) -> None:
+        self.stats.faulty += 1
+        self.stats.last_reject = rejected
+        counts = self.stats.reject_counts
+        counts[rejected.reason] = counts.get(rejected.reason, 0) + 1
+        if self.settings.stop_on_faulty_reply:
+            self._finish(StopReason.FAULTY_REPLY)
+
+    def _apply_missing(self) -> None:
+        """A late or faulty cycle: each channel keeps its last value (HOLDON=1) or uses 0."""
+        values = np.where(self._holdon, self._last_values, 0.0)
+        for tag in list(self._text_values):
+            if not self._text_holdon.get(tag, False):
+                self._text_values[tag] = _zero_of(self._text_types[tag])
+        self._update_correction(values)
+
+    def _apply_reply(self, correction: Sequence[float], texts: Mapping[str, object]) -> None:
+        self._text_values.update(texts)  # type: ignore[arg-type]
+        if self._text_values.get(self.settings.stop_tag) in (True, 1, "1"):
+            self._finish(StopReason.SENSOR_STOP)
+            return
+        self._update_correction(np.array(correction, float))
+
+    def _update_correction(self, values: np.ndarray) -> None:
+        """Mode-aware accumulation, then AXISCORRMON on the request and AXISCORR clamping."""
+        self._last_values = values
+        requested = (
+            np.zeros(AXIS_COUNT)
+            if self.settings.correction_mode is CorrectionMode.ABSOLUTE
+            else self._total_correction.copy()
+        )
+        if self.settings.correction_mode is CorrectionMode.ABSOLUTE:
+            requested[self._axis_index] = values
+        else:
+            requested[self._axis_index] += values
+        if np.any(np.abs(requested) > self.settings.axis_corr_mon_max_deg):
+            self._finish(StopReason.AXISCORRMON)
+            return
+        self._total_correction = np.clip(requested, self._lower, self._upper)
+
+    def _finish(self, reason: StopReason) -> None:
+        if not self.stats.stopped:
+            self.stats.stopped = True
+            self.stats.stop_reason = reason
+
+
+def _zero_of(data_type: RsiDataType) -> bool | int | float | str:
+    return {RsiDataType.BOOL: False, RsiDataType.LONG: 0, RsiDataType.DOUBLE: 0.0,
+            RsiDataType.STRING: ""}[data_type]
+
+
+# --------------------------------------------------------------------------------------
+# CLI: hilgw emulate robot ...
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"--gateway {text!r}: expected HOST:PORT")
+    return host, int(port)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `hilgw emulate robot`."""
+    parser.add_argument("--ethernet-config", required=True, metavar="FILE",
+                        help="the RSI_EthernetConfig.xml the robot would load")
+    parser.add_argument("--cycle-ms", type=int, choices=(4, 12), default=4,
+                        help="interpolation cycle (4 = IPO_FAST, 12 = IPO)")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="send the next <Rob> as soon as the reply came (virtual time)")
+    parser.add_argument("--gateway", type=_host_port, metavar="HOST:PORT",
+                        help="where to send (default: IP_NUMBER:PORT of the config)")
+    parser.add_argument("--cycles", type=int, default=None, metavar="N",
+                        help="stop after N cycles (default: run until Ctrl-C or a stop)")
+    parser.add_argument("--mode", choices=[m.value for m in CorrectionMode], default="absolute",
+                        help="correction mode of RSI_ON")
+    parser.add_argument("--ipoc-start", type=int, default=1000)
+    parser.add_argument("--ipoc-step", type=int, default=1)
+    parser.add_argument("--timeout-count", type=int, default=100,
+                        help="late/faulty replies before RSITimeout (ETHERNET Timeout)")
+    parser.add_argument("--reply-timeout-ms", type=float, default=500.0,
+                        help="lockstep: how long to wait for a reply before counting it late")
+    parser.add_argument("--type-attribute", choices=("Type", "TYPE"), default="Type")
+    parser.add_argument("--attribute-order", choices=("natural", "alphabetical"),
+                        default="natural")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the emulated controller; prints a summary. Exit 0 only without late/faulty replies."""
+    try:
+        config = load_ethernet_config(args.ethernet_config)
+        host, port = args.gateway if args.gateway else (None, None)
+        settings = RobotRsiSettings(
+            gateway_host=host, gateway_port=port, cycle_s=args.cycle_ms / 1000.0,
+            lockstep=args.lockstep, reply_timeout_s=args.reply_timeout_ms / 1000.0,
+            ipoc_start=args.ipoc_start, ipoc_step=args.ipoc_step,
+            timeout_count=args.timeout_count, correction_mode=CorrectionMode(args.mode),
+            type_attribute=args.type_attribute, attribute_order=args.attribute_order,
+            record_round_trips=True,
+        )
+        controller = EmulatedRobotController(config, settings)
+    except (EthernetConfigError, ValueError, OSError) as error:
+        print(f"emulate robot: {error}", file=sys.stderr)
+        return 2
+    with controller:
+        print(f"emulated controller {controller.local_address[0]}:{controller.local_address[1]}"
+              f" -> gateway {controller.gateway_address[0]}:{controller.gateway_address[1]}, "
+              f"{args.cycle_ms} ms {'lockstep' if args.lockstep else 'wall clock'}, "
+              f"{settings.correction_mode.value}", flush=True)
+        try:
+            stats = controller.run_cycles(args.cycles, finish=True)
+        except KeyboardInterrupt:
+            controller.halt(StopReason.USER)
+            stats = controller.stats
+        print(stats.summary(), flush=True)
+    clean = stats.stop_reason in (StopReason.CYCLE_LIMIT, StopReason.USER, StopReason.SENSOR_STOP)
+    return 0 if clean and stats.late == 0 and stats.faulty == 0 else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m sim_devices.robot_rsi ...` until `hilgw emulate robot` is wired."""
+    parser = argparse.ArgumentParser(prog="robot_rsi", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
