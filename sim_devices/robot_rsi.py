@@ -360,7 +360,6 @@ class EmulatedRobotController:
 
         self.stats = RobotRsiStats()
         self._ipoc = settings.ipoc_start
-        self._sent_ipocs: deque[str] = deque(maxlen=64)
         self._last_values = np.zeros(len(self.correction_attributes))
         self._total_correction = np.zeros(AXIS_COUNT)
         self._text_values: dict[str, bool | int | float | str] = {}
@@ -492,7 +491,6 @@ class EmulatedRobotController:
         )
         sent_ns = time.perf_counter_ns()
         self._socket.sendto(datagram, self._resolved_gateway)
-        self._sent_ipocs.append(ipoc_text)
         self.stats.cycles += 1
         self._ipoc += self.settings.ipoc_step
         if self._ipoc > 2**64 - 1:
@@ -544,7 +542,7 @@ class EmulatedRobotController:
                 self._count_faulty(rejected)
                 return None
             if reply.ipoc_text != ipoc_text:
-                if reply.ipoc_text in self._sent_ipocs:
+                if self._was_sent_before(reply.ipoc, int(ipoc_text)):
                     self.stats.stale_replies += 1  # answer to a cycle already counted late
                     continue
                 self._count_faulty(RsiRejected(
@@ -554,6 +552,11 @@ class EmulatedRobotController:
             if self.settings.record_round_trips:
                 self.stats.round_trip_ns.append(received_ns - sent_ns)
             return reply
+
+    def _was_sent_before(self, ipoc: int, current: int) -> bool:
+        """True for an IPOC of an earlier cycle of this session (IPOCs only grow)."""
+        start, step = self.settings.ipoc_start, self.settings.ipoc_step
+        return start <= ipoc < current and (ipoc - start) % step == 0
 
     def _count_faulty(self, rejected: RsiRejected) -> None:
         self.stats.faulty += 1
