@@ -186,28 +186,29 @@ class SensorReply(NamedTuple):
 # Grammar. Everything is printable ASCII; whitespace is the XML set only.
 
 _WS = r"[ \t\r\n]"
-_NAME = r"[A-Za-z_][A-Za-z0-9_.\-]*"
+_NAME = r"[A-Za-z_][A-Za-z0-9_.\-]*+"
 # Printable ASCII without the quote in use, '&' and '<'.
 _DQ_CHARS = r"[ !#-%'-;=-~]"
 _SQ_CHARS = r"[ -%(-;=-~]"
 # Text content: printable ASCII and XML whitespace without '&' and '<'.
 _TEXT_CHARS = r"[\t\n\r !-%'-;=-~]"
-_ATTR_LIST = rf"(?:{_WS}+{_NAME}{_WS}*={_WS}*(?:\"{_DQ_CHARS}*\"|'{_SQ_CHARS}*'))*"
+# Possessive quantifiers: the grammar never needs to give characters back, and it keeps
+# the backtracking engine from retrying alternatives on hostile input.
+_ATTR_LIST = rf"(?:{_WS}++{_NAME}{_WS}*+={_WS}*+(?:\"{_DQ_CHARS}*+\"|'{_SQ_CHARS}*+'))*+"
 _NUMBER = r"[+-]?[0-9]+(?:\.[0-9]+)?(?:[eE][+-]?[0-9]+)?"
 
 _ROOT_OPEN = re.compile(rf"{_WS}*<({_NAME})({_ATTR_LIST}){_WS}*(/?)>", re.ASCII)
 _CHILD = re.compile(
-    rf"{_WS}*<({_NAME})({_ATTR_LIST}){_WS}*(?:/>|>({_TEXT_CHARS}*)</({_NAME}){_WS}*>)",
+    rf"{_WS}*+<({_NAME})({_ATTR_LIST}){_WS}*+(?:/>|>({_TEXT_CHARS}*+)</({_NAME}){_WS}*+>)",
     re.ASCII,
 )
 _ROOT_CLOSE = re.compile(rf"{_WS}*</({_NAME}){_WS}*>{_WS}*", re.ASCII)
 _TRAILING_WS = re.compile(rf"{_WS}*", re.ASCII)
 _ATTR = re.compile(
-    rf"({_NAME}){_WS}*={_WS}*(?:\"({_DQ_CHARS}*)\"|'({_SQ_CHARS}*)')", re.ASCII
+    rf"({_NAME}){_WS}*+={_WS}*+(?:\"({_DQ_CHARS}*+)\"|'({_SQ_CHARS}*+)')", re.ASCII
 )
-# Fast path for the shape controllers send: double-quoted strict numbers only.
-_NUM_ATTR_LIST = re.compile(rf"(?:{_WS}+{_NAME}{_WS}*={_WS}*\"{_NUMBER}\")*", re.ASCII)
-_NUM_ATTR = re.compile(rf"({_NAME}){_WS}*={_WS}*\"({_NUMBER})\"", re.ASCII)
+# Values joined by "<", which no attribute value can contain.
+_NUMBER_LIST = re.compile(rf"{_NUMBER}(?:<{_NUMBER})*", re.ASCII)
 _NUMBER_RE = re.compile(_NUMBER, re.ASCII)
 _UNSIGNED_RE = re.compile(r"0|[1-9][0-9]{0,19}", re.ASCII)
 _LONG_RE = re.compile(r"[+-]?(?:0|[1-9][0-9]{0,18})", re.ASCII)
@@ -324,13 +325,9 @@ def _check_number(element: str, name: str, value: str) -> float:
 
 def _numeric_attributes(element: str, attr_text: str, names: tuple[str, ...]) -> tuple[float, ...]:
     """The values of exactly the attributes `names` (any order), as finite floats."""
-    if _NUM_ATTR_LIST.fullmatch(attr_text) is not None:
-        pairs = _NUM_ATTR.findall(attr_text)
-        attributes = dict(pairs)
-        if len(attributes) != len(pairs):
-            _raise_duplicate_attribute(element, [name for name, _ in pairs])
-    else:
-        attributes = _attribute_pairs(element, attr_text)
+    attributes = _attribute_pairs(element, attr_text)
+    # One regex over all values at once; on failure find the culprit for the message.
+    if _NUMBER_LIST.fullmatch("<".join(attributes.values())) is None:
         for name, value in attributes.items():
             _check_number(element, name, value)
     try:

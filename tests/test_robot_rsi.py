@@ -382,7 +382,9 @@ def test_wall_clock_mode_runs_with_absolute_deadlines(make_controller) -> None:
 def test_background_start_and_stop(make_controller) -> None:
     _, controller = make_controller(reply_with(ZERO), lockstep=False)
     controller.start()
-    time.sleep(0.05)
+    deadline = time.monotonic() + 5.0
+    while controller.stats.cycles < 3 and time.monotonic() < deadline:
+        time.sleep(0.005)
     stats = controller.stop()
     assert stats.stopped and stats.stop_reason is StopReason.USER and stats.cycles > 0
 

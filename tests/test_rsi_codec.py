@@ -421,7 +421,7 @@ def test_arbitrary_bytes_give_only_typed_outcomes(data: bytes) -> None:
 
 
 _mutation = st.tuples(st.sampled_from(["replace", "insert", "delete"]), st.integers(0, 10_000),
-                      st.sampled_from(list(b'<>/="\' &!?-0123456789.eE+AIPOC\x00\t\n\xd9\xa1')))
+                      st.sampled_from(list(b'<>/="\' &!?-0123456789.,_eE+AIPOC\x00\t\n\xd9\xa1')))
 
 
 def _mutate(data: bytes, mutations) -> bytes:

@@ -1,0 +1,1 @@
+"""Benchmark scripts (`make bench`); results go to bench/results/ as JSON."""
