@@ -493,3 +493,32 @@ def test_build_rob_parse_rob_round_trip(values, ipoc, order) -> None:
     layout = RobLayout(elements=("AIPos", "Delay"), attribute_order=order, decimals=None)
     frame = RobParser().parse(build_rob(layout, ipoc, aipos_deg=values, delay_count=1))
     assert frame.ipoc == ipoc and frame.aipos_deg == tuple(values)
+
+
+_SUBSTITUTES = b'<>/="\' &!?-+0123456789.,_eExAIPOC\x00\t\n\xd9'
+
+
+@pytest.mark.parametrize("base", [EXAMPLE_ROB, USER_ROB])
+def test_every_single_byte_substitution_and_deletion(base: bytes) -> None:
+    """Exhaustive: each position replaced by each probe byte (and deleted) gives the same
+    typed outcome from the generic scanner and the learned fast path."""
+    cold = RobParser(learn=False)
+    warm = _warm_parsers[base]
+    variants = [base[:i] + base[i + 1:] for i in range(len(base))]
+    variants += [base[:i] + bytes([b]) + base[i + 1:] for i in range(len(base)) for b in _SUBSTITUTES]
+    for datagram in variants:
+        outcomes = []
+        for parser in (cold, warm):
+            try:
+                outcomes.append(parser.parse(datagram))
+            except RsiRejected as rejected:
+                outcomes.append(rejected.reason)
+        assert outcomes[0] == outcomes[1], datagram
+
+
+def test_every_single_byte_substitution_of_a_reply() -> None:
+    for i in range(len(EXAMPLE_SEN)):
+        for b in _SUBSTITUTES:
+            datagram = EXAMPLE_SEN[:i] + bytes([b]) + EXAMPLE_SEN[i + 1:]
+            _only_typed_outcomes(
+                lambda d: parse_sen(d, "ImFree", "AKorr", text_elements=TEXT_TYPES), datagram)
