@@ -23,6 +23,7 @@ from typing import Callable
 import numpy as np
 
 from gateway.rsi import (
+    DEFAULT_MAX_ELEMENTS,
     RobBuilder,
     RobLayout,
     RobParser,
@@ -178,6 +179,20 @@ def main(argv: list[str] | None = None) -> int:
         }
         for name, function in cases.items():
             rows.append(summarize(name, len(packet), time_calls(function, args.iterations)))
+
+    # Worst case the caps allow: DEFAULT_MAX_ELEMENTS user elements with long attribute
+    # values up to the 4 KiB size cap (accepted, so the whole generic path runs).
+    hostile = b'<Rob Type="KUKA">'
+    per_element = (4096 - 40) // (DEFAULT_MAX_ELEMENTS - 1)
+    for index in range(DEFAULT_MAX_ELEMENTS - 1):
+        head = b'<U%d v="' % index
+        hostile += head + b"x" * (per_element - len(head) - 3) + b'"/>'
+    hostile += b"<IPOC>1</IPOC></Rob>"
+    hostile_parser = RobParser(learn=False)
+    assert len(hostile_parser.parse(hostile).user_elements) == DEFAULT_MAX_ELEMENTS - 1
+    rows.append(summarize(f"parse_rob worst case ({DEFAULT_MAX_ELEMENTS} elements, generic)",
+                          len(hostile), time_calls(lambda: hostile_parser.parse(hostile),
+                                                   max(500, args.iterations // 10))))
 
     builder = SenBuilder(SenLayout("ImFree", stop_tag="Stop", settled_tag="Settled"))
     correction = np.array([0.000123, -0.00035, 0.00002, 0.0, -1.5e-5, 0.0])

@@ -29,6 +29,7 @@ __all__ = [
     "CORRECTION_ATTRIBUTES",
     "CorrectionMode",
     "DEFAULT_MAX_DATAGRAM_BYTES",
+    "DEFAULT_MAX_ELEMENTS",
     "EXTERNAL_ATTRIBUTES",
     "EmptyRobFrame",
     "RejectReason",
@@ -53,6 +54,9 @@ __all__ = [
 ]
 
 DEFAULT_MAX_DATAGRAM_BYTES = 4096
+# RSI carries at most 64 user channels per direction plus a handful of built-in elements;
+# the cap bounds the generic scanner's work on hostile input (about 0.6 ms at 4 KiB without it).
+DEFAULT_MAX_ELEMENTS = 96
 UINT64_MAX = 2**64 - 1
 
 AXIS_ATTRIBUTES: tuple[str, ...] = ("A1", "A2", "A3", "A4", "A5", "A6")
@@ -93,6 +97,7 @@ class RejectReason(enum.Enum):
     MALFORMED = "malformed"
     WRONG_ROOT = "wrong_root"
     NESTING_TOO_DEEP = "nesting_too_deep"
+    TOO_MANY_ELEMENTS = "too_many_elements"
     DUPLICATE_ELEMENT = "duplicate_element"
     DUPLICATE_ATTRIBUTE = "duplicate_attribute"
     MISSING_ATTRIBUTE = "missing_attribute"
@@ -417,8 +422,14 @@ def parse_strict_float(text: str, what: str = "value") -> float:
     return number
 
 
+def _too_many(root: str, max_elements: int) -> RsiRejected:
+    return RsiRejected(
+        RejectReason.TOO_MANY_ELEMENTS, f"<{root}> has more than {max_elements} child elements"
+    )
+
+
 def _parse_rob_generic(
-    text: str, reject_unknown_elements: bool
+    text: str, reject_unknown_elements: bool, max_elements: int = DEFAULT_MAX_ELEMENTS
 ) -> RobotFrame | EmptyRobFrame:
     """The strict general scanner (any attribute order, quoting and spacing)."""
     root_match = _ROOT_OPEN.match(text)
@@ -436,10 +447,14 @@ def _parse_rob_generic(
     user: dict[str, UserElement] | None = None
     if not self_closing:
         match_child = _CHILD.match
+        count = 0
         while True:
             child = match_child(text, pos)
             if child is None:
                 break
+            count += 1
+            if count > max_elements:
+                raise _too_many(root, max_elements)
             name, attrs, body, close = child.groups()
             pos = child.end()
             if close is not None and close != name:
@@ -643,8 +658,10 @@ class RobParser:
         reject_unknown_elements: bool = False,
         max_layouts: int = 4,
         learn: bool = True,
+        max_elements: int = DEFAULT_MAX_ELEMENTS,
     ) -> None:
         self.max_bytes = max_bytes
+        self.max_elements = max_elements
         self.reject_unknown_elements = reject_unknown_elements
         self.max_layouts = max_layouts
         self.learn = learn
@@ -660,7 +677,7 @@ class RobParser:
                 frame = layout.frame(match)
                 if frame is not None:
                     return frame
-        frame = _parse_rob_generic(text, self.reject_unknown_elements)
+        frame = _parse_rob_generic(text, self.reject_unknown_elements, self.max_elements)
         if (
             self.learn
             and type(frame) is RobotFrame
@@ -949,6 +966,7 @@ def parse_sen(
     expected_ipoc_text: str | None = None,
     max_bytes: int = DEFAULT_MAX_DATAGRAM_BYTES,
     reject_unknown_elements: bool = True,
+    max_elements: int = DEFAULT_MAX_ELEMENTS,
 ) -> SensorReply:
     """Validate one `<Sen>` reply strictly, as a picky controller would.
 
@@ -993,10 +1011,14 @@ def parse_sen(
     values: dict[str, bool | int | float | str] = {}
     user: dict[str, UserElement] = {}
     if not self_closing:
+        count = 0
         while True:
             child = _CHILD.match(text, pos)
             if child is None:
                 break
+            count += 1
+            if count > max_elements:
+                raise _too_many(root, max_elements)
             name, attrs, body, close = child.groups()
             pos = child.end()
             if close is not None and close != name:

@@ -171,6 +171,8 @@ REJECTIONS = [
     (rob('<AIPos A1="1/>'), RejectReason.MALFORMED),
     (EXAMPLE_SEN, RejectReason.WRONG_ROOT),
     (rob('<Tech><C11 v="1"/></Tech><IPOC>1</IPOC>'), RejectReason.NESTING_TOO_DEEP),
+    (rob("".join(f"<U{i}/>" for i in range(97)) + "<IPOC>1</IPOC>"),
+     RejectReason.TOO_MANY_ELEMENTS),
     (rob(aipos() + aipos() + "<IPOC>1</IPOC>"), RejectReason.DUPLICATE_ELEMENT),
     (rob("<IPOC>1</IPOC><IPOC>1</IPOC>"), RejectReason.DUPLICATE_ELEMENT),
     (rob("<X/><X/><IPOC>1</IPOC>"), RejectReason.DUPLICATE_ELEMENT),
@@ -202,6 +204,15 @@ def test_each_rejection_reason(datagram: bytes, reason: RejectReason) -> None:
     with pytest.raises(RsiRejected) as info:
         parse_rob(datagram)
     assert info.value.detail and str(info.value).startswith(reason.value)
+
+
+def test_element_cap_is_configurable() -> None:
+    many = rob("".join(f"<U{i}/>" for i in range(10)) + "<IPOC>1</IPOC>")
+    assert len(parse_rob(many).user_elements) == 10
+    assert reject_reason(many, max_elements=10) is RejectReason.TOO_MANY_ELEMENTS
+    with pytest.raises(RsiRejected) as info:
+        parse_sen(EXAMPLE_SEN, "ImFree", max_elements=1)
+    assert info.value.reason is RejectReason.TOO_MANY_ELEMENTS
 
 
 def test_size_cap_is_configurable() -> None:
