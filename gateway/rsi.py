@@ -21,6 +21,7 @@ import enum
 import re
 from functools import lru_cache
 from math import isfinite
+from types import MappingProxyType
 from typing import Iterable, Mapping, NamedTuple, Sequence
 
 __all__ = [
@@ -733,7 +734,7 @@ def parse_rob(
     return parser.parse(datagram)
 
 
-_NO_USER: Mapping[str, UserElement] = {}
+_NO_USER: Mapping[str, UserElement] = MappingProxyType({})  # shared, so read-only
 
 
 def _delay_count(attr_text: str) -> int:
@@ -868,7 +869,7 @@ class SenBuilder:
             bad = [f"{n}={v!r}" for n, v in zip(self.correction_attributes, correction)
                    if not isfinite(v)]
             raise ValueError(f"non-finite correction value(s): {', '.join(bad)}")
-        if not (ipoc_text.isdigit() and ipoc_text.isascii()):
+        if type(ipoc_text) is not str or not (ipoc_text.isdigit() and ipoc_text.isascii()):
             raise ValueError(f"IPOC text {ipoc_text!r} must be plain ASCII digits")
         args = list(correction)
         if self._has_stop:

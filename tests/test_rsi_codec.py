@@ -293,6 +293,7 @@ def test_sen_builder_layout_options() -> None:
         ([float("inf")] + [0.0] * 5, "1", "A1=inf"),
         ([0.0] * 6, "-1", "plain ASCII digits"),
         ([0.0] * 6, "\u0661", "plain ASCII digits"),
+        ([0.0] * 6, 17, "plain ASCII digits"),
     ],
 )
 def test_sen_builder_refuses_bad_input(correction, ipoc, message) -> None:
