@@ -407,7 +407,6 @@ class EmulatedRobotController:
         Reaching `count` ends the RSI session (stop reason CYCLE_LIMIT) only with `finish`;
         otherwise a later call continues the same session (IPOC, Delay, corrections).
         """
-        self._stop_event.clear()
         self._resolve_gateway()
         lockstep = self.settings.lockstep
         cycle_ns = round(self.settings.cycle_s * 1e9)
@@ -436,6 +435,7 @@ class EmulatedRobotController:
         """Run in a background thread until `count` cycles, a stop condition, or stop()."""
         if self._thread is not None and self._thread.is_alive():
             raise RuntimeError("emulated controller already running")
+        self._stop_event.clear()  # here, not in run_cycles: a stop() right after start() holds
         self._thread = threading.Thread(target=self.run_cycles, args=(count,),
                                         kwargs={"finish": True}, name="robot-rsi", daemon=True)
         self._thread.start()
