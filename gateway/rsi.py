@@ -21,8 +21,9 @@ import enum
 import re
 from functools import lru_cache
 from math import isfinite
+from operator import itemgetter
 from types import MappingProxyType
-from typing import Iterable, Mapping, NamedTuple, Sequence
+from typing import Callable, Iterable, Mapping, NamedTuple, Sequence
 
 __all__ = [
     "AXIS_ATTRIBUTES",
@@ -538,118 +539,231 @@ def _parse_rob_generic(
 
 
 # A subset of _NUMBER that cannot overflow to inf (at most 200 integer digits, 2 exponent
-# digits: below 1e300), possessive so the learned regex never backtracks into numbers.
+# digits: below 1e300), possessive so matching never backtracks into numbers.
 _FINITE_NUMBER = r"[+-]?+[0-9]{1,200}+(?:\.[0-9]++)?+(?:[eE][+-]?+[0-9]{1,2}+)?+"
+# Lists of values joined by '"', the one character the fast path's values cannot contain.
+_FINITE_LIST = re.compile(rf'{_FINITE_NUMBER}(?:"{_FINITE_NUMBER})*+', re.ASCII)
+_DQ_LIST = re.compile(rf'{_DQ_CHARS}*+(?:"{_DQ_CHARS}*+)*+', re.ASCII)
+_TEXT_LIST = re.compile(rf'{_TEXT_CHARS}*+', re.ASCII)  # _TEXT_CHARS includes '"'
+
+# Cuts a markup piece (text between attribute values) at element text content.
+_TEXT_SPLIT = re.compile(r'>([^<&"]*)<')
 
 # Field positions in RobotFrame of the numeric elements (after type_name, ipoc, ipoc_text).
 _NUMERIC_FIELD_INDEX = {"RIst": 0, "RSol": 1, "AIPos": 2, "ASPos": 3, "EIPos": 4}
 
 
-class _LearnedLayout:
-    """One full-datagram regex for a layout already accepted by the generic scanner.
+def _tuple_getter(indices: Sequence[int]) -> Callable[[Sequence[str]], tuple]:
+    """Like operator.itemgetter(*indices) but always returning a tuple."""
+    if not indices:
+        return lambda _sequence: ()
+    if len(indices) == 1:
+        index = indices[0]
+        return lambda sequence: (sequence[index],)
+    return itemgetter(*indices)
 
-    Built from an accepted datagram: every value (numbers, Delay, IPOC, user values) becomes
-    a capture group with the pattern the generic scanner enforces there, everything between
-    values stays literal (exact names, order, quoting and spacing). So it accepts a subset
-    of what the generic scanner accepts and yields the same frame; a miss simply falls back
-    to the generic path.
+
+class _NotLearnable(Exception):
+    pass
+
+
+class _LearnedLayout:
+    """The skeleton of a datagram already accepted by the generic scanner.
+
+    `str.split('"')` cuts a datagram into markup pieces and attribute values. A later
+    datagram takes the fast path only if its markup pieces equal the learned ones exactly
+    (same element and attribute names, order, spacing), the root Type and whitespace between
+    elements are unchanged, and every value matches the pattern the generic scanner enforces
+    for its slot. Values cannot contain the split character, so the datagram is the learned
+    one with only values replaced: the generic scanner would accept it and give the same
+    frame. Any miss falls back to the generic path. Learning compiles no regex, so the first
+    datagram of a layout costs tens of microseconds, not milliseconds.
     """
 
-    __slots__ = ("regex", "type_name", "number_groups", "slices", "ipoc_group", "delay_group",
-                 "user_groups")
+    __slots__ = ("piece_count", "fixed", "fixed_values", "literal_quoted",
+                 "literal_quoted_values", "variable", "numbers", "slices", "delay_index",
+                 "user_attr", "user_plan", "type_name")
 
     def __init__(self, text: str, frame: RobotFrame) -> None:
         root_match = _ROOT_OPEN.match(text)
-        if root_match is None:
-            raise ValueError("not a datagram")
-        pieces: list[str] = []
-        last = 0
-        group = 0
-
-        def capture(span: tuple[int, int], pattern: str) -> int:
-            nonlocal last, group
-            pieces.append(re.escape(text[last : span[0]]))
-            pieces.append(f"({pattern})")
-            last = span[1]
-            group += 1
-            return group
-
-        number_groups: list[int] = []
-        slices: list[tuple[int, slice]] = []
-        user_groups: list[tuple[str, tuple[tuple[str, int], ...], int | None]] = []
-        ipoc_group = delay_group = None
+        if root_match is None or "'" in text:
+            raise _NotLearnable("single quotes or no root")
+        attributes: list[tuple] = []  # document order: (kind, element, attribute)
+        bodies: dict[int, tuple[str, str]] = {}  # text offset -> ("ipoc"|"user_text", element)
+        for _ in _ATTR.finditer(text, root_match.start(2), root_match.end(2)):
+            attributes.append(("literal", "", ""))
+        user_order: list[str] = []
         pos = root_match.end()
         while True:
             child = _CHILD.match(text, pos)
             if child is None:
                 break
             name = child.group(1)
-            body = child.group(3)
             pos = child.end()
-            attributes = list(_ATTR.finditer(text, child.start(2), child.end(2)))
-            if any(match.group(3) is not None for match in attributes):
-                raise ValueError("single-quoted attributes are not learned")
-            if name in _ROB_NUMERIC_ELEMENTS:
-                start = len(number_groups)
-                group_of = {m.group(1): capture(m.span(2), _FINITE_NUMBER) for m in attributes}
-                # Extraction order is the natural one whatever order the attributes came in.
-                number_groups.extend(group_of[n] for n in _ROB_NUMERIC_ELEMENTS[name])
-                slices.append((_NUMERIC_FIELD_INDEX[name], slice(start, len(number_groups))))
-            elif name == "Delay":
-                delay_group = capture(attributes[0].span(2), "0|[1-9][0-9]{0,19}")
-            elif name == "IPOC":
-                ipoc_group = capture(child.span(3), "0|[1-9][0-9]{0,19}")
+            if name not in _ROB_NUMERIC_ELEMENTS and name not in ("Delay", "IPOC"):
+                user_order.append(name)
+            for attr in _ATTR.finditer(text, child.start(2), child.end(2)):
+                kind = ("number" if name in _ROB_NUMERIC_ELEMENTS
+                        else "delay" if name == "Delay" else "user_attr")
+                attributes.append((kind, name, attr.group(1)))
+            if child.group(3) is not None and name == "IPOC":
+                bodies[child.start(3)] = ("ipoc", name)
+            elif (child.group(3) is not None and name not in _ROB_NUMERIC_ELEMENTS
+                  and name != "Delay"):
+                bodies[child.start(3)] = ("user_text", name)
+        pieces = text.split('"')
+        if len(pieces) != 2 * len(attributes) + 1:
+            raise _NotLearnable("quote count disagrees with the attribute count")
+        markup = pieces[0::2]
+        piece_offsets = []
+        offset = 0
+        for piece in pieces:
+            piece_offsets.append(offset)
+            offset += len(piece) + 1  # the quote removed by the split
+        offsets = piece_offsets[0::2]
+        # Which markup piece holds each variable text.
+        by_piece: dict[int, list[tuple[int, tuple[str, str]]]] = {}
+        for start, what in bodies.items():
+            index = max(i for i, o in enumerate(offsets) if o <= start)
+            if start > offsets[index] + len(markup[index]):
+                raise _NotLearnable("text inside an attribute value")
+            by_piece.setdefault(index, []).append((start - offsets[index], what))
+        # Per variable piece: (piece index, fixed sub-markup, literal-text getter, literal
+        # texts as learned, ((text index, "ipoc"|"user_text", element), ...)).
+        variable: list[tuple] = []
+        for index, wanted in by_piece.items():
+            piece = markup[index]
+            wanted_at = dict(wanted)
+            literal: list[int] = []
+            slots: list[tuple[int, str, str]] = []
+            for text_index, match in enumerate(_TEXT_SPLIT.finditer(piece)):
+                what = wanted_at.pop(match.start(1), None)
+                if what is None:
+                    if match.group(1).strip(" \t\r\n"):
+                        raise _NotLearnable("unexpected text")
+                    literal.append(text_index)
+                else:
+                    slots.append((text_index, what[0], what[1]))
+            if wanted_at:
+                raise _NotLearnable("variable text not found")
+            cut = _TEXT_SPLIT.split(piece)
+            getter = _tuple_getter(literal)
+            variable.append((index, cut[0::2], getter, getter(cut[1::2]), tuple(slots)))
+        if not any(slot[1] == "ipoc" for v in variable for slot in v[4]):
+            raise _NotLearnable("no IPOC")
+        literal_quoted: list[int] = []
+        number_index: dict[tuple[str, str], int] = {}
+        user_attr: list[int] = []
+        user_plan: dict[str, list[tuple[str, int]]] = {name: [] for name in user_order}
+        delay_index = None
+        for index, (kind, element, attribute) in enumerate(attributes):
+            if kind == "literal":
+                literal_quoted.append(index)
+            elif kind == "number":
+                number_index[(element, attribute)] = index
+            elif kind == "delay":
+                delay_index = index
             else:
-                attr_groups = tuple(
-                    (m.group(1), capture(m.span(2), f"{_DQ_CHARS}*")) for m in attributes
-                )
-                text_group = None if body is None else capture(child.span(3), f"{_TEXT_CHARS}*")
-                user_groups.append((name, attr_groups, text_group))
-        pieces.append(re.escape(text[last:]))
-        if ipoc_group is None:
-            raise ValueError("no IPOC")
-        self.regex = re.compile("".join(pieces), re.ASCII)
-        self.type_name = frame.type_name
-        self.number_groups = tuple(number_groups)
+                user_plan[element].append((attribute, len(user_attr)))
+                user_attr.append(index)
+        numbers: list[int] = []
+        slices: list[slice | None] = [None] * 5  # per RobotFrame numeric field
+        for element, names in _ROB_NUMERIC_ELEMENTS.items():
+            if (element, names[0]) in number_index:
+                start = len(numbers)
+                numbers.extend(number_index[(element, name)] for name in names)
+                slices[_NUMERIC_FIELD_INDEX[element]] = slice(start, len(numbers))
+        fixed = [i for i in range(len(markup)) if i not in by_piece]
+        quoted = pieces[1::2]
+        self.piece_count = len(pieces)
+        self.fixed = _tuple_getter(fixed)
+        self.fixed_values = self.fixed(markup)
+        self.literal_quoted = _tuple_getter(literal_quoted)
+        self.literal_quoted_values = self.literal_quoted(quoted)
+        self.variable = tuple(variable)
+        self.numbers = _tuple_getter(numbers)
         self.slices = tuple(slices)
-        self.ipoc_group = ipoc_group
-        self.delay_group = delay_group
-        self.user_groups = tuple(user_groups)
+        self.delay_index = delay_index
+        self.user_attr = _tuple_getter(user_attr)
+        self.user_plan = tuple((element, tuple(attrs)) for element, attrs in user_plan.items())
+        self.type_name = frame.type_name
 
-    def frame(self, match: re.Match[str]) -> RobotFrame | None:
-        """The frame for a full match, or None when a value needs the generic path's verdict."""
-        # Numeric elements carry 6 attributes each, so group(*ids) always returns a tuple;
-        # _FINITE_NUMBER guarantees finite floats.
-        numbers = tuple(map(float, match.group(*self.number_groups))) if self.number_groups else ()
-        ipoc_text = match.group(self.ipoc_group)
+    def frame(self, text: str) -> RobotFrame | None:
+        """The frame for `text` if it fits this skeleton, else None (use the generic path)."""
+        pieces = text.split('"')
+        if len(pieces) != self.piece_count:
+            return None
+        markup = pieces[0::2]
+        quoted = pieces[1::2]
+        if (self.fixed(markup) != self.fixed_values
+                or self.literal_quoted(quoted) != self.literal_quoted_values):
+            return None
+        ipoc_text = ""
+        user_texts: dict[str, str] | None = None
+        for piece, sub_markup, literal, literal_values, slots in self.variable:
+            cut = _TEXT_SPLIT.split(markup[piece])
+            if cut[0::2] != sub_markup:
+                return None
+            texts = cut[1::2]
+            if literal(texts) != literal_values:
+                return None
+            for text_index, kind, element in slots:
+                if kind == "ipoc":
+                    ipoc_text = texts[text_index]
+                else:
+                    if user_texts is None:
+                        user_texts = {}
+                    user_texts[element] = texts[text_index]
+        if _UNSIGNED_RE.fullmatch(ipoc_text) is None:
+            return None
+        number_texts = self.numbers(quoted)
+        if number_texts and _FINITE_LIST.fullmatch('"'.join(number_texts)) is None:
+            return None
+        delay = None
+        if self.delay_index is not None:
+            delay_text = quoted[self.delay_index]
+            if _UNSIGNED_RE.fullmatch(delay_text) is None:
+                return None
+            delay = int(delay_text)
+        user: Mapping[str, UserElement] = _NO_USER
+        if self.user_plan:
+            attr_values = self.user_attr(quoted)
+            if _DQ_LIST.fullmatch('"'.join(attr_values)) is None or (
+                user_texts is not None
+                and _TEXT_LIST.fullmatch('"'.join(user_texts.values())) is None
+            ):
+                return None
+            user = {
+                element: UserElement(
+                    {name: attr_values[i] for name, i in attrs},
+                    None if user_texts is None else user_texts.get(element),
+                )
+                for element, attrs in self.user_plan
+            }
         ipoc = int(ipoc_text)
         if ipoc > UINT64_MAX:
             return None
-        fields: list[tuple[float, ...] | None] = [None] * 5
-        for index, span in self.slices:
-            fields[index] = numbers[span]
-        delay = None if self.delay_group is None else int(match.group(self.delay_group))
-        user: Mapping[str, UserElement] = _NO_USER
-        if self.user_groups:
-            user = {
-                name: UserElement(
-                    {attr: match.group(g) for attr, g in attr_groups},
-                    None if text_group is None else match.group(text_group),
-                )
-                for name, attr_groups, text_group in self.user_groups
-            }
-        return RobotFrame(self.type_name, ipoc, ipoc_text, fields[0], fields[1], fields[2],
-                          fields[3], fields[4], delay, user)
+        numbers = tuple(map(float, number_texts))
+        rist, rsol, aipos, aspos, eipos = self.slices
+        return RobotFrame(
+            self.type_name, ipoc, ipoc_text,
+            None if rist is None else numbers[rist],
+            None if rsol is None else numbers[rsol],
+            None if aipos is None else numbers[aipos],
+            None if aspos is None else numbers[aspos],
+            None if eipos is None else numbers[eipos],
+            delay, user,
+        )
 
 
 class RobParser:
     """Strict `<Rob>` parser that learns the layout the controller sends.
 
-    The first datagram of a layout goes through the general strict scanner; once accepted,
-    a full-datagram regex for that exact layout is compiled (at most `max_layouts`, and at
-    most twice that many attempts, so hostile traffic cannot make it compile without bound)
-    and serves later datagrams in one match. Call :meth:`prepare` with a sample datagram at
-    start-up to pay the compile cost off the reply path.
+    A datagram of a new layout goes through the general strict scanner; once accepted, its
+    skeleton is remembered (at most `max_layouts`, at most twice that many attempts, so
+    hostile traffic cannot grow it) and later datagrams of that layout are checked against
+    it in one split plus a few matches. Learning costs tens of microseconds and compiles
+    nothing. :meth:`prepare` learns from a sample datagram at start-up.
     """
 
     def __init__(
@@ -673,11 +787,9 @@ class RobParser:
         """Parse one `<Rob>` datagram (see :func:`parse_rob`)."""
         text = _checked_text(datagram, self.max_bytes)
         for layout in self._layouts:
-            match = layout.regex.fullmatch(text)
-            if match is not None:
-                frame = layout.frame(match)
-                if frame is not None:
-                    return frame
+            frame = layout.frame(text)
+            if frame is not None:
+                return frame
         frame = _parse_rob_generic(text, self.reject_unknown_elements, self.max_elements)
         if (
             self.learn
@@ -689,22 +801,21 @@ class RobParser:
         return frame
 
     def prepare(self, datagram: bytes | bytearray) -> RobotFrame | EmptyRobFrame:
-        """Parse a representative datagram now so its layout is compiled before the loop."""
+        """Parse a representative datagram now so its layout is known before the loop."""
         return self.parse(datagram)
 
     @property
     def learned_layouts(self) -> int:
-        """How many layouts have a compiled fast path."""
+        """How many layouts have a fast path."""
         return len(self._layouts)
 
     def _learn(self, text: str, frame: RobotFrame) -> None:
         self._learn_attempts += 1
         try:
             layout = _LearnedLayout(text, frame)
-        except (ValueError, re.error):
+        except _NotLearnable:
             return
-        match = layout.regex.fullmatch(text)
-        if match is not None and layout.frame(match) == frame:
+        if layout.frame(text) == frame:
             self._layouts.append(layout)
 
 

@@ -534,3 +534,31 @@ def test_every_single_byte_substitution_of_a_reply() -> None:
             datagram = EXAMPLE_SEN[:i] + bytes([b]) + EXAMPLE_SEN[i + 1:]
             _only_typed_outcomes(
                 lambda d: parse_sen(d, "ImFree", "AKorr", text_elements=TEXT_TYPES), datagram)
+
+
+_NASTY_VALUES = ["", " ", "1<2", "1>2", "<", ">", "&amp;", "1&2", "\x00", "\t1", "1'2", "'",
+                 "nan", "1e999", "-0", "+7", "007", "1.5e-3", "18446744073709551616",
+                 "18446744073709551615", "\u0661", "a b", "1/2", "/>", "</IPOC>", "<x/>",
+                 '"', '1"2', "></Rob><Rob>", "=", "\r\n"]
+
+
+@pytest.mark.parametrize("base", [EXAMPLE_ROB, USER_ROB])
+def test_every_value_slot_with_nasty_values(base: bytes) -> None:
+    """Each attribute value and each element text replaced by hostile strings: the learned
+    fast path and the generic scanner agree (same frame or same typed reason)."""
+    import re as _re
+    text = base.decode()
+    spans = [m.span(1) for m in _re.finditer(r'"([^"]*)"', text)]
+    spans += [m.span(1) for m in _re.finditer(r">([^<]*)<", text)]
+    cold = RobParser(learn=False)
+    warm = _warm_parsers[base]
+    for start, end in spans:
+        for value in _NASTY_VALUES:
+            datagram = (text[:start] + value + text[end:]).encode()
+            outcomes = []
+            for parser in (cold, warm):
+                try:
+                    outcomes.append(parser.parse(datagram))
+                except RsiRejected as rejected:
+                    outcomes.append(rejected.reason)
+            assert outcomes[0] == outcomes[1], datagram
