@@ -1,8 +1,8 @@
 """Cost per packet of the RSI codec against ElementTree / pyexpat baselines.
 
 `python -m bench.bench_rsi [--iterations N] [--out FILE]`. Every call is timed on its own
-(perf_counter_ns) so p50/p99 are per packet; the timer's own cost is measured and reported
-(not subtracted). GC is disabled inside the timed loops, as the loop process will freeze it.
+(perf_counter_ns) so p50/p99 are per packet; cases of one group run in alternating blocks
+so machine load hits them alike; the timer's own cost is reported (not subtracted). GC is disabled inside the timed loops, as the loop process will freeze it.
 Writes JSON to bench/results/rsi.json.
 """
 
@@ -127,19 +127,31 @@ def etree_build(correction, ipoc_text: str) -> bytes:
 
 def time_calls(function: Callable[[], object], iterations: int) -> np.ndarray:
     """Per-call durations in microseconds."""
-    for _ in range(min(1000, iterations)):
-        function()
-    samples = np.empty(iterations, dtype=np.int64)
+    return time_interleaved({"f": function}, iterations)["f"]
+
+
+def time_interleaved(cases: dict[str, Callable[[], object]], iterations: int,
+                     block: int = 250) -> dict[str, np.ndarray]:
+    """Per-call durations (us) of several cases, measured in alternating blocks so that
+    load changes on a shared machine hit every case alike."""
+    for function in cases.values():
+        for _ in range(min(500, iterations)):
+            function()
+    samples = {name: np.empty(iterations, dtype=np.int64) for name in cases}
     clock = time.perf_counter_ns
     gc.disable()
     try:
-        for index in range(iterations):
-            start = clock()
-            function()
-            samples[index] = clock() - start
+        for first in range(0, iterations, block):
+            last = min(iterations, first + block)
+            for name, function in cases.items():
+                out = samples[name]
+                for index in range(first, last):
+                    start = clock()
+                    function()
+                    out[index] = clock() - start
     finally:
         gc.enable()
-    return samples / 1000.0
+    return {name: values / 1000.0 for name, values in samples.items()}
 
 
 def summarize(name: str, size_bytes: int, samples_us: np.ndarray) -> dict:
@@ -174,11 +186,13 @@ def main(argv: list[str] | None = None) -> int:
         cases = {
             f"parse_rob[{label}] (learned layout)": lambda p=packet: fast.parse(p),
             f"parse_rob[{label}] (generic scanner)": lambda p=packet: generic.parse(p),
+            f"parse_rob[{label}] (first datagram: generic + learning)":
+                lambda p=packet: RobParser().parse(p),
             f"baseline ElementTree[{label}]": lambda p=packet: etree_parse(p),
             f"baseline pyexpat handlers[{label}]": lambda p=packet: expat_parse(p),
         }
-        for name, function in cases.items():
-            rows.append(summarize(name, len(packet), time_calls(function, args.iterations)))
+        for name, samples in time_interleaved(cases, args.iterations).items():
+            rows.append(summarize(name, len(packet), samples))
 
     # Worst case the caps allow: DEFAULT_MAX_ELEMENTS user elements with long attribute
     # values up to the 4 KiB size cap (accepted, so the whole generic path runs).
@@ -205,8 +219,8 @@ def main(argv: list[str] | None = None) -> int:
                                                                     settled=True),
         "baseline ElementTree build": lambda: etree_build(correction_list, "4208155123"),
     }
-    for name, function in build_cases.items():
-        rows.append(summarize(name, len(reply), time_calls(function, args.iterations)))
+    for name, samples in time_interleaved(build_cases, args.iterations).items():
+        rows.append(summarize(name, len(reply), samples))
     rows.append(summarize("timer overhead (empty call)", 0, time_calls(lambda: None,
                                                                         args.iterations)))
 
