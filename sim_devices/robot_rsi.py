@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import enum
 import math
+import signal
 import socket
 import sys
 import threading
@@ -662,6 +663,16 @@ def run(args: argparse.Namespace) -> int:
     except (EthernetConfigError, ValueError, OSError) as error:
         print(f"emulate robot: {error}", file=sys.stderr)
         return 2
+    previous_handlers = _stop_on_signals()
+    try:
+        return _run_controller(controller, settings, args)
+    finally:
+        for number, handler in previous_handlers.items():
+            signal.signal(number, handler)
+
+
+def _run_controller(controller: "EmulatedRobotController", settings: RobotRsiSettings,
+                    args: argparse.Namespace) -> int:
     with controller:
         print(f"emulated controller {controller.local_address[0]}:{controller.local_address[1]}"
               f" -> gateway {controller.gateway_address[0]}:{controller.gateway_address[1]}, "
@@ -675,6 +686,18 @@ def run(args: argparse.Namespace) -> int:
         print(stats.summary(), flush=True)
     clean = stats.stop_reason in (StopReason.CYCLE_LIMIT, StopReason.USER, StopReason.SENSOR_STOP)
     return 0 if clean and stats.late == 0 and stats.faulty == 0 else 1
+
+
+def _stop_on_signals() -> dict[int, object]:
+    """Make Ctrl-C and SIGTERM end the run with a summary (a background job inherits SIGINT
+    ignored, and orchestration scripts send TERM). Returns the handlers to restore."""
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+
+    def interrupt(_signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    return {number: signal.signal(number, interrupt) for number in (signal.SIGINT, signal.SIGTERM)}
 
 
 def main(argv: list[str] | None = None) -> int:

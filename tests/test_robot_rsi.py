@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 import math
+import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -435,3 +438,38 @@ def test_cli_reports_faults_in_its_exit_code(capsys) -> None:
 def test_cli_bad_config_path(tmp_path, capsys) -> None:
     code = run(_cli_args("--ethernet-config", str(tmp_path / "nope.xml"), "--cycles", "1"))
     assert code == 2 and "cannot read" in capsys.readouterr().err
+
+
+def test_cli_restores_signal_handlers(capsys) -> None:
+    before = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
+    responder = Responder(DEPLOY_CONFIG, reply_with(ZERO))
+    try:
+        run(_cli_args("--ethernet-config", str(REPO / "deploy/krl/RSI_EthernetConfig.xml"),
+                      "--gateway", f"127.0.0.1:{responder.port}", "--lockstep", "--cycles", "2"))
+    finally:
+        responder.close()
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
+def test_cli_process_stops_cleanly_on_sigterm() -> None:
+    responder = Responder(DEPLOY_CONFIG, reply_with(ZERO))
+    process = subprocess.Popen(
+        [sys.executable, "-m", "sim_devices.robot_rsi", "--ethernet-config",
+         str(REPO / "deploy/krl/RSI_EthernetConfig.xml"), "--gateway",
+         f"127.0.0.1:{responder.port}", "--lockstep"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        deadline = time.monotonic() + 30.0
+        while len(responder.frames) < 20 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert len(responder.frames) >= 20
+        process.send_signal(signal.SIGTERM)
+        out, err = process.communicate(timeout=10)
+    finally:
+        if process.poll() is None:
+            process.kill()
+        responder.close()
+    assert "stopped by user" in out, err
+    assert "late=0 faulty=0" in out
+    assert process.returncode == 0
