@@ -68,6 +68,15 @@ def full_packet() -> bytes:
     )
 
 
+def deploy_packet() -> bytes:
+    """What a controller loading deploy/krl/RSI_EthernetConfig.xml sends (about 440 B)."""
+    pose = (1765.123456, -12.345678, 1784.5, 0.123456, 89.987654, -0.5)
+    axes = (0.012345, -90.123456, 90.234567, -0.345678, 0.456789, 12.567891)
+    layout = RobLayout(elements=("RIst", "RSol", "AIPos", "ASPos", "Delay"), decimals=6)
+    return RobBuilder(layout).build(4208155123, rist_mm_deg=pose, rsol_mm_deg=pose,
+                                    aipos_deg=axes, aspos_deg=axes, delay_count=0)
+
+
 def etree_parse(datagram: bytes) -> tuple:
     """Baseline: the DOM route most drivers take, doing the same extraction work."""
     root = ElementTree.fromstring(datagram)
@@ -173,7 +182,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
 
-    packets = {"reference_249B": REFERENCE_PACKET, "full_700B": full_packet()}
+    packets = {"reference_249B": REFERENCE_PACKET, "deploy_config_444B": deploy_packet(),
+               "full_700B": full_packet()}
     expat_parse = make_expat_parse()
     rows = []
     for label, packet in packets.items():
