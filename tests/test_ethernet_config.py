@@ -200,3 +200,23 @@ def test_def_tech_is_not_invented() -> None:
     assert config.rob_element_names() == ("Tech",)
     with pytest.raises(EthernetConfigError, match="not emulated"):
         config.rob_layout()
+
+
+def test_other_receive_text_channels_become_sen_text_elements() -> None:
+    receive = (
+        "".join(f'<ELEMENT TAG="AKorr.A{i}" TYPE="DOUBLE" INDX="{i}" HOLDON="1"/>'
+                for i in range(1, 7))
+        + '<ELEMENT TAG="DEF_EStr" TYPE="STRING" INDX="INTERNAL"/>'
+        + '<ELEMENT TAG="DiO" TYPE="LONG" INDX="19" HOLDON="1"/>'
+        + '<ELEMENT TAG="Settled" TYPE="BOOL" INDX="20" HOLDON="0"/>'
+    )
+    config = parse_ethernet_config(config_xml(receive))
+    assert config.receive_text_types() == {
+        "EStr": RsiDataType.STRING, "DiO": RsiDataType.LONG, "Settled": RsiDataType.BOOL}
+    layout = config.sen_layout()
+    assert layout.stop_tag is None and layout.settled_tag == "Settled"
+    assert layout.text_elements == (TextElementSpec("DiO", RsiDataType.LONG),)
+    datagram = SenBuilder(layout).build([0.0] * 6, "3", settled=True, text_values=(125,))
+    assert datagram.endswith(b"<Settled>1</Settled><DiO>125</DiO><IPOC>3</IPOC></Sen>")
+    reply = parse_sen(datagram, "ImFree", text_elements=config.receive_text_types())
+    assert reply.text_values == {"Settled": True, "DiO": 125}
