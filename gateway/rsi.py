@@ -229,8 +229,10 @@ def _snippet(text: str, pos: int) -> str:
     return repr(text[max(0, pos - 10) : pos + 30])
 
 
-def _checked_text(datagram: bytes | bytearray, max_bytes: int) -> str:
+def _checked_text(datagram: bytes | bytearray | memoryview, max_bytes: int) -> str:
     """Size and character-set gate; returns the datagram as str."""
+    if isinstance(datagram, memoryview):  # e.g. a slice of a recv_into buffer
+        datagram = datagram.tobytes()
     if not isinstance(datagram, (bytes, bytearray)):
         raise RsiRejected(
             RejectReason.MALFORMED, f"datagram must be bytes, got {type(datagram).__name__}"

@@ -251,6 +251,13 @@ def test_learning_is_bounded() -> None:
     assert parser.learned_layouts == 2
 
 
+def test_accepts_bytearray_and_memoryview() -> None:
+    buffer = bytearray(4096)
+    buffer[: len(EXAMPLE_ROB)] = EXAMPLE_ROB
+    view = memoryview(buffer)[: len(EXAMPLE_ROB)]
+    assert parse_rob(view) == parse_rob(bytes(view)) == parse_rob(bytearray(EXAMPLE_ROB))
+
+
 def test_rejects_non_bytes_input() -> None:
     with pytest.raises(RsiRejected) as info:
         parse_rob("<Rob/>")  # type: ignore[arg-type]
