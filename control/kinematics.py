@@ -1,0 +1,683 @@
+"""Serial-robot kinematics on Pinocchio: FK, position Jacobian, damped least-squares IK.
+
+Units at the API: joint angles in degrees, lengths in millimetres, Jacobians in mm per
+degree in base axes. Pinocchio works in SI internally (metres, radians).
+
+A robot is described by a `RobotDescription` (a joint table in URDF style: origin xyz/rpy
+in the parent joint frame at q = 0, axis, limits, zero offset; plus the flange and a
+tool/measurement-point offset). Builders:
+
+- `kr210_r2700_extra()`                 the nominal KUKA KR210 R2700 extra (ROS-I URDF data)
+- `description_from_dh(rows, ...)`      standard DH (optional Hayati beta) or modified DH (Craig)
+- `description_from_urdf(xml_text)`     a URDF chain; `load_urdf_description(path)` reads a file
+- `perturbed_description(nominal, errors)`  the "true" robot of the digital twin
+
+`Robot(description)` builds the Pinocchio model. Conventions:
+- fk(q) evaluates the model at joint angles q + zero_offset_deg (a zero offset is where the
+  joint really is when the controller believes it is at 0).
+- "flange" is tool0 of the URDF (z out of the flange); "tool" is flange * tool offset.
+- A Robot owns one pinocchio.Data: do not share one Robot between threads.
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal, Sequence
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+
+from control.rotations import abc_to_matrix, matrix_to_rpy, rotation_angle_deg, rot_x, rot_y, rot_z, rpy_to_matrix
+
+_MM_PER_M = 1000.0
+_DEG_PER_RAD = 180.0 / math.pi
+
+
+@dataclass(frozen=True)
+class JointSpec:
+    """One revolute joint, URDF style.
+
+    origin_xyz_mm / origin_rpy_deg: joint frame in the parent joint frame at q = 0.
+    axis: rotation axis in the joint frame (normalised by the builder).
+    zero_offset_deg: true joint angle minus commanded angle (0 for a nominal robot).
+    """
+
+    name: str
+    origin_xyz_mm: tuple[float, float, float]
+    axis: tuple[float, float, float]
+    lower_deg: float
+    upper_deg: float
+    origin_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    max_speed_deg_s: float = math.inf
+    zero_offset_deg: float = 0.0
+
+
+@dataclass(frozen=True)
+class Placement:
+    """A fixed frame offset: translation (mm) and URDF rpy rotation (deg)."""
+
+    xyz_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def matrix(self) -> NDArray[np.float64]:
+        """4x4 homogeneous transform in mm."""
+        t = np.eye(4)
+        t[:3, :3] = rpy_to_matrix(self.rpy_deg)
+        t[:3, 3] = self.xyz_mm
+        return t
+
+    @staticmethod
+    def from_matrix(transform: ArrayLike) -> "Placement":
+        """Placement from a 4x4 homogeneous transform in mm."""
+        t = np.asarray(transform, dtype=float)
+        return Placement(_tuple3(t[:3, 3]), _tuple3(matrix_to_rpy(t[:3, :3])))
+
+
+@dataclass(frozen=True)
+class RobotDescription:
+    """Joint table + flange (in the last joint frame) + tool (in the flange frame)."""
+
+    joints: tuple[JointSpec, ...]
+    flange: Placement = Placement()
+    tool: Placement = Placement()
+    name: str = "robot"
+
+    def with_tool(self, tool: Placement) -> "RobotDescription":
+        """Same robot with another tool / measurement-point offset."""
+        return replace(self, tool=tool)
+
+    @property
+    def lower_deg(self) -> NDArray[np.float64]:
+        return np.array([j.lower_deg for j in self.joints])
+
+    @property
+    def upper_deg(self) -> NDArray[np.float64]:
+        return np.array([j.upper_deg for j in self.joints])
+
+    @property
+    def zero_offset_deg(self) -> NDArray[np.float64]:
+        return np.array([j.zero_offset_deg for j in self.joints])
+
+
+# --------------------------------------------------------------------------------------
+# KR210 R2700 extra
+# --------------------------------------------------------------------------------------
+
+#: HOME of KUKA robots, deg.
+KR210_HOME_DEG = (0.0, -90.0, 90.0, 0.0, 0.0, 0.0)
+
+
+def kr210_r2700_extra(tool: Placement | None = None) -> "Robot":
+    """The nominal KUKA KR210 R2700 extra (ROS-Industrial URDF geometry), optional tool."""
+    return Robot(kr210_r2700_extra_description(tool))
+
+
+def kr210_r2700_extra_description(tool: Placement | None = None) -> RobotDescription:
+    """Joint table of the KR210 R2700 extra (kr210.md); flange = tool0 (link 6 rpy 0, 90, 0)."""
+    rows = [
+        ("A1", (0.0, 0.0, 675.0), (0.0, 0.0, -1.0), -185.0, 185.0, 123.0),
+        ("A2", (350.0, 0.0, 0.0), (0.0, 1.0, 0.0), -140.0, -5.0, 115.0),
+        ("A3", (1150.0, 0.0, 0.0), (0.0, 1.0, 0.0), -120.0, 155.0, 112.0),
+        ("A4", (0.0, 0.0, -41.0), (-1.0, 0.0, 0.0), -350.0, 350.0, 179.0),
+        ("A5", (1200.0, 0.0, 0.0), (0.0, 1.0, 0.0), -125.0, 125.0, 172.0),
+        ("A6", (215.0, 0.0, 0.0), (-1.0, 0.0, 0.0), -350.0, 350.0, 219.0),
+    ]
+    joints = tuple(
+        JointSpec(name, xyz, axis, lo, hi, max_speed_deg_s=speed) for name, xyz, axis, lo, hi, speed in rows
+    )
+    return RobotDescription(
+        joints=joints,
+        flange=Placement((0.0, 0.0, 0.0), (0.0, 90.0, 0.0)),
+        tool=tool or Placement(),
+        name="KR210 R2700 extra",
+    )
+
+
+def x_normal_tool(xyz_mm: Sequence[float] = (0.0, 0.0, 0.0)) -> Placement:
+    """Tool frame at xyz_mm (tool0 axes) whose x axis is the flange normal (tool0 z).
+
+    This is the frame in which the experiment's KUKA A, B, C are given (kr210_budget.toml
+    [protocol]: "SMR frame, x = flange normal"); e.g. x_normal_tool((100, 50, 300)).
+    """
+    return Placement(_tuple3(xyz_mm), (0.0, -90.0, 0.0))
+
+
+# --------------------------------------------------------------------------------------
+# DH builders
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DhRow:
+    """One DH row. theta = sign * q + theta_offset_deg.
+
+    convention "dh" (standard, Hayati beta):  Rz(theta) Tz(d) Tx(a) Rx(alpha) Ry(beta)
+    convention "mdh" (Craig modified; a, alpha, beta belong to the previous link):
+                                              Rx(alpha) Ry(beta) Tx(a) Rz(theta) Tz(d)
+    beta is Hayati's rotation for (nearly) parallel consecutive axes; set d = 0 with it.
+    """
+
+    d_mm: float
+    a_mm: float
+    alpha_deg: float
+    theta_offset_deg: float = 0.0
+    beta_deg: float = 0.0
+    sign: float = 1.0
+    lower_deg: float = -180.0
+    upper_deg: float = 180.0
+    name: str = ""
+
+
+def dh_row_matrix(row: DhRow, q_deg: float, convention: Literal["dh", "mdh"] = "dh") -> NDArray[np.float64]:
+    """4x4 transform (mm) of one DH row at joint angle q_deg (a direct formula)."""
+    theta = row.sign * q_deg + row.theta_offset_deg
+    if convention == "dh":
+        return _hom(rot_z(theta)) @ _trans(0, 0, row.d_mm) @ _trans(row.a_mm, 0, 0) @ _hom(rot_x(row.alpha_deg)) @ _hom(
+            rot_y(row.beta_deg)
+        )
+    if convention == "mdh":
+        return _hom(rot_x(row.alpha_deg)) @ _hom(rot_y(row.beta_deg)) @ _trans(row.a_mm, 0, 0) @ _hom(rot_z(theta)) @ _trans(
+            0, 0, row.d_mm
+        )
+    raise ValueError(f"convention must be 'dh' or 'mdh', got {convention!r}")
+
+
+def description_from_dh(
+    rows: Sequence[DhRow],
+    convention: Literal["dh", "mdh"] = "dh",
+    base: Placement = Placement(),
+    flange: Placement = Placement(),
+    tool: Placement = Placement(),
+    name: str = "dh robot",
+) -> RobotDescription:
+    """Joint table from DH rows; flange is an extra offset after the last row's fixed part."""
+    if convention not in ("dh", "mdh"):
+        raise ValueError(f"convention must be 'dh' or 'mdh', got {convention!r}")
+    if not rows:
+        raise ValueError("rows must contain at least one DH row")
+    joints = []
+    pending = base.matrix()  # fixed transform between the previous joint frame and this one
+    for i, row in enumerate(rows):
+        if row.sign not in (1.0, -1.0):
+            raise ValueError(f"rows[{i}].sign must be +1 or -1, got {row.sign}")
+        if convention == "dh":
+            before = _hom(rot_z(row.theta_offset_deg))
+            after = _trans(0, 0, row.d_mm) @ _trans(row.a_mm, 0, 0) @ _hom(rot_x(row.alpha_deg)) @ _hom(rot_y(row.beta_deg))
+        else:
+            before = _hom(rot_x(row.alpha_deg)) @ _hom(rot_y(row.beta_deg)) @ _trans(row.a_mm, 0, 0) @ _hom(
+                rot_z(row.theta_offset_deg)
+            )
+            after = _trans(0, 0, row.d_mm)
+        origin = Placement.from_matrix(pending @ before)
+        joints.append(
+            JointSpec(
+                row.name or f"J{i + 1}",
+                origin.xyz_mm,
+                (0.0, 0.0, row.sign),
+                row.lower_deg,
+                row.upper_deg,
+                origin_rpy_deg=origin.rpy_deg,
+            )
+        )
+        pending = after
+    return RobotDescription(tuple(joints), Placement.from_matrix(pending @ flange.matrix()), tool, name)
+
+
+# --------------------------------------------------------------------------------------
+# URDF
+# --------------------------------------------------------------------------------------
+
+
+def description_from_urdf(
+    urdf_xml: str, tip_link: str = "tool0", tool: Placement = Placement(), name: str | None = None
+) -> RobotDescription:
+    """Joint table of the chain from the URDF's root link to tip_link.
+
+    Revolute/continuous joints become JointSpecs; fixed joints are folded into the next
+    joint origin (or into the flange after the last joint). Prismatic joints are refused.
+    """
+    root = ET.fromstring(urdf_xml)
+    by_child: dict[str, ET.Element] = {}
+    for joint in root.findall("joint"):
+        child = joint.find("child")
+        if child is None:
+            raise ValueError(f"URDF joint {joint.get('name')!r} has no <child>")
+        by_child[child.get("link", "")] = joint
+    chain: list[ET.Element] = []
+    link = tip_link
+    while link in by_child:
+        joint = by_child[link]
+        chain.append(joint)
+        parent = joint.find("parent")
+        link = parent.get("link", "") if parent is not None else ""
+        if len(chain) > 1000:
+            raise ValueError("URDF joint graph has a cycle")
+    if not chain:
+        known = sorted(by_child)
+        raise ValueError(f"tip_link {tip_link!r} is not the child of any URDF joint (children: {known})")
+    chain.reverse()
+    joints: list[JointSpec] = []
+    pending = np.eye(4)
+    for joint in chain:
+        jname = joint.get("name", "")
+        jtype = joint.get("type", "")
+        origin = _urdf_origin(joint)
+        if jtype == "fixed":
+            pending = pending @ origin
+            continue
+        if jtype not in ("revolute", "continuous"):
+            raise ValueError(f"URDF joint {jname!r}: type {jtype!r} not supported (revolute, continuous, fixed)")
+        axis_el = joint.find("axis")
+        axis = _floats(axis_el.get("xyz", "1 0 0") if axis_el is not None else "1 0 0", f"{jname} axis")
+        limit = joint.find("limit")
+        if jtype == "revolute" and limit is not None:
+            lower = math.degrees(float(limit.get("lower", "0")))
+            upper = math.degrees(float(limit.get("upper", "0")))
+        else:
+            lower, upper = -math.inf, math.inf
+        speed = math.degrees(float(limit.get("velocity"))) if limit is not None and limit.get("velocity") else math.inf
+        placement = Placement.from_matrix(pending @ origin)
+        joints.append(
+            JointSpec(jname, placement.xyz_mm, _tuple3(axis), lower, upper, placement.rpy_deg, max_speed_deg_s=speed)
+        )
+        pending = np.eye(4)
+    if not joints:
+        raise ValueError(f"URDF chain to {tip_link!r} has no revolute joint")
+    return RobotDescription(tuple(joints), Placement.from_matrix(pending), tool, name or root.get("name", "urdf robot"))
+
+
+def load_urdf_description(path: str | Path, tip_link: str = "tool0", tool: Placement = Placement()) -> RobotDescription:
+    """Read a URDF file and return its chain to tip_link (see description_from_urdf)."""
+    return description_from_urdf(Path(path).read_text(encoding="utf-8"), tip_link=tip_link, tool=tool)
+
+
+def description_to_urdf(description: RobotDescription, tip_link: str = "tool0") -> str:
+    """URDF text of a description (kinematics only; zero offsets and the tool are not kept)."""
+    lines = [f'<robot name="{description.name}">', '  <link name="base_link"/>']
+    parent = "base_link"
+    for i, joint in enumerate(description.joints, start=1):
+        child = f"link_{i}"
+        lines.append(f'  <link name="{child}"/>')
+        lines.append(f'  <joint name="{joint.name}" type="revolute">')
+        lines.append(f"    <origin xyz=\"{_m(joint.origin_xyz_mm)}\" rpy=\"{_rad(joint.origin_rpy_deg)}\"/>")
+        lines.append(f'    <parent link="{parent}"/>\n    <child link="{child}"/>')
+        lines.append("    <axis xyz=\"{} {} {}\"/>".format(*(repr(float(v)) for v in joint.axis)))
+        speed = joint.max_speed_deg_s if math.isfinite(joint.max_speed_deg_s) else 1000.0
+        lines.append(
+            f'    <limit lower="{math.radians(joint.lower_deg)!r}" upper="{math.radians(joint.upper_deg)!r}" '
+            f'effort="0" velocity="{math.radians(speed)!r}"/>'
+        )
+        lines.append("  </joint>")
+        parent = child
+    lines.append(f'  <link name="{tip_link}"/>')
+    lines.append(f'  <joint name="{parent}-{tip_link}" type="fixed">')
+    lines.append(f"    <origin xyz=\"{_m(description.flange.xyz_mm)}\" rpy=\"{_rad(description.flange.rpy_deg)}\"/>")
+    lines.append(f'    <parent link="{parent}"/>\n    <child link="{tip_link}"/>\n  </joint>')
+    lines.append("</robot>")
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------------------
+# Perturbed ("true") robot
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GeometryErrors:
+    """Errors of a real robot against its nominal description (joint order as the table).
+
+    origin_translation_mm[i]: added to joint i's origin, in its parent frame (x, y, z).
+    origin_rotation_deg[i]: small rotation (rpy) applied to joint i's frame in the parent
+        frame (axis misalignment; it also tilts everything downstream).
+    zero_offset_deg[i]: added to joint i's zero offset.
+    tool_translation_mm / tool_rotation_deg: tool (measurement point) error in the flange
+        frame, applied after the nominal tool.
+    """
+
+    origin_translation_mm: NDArray[np.float64]
+    origin_rotation_deg: NDArray[np.float64]
+    zero_offset_deg: NDArray[np.float64]
+    tool_translation_mm: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    tool_rotation_deg: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+
+    @staticmethod
+    def zeros(n_joints: int = 6) -> "GeometryErrors":
+        """No error."""
+        return GeometryErrors(np.zeros((n_joints, 3)), np.zeros((n_joints, 3)), np.zeros(n_joints))
+
+
+def draw_geometry_errors(
+    rng: np.random.Generator,
+    trans_sigma_mm: ArrayLike,
+    rot_sigma_deg: ArrayLike,
+    zero_sigma_deg: ArrayLike,
+    tool_sigma_mm: float = 0.0,
+) -> GeometryErrors:
+    """Zero-mean normal draw of GeometryErrors (per-joint sigmas, each axis independent)."""
+    trans = np.asarray(trans_sigma_mm, dtype=float).reshape(-1)
+    rot = np.asarray(rot_sigma_deg, dtype=float).reshape(-1)
+    zero = np.asarray(zero_sigma_deg, dtype=float).reshape(-1)
+    n = trans.size
+    if rot.size != n or zero.size != n:
+        raise ValueError(f"sigma lengths differ: trans {trans.size}, rot {rot.size}, zero {zero.size}")
+    return GeometryErrors(
+        origin_translation_mm=rng.normal(size=(n, 3)) * trans[:, None],
+        origin_rotation_deg=rng.normal(size=(n, 3)) * rot[:, None],
+        zero_offset_deg=rng.normal(size=n) * zero,
+        tool_translation_mm=rng.normal(size=3) * tool_sigma_mm,
+        tool_rotation_deg=np.zeros(3),
+    )
+
+
+def perturbed_description(nominal: RobotDescription, errors: GeometryErrors) -> RobotDescription:
+    """The "true" robot: nominal description with GeometryErrors applied (pure function)."""
+    n = len(nominal.joints)
+    trans = np.asarray(errors.origin_translation_mm, dtype=float)
+    rot = np.asarray(errors.origin_rotation_deg, dtype=float)
+    zero = np.asarray(errors.zero_offset_deg, dtype=float).reshape(-1)
+    for label, arr, shape in (("origin_translation_mm", trans, (n, 3)), ("origin_rotation_deg", rot, (n, 3)), ("zero_offset_deg", zero, (n,))):
+        if arr.shape != shape:
+            raise ValueError(f"GeometryErrors.{label} must have shape {shape}, got {arr.shape}")
+    joints = []
+    for i, joint in enumerate(nominal.joints):
+        rotation = rpy_to_matrix(rot[i]) @ rpy_to_matrix(joint.origin_rpy_deg)
+        joints.append(
+            replace(
+                joint,
+                origin_xyz_mm=_tuple3(np.asarray(joint.origin_xyz_mm) + trans[i]),
+                origin_rpy_deg=_tuple3(matrix_to_rpy(rotation)),
+                zero_offset_deg=joint.zero_offset_deg + float(zero[i]),
+            )
+        )
+    tool_error = Placement(_tuple3(errors.tool_translation_mm), _tuple3(errors.tool_rotation_deg))
+    tool = Placement.from_matrix(nominal.tool.matrix() @ tool_error.matrix())
+    return replace(nominal, joints=tuple(joints), tool=tool, name=nominal.name + " (perturbed)")
+
+
+# --------------------------------------------------------------------------------------
+# Robot
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class IkResult:
+    """Outcome of Robot.ik. q_deg is the last iterate; trust it only if success is True.
+
+    reason: "converged", "joint_limits" (the pose needs a joint beyond its limit from this
+    seed), "no_convergence" or "bad_input".
+    """
+
+    success: bool
+    q_deg: NDArray[np.float64]
+    reason: str
+    iterations: int
+    position_error_mm: float
+    rotation_error_deg: float
+
+
+class Robot:
+    """Pinocchio model of a RobotDescription with FK, Jacobians and IK in deg / mm."""
+
+    def __init__(self, description: RobotDescription) -> None:
+        self.description = description
+        self.n_joints = len(description.joints)
+        model = pin.Model()
+        model.name = description.name
+        parent = 0
+        for joint in description.joints:
+            axis = np.asarray(joint.axis, dtype=float)
+            norm = float(np.linalg.norm(axis))
+            if not norm > 0 or not np.all(np.isfinite(axis)):
+                raise ValueError(f"joint {joint.name!r}: axis {joint.axis} is not a valid direction")
+            if not joint.lower_deg <= joint.upper_deg:
+                raise ValueError(f"joint {joint.name!r}: lower_deg {joint.lower_deg} > upper_deg {joint.upper_deg}")
+            placement = pin.SE3(rpy_to_matrix(joint.origin_rpy_deg), np.asarray(joint.origin_xyz_mm) / _MM_PER_M)
+            speed = joint.max_speed_deg_s if math.isfinite(joint.max_speed_deg_s) else 1e6
+            lims = [math.radians(v) if math.isfinite(v) else math.copysign(1e6, v) for v in (joint.lower_deg, joint.upper_deg)]
+            parent = model.addJoint(
+                parent,
+                pin.JointModelRevoluteUnaligned(axis / norm),
+                placement,
+                joint.name,
+                np.array([1e6]),
+                np.array([math.radians(speed)]),
+                np.array([lims[0]]),
+                np.array([lims[1]]),
+            )
+        flange_se3 = _se3(description.flange)
+        self._flange_id = model.addFrame(pin.Frame("flange", parent, flange_se3, pin.FrameType.OP_FRAME))
+        self._tool_id = model.addFrame(
+            pin.Frame("tool", parent, self._flange_id, flange_se3 * _se3(description.tool), pin.FrameType.OP_FRAME)
+        )
+        self.model = model
+        self.data = model.createData()
+        self.lower_deg = description.lower_deg
+        self.upper_deg = description.upper_deg
+        self._zero_rad = np.radians(description.zero_offset_deg)
+        self._jac_scale = _MM_PER_M / _DEG_PER_RAD  # m/rad -> mm/deg
+
+    # -- forward ---------------------------------------------------------------------
+    def _q_rad(self, q_deg: ArrayLike) -> NDArray[np.float64]:
+        q = np.asarray(q_deg, dtype=float).reshape(-1)
+        if q.shape != (self.n_joints,):
+            raise ValueError(f"q_deg must have {self.n_joints} values, got shape {np.shape(q_deg)}")
+        return np.radians(q) + self._zero_rad
+
+    def _frame(self, frame: str) -> int:
+        if frame == "tool":
+            return self._tool_id
+        if frame == "flange":
+            return self._flange_id
+        raise ValueError(f"frame must be 'tool' or 'flange', got {frame!r}")
+
+    def fk(self, q_deg: ArrayLike, frame: str = "tool") -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Position (mm, base axes) and 3x3 rotation of the tool (or flange) frame."""
+        fid = self._frame(frame)
+        pin.forwardKinematics(self.model, self.data, self._q_rad(q_deg))
+        placement = pin.updateFramePlacement(self.model, self.data, fid)
+        return placement.translation * _MM_PER_M, placement.rotation.copy()
+
+    def fk_batch(self, q_deg: ArrayLike, frame: str = "tool") -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """fk for each row of an m x n array: (m x 3 positions mm, m x 3 x 3 rotations)."""
+        qs = _rows(q_deg, self.n_joints)
+        positions = np.empty((qs.shape[0], 3))
+        rotations = np.empty((qs.shape[0], 3, 3))
+        for k, q in enumerate(qs):
+            positions[k], rotations[k] = self.fk(q, frame)
+        return positions, rotations
+
+    def position_jacobian(self, q_deg: ArrayLike, frame: str = "tool") -> NDArray[np.float64]:
+        """3 x n Jacobian of the frame position, mm per deg, base axes."""
+        jac = pin.computeFrameJacobian(
+            self.model, self.data, self._q_rad(q_deg), self._frame(frame), pin.LOCAL_WORLD_ALIGNED
+        )
+        return jac[:3] * self._jac_scale
+
+    def position_jacobian_batch(self, q_deg: ArrayLike, frame: str = "tool") -> NDArray[np.float64]:
+        """position_jacobian for each row: m x 3 x n."""
+        qs = _rows(q_deg, self.n_joints)
+        return np.stack([self.position_jacobian(q, frame) for q in qs]) if len(qs) else np.empty((0, 3, self.n_joints))
+
+    def within_limits(self, q_deg: ArrayLike) -> bool:
+        """True if every commanded joint angle is inside its limits (inclusive)."""
+        q = np.asarray(q_deg, dtype=float).reshape(-1)
+        return bool(np.all(q >= self.lower_deg) and np.all(q <= self.upper_deg))
+
+    # -- inverse ---------------------------------------------------------------------
+    def ik(
+        self,
+        position_mm: ArrayLike,
+        rotation: ArrayLike | None = None,
+        q_seed_deg: ArrayLike | None = None,
+        *,
+        abc_deg: ArrayLike | None = None,
+        frame: str = "tool",
+        position_tol_mm: float = 1e-6,
+        rotation_tol_deg: float = 1e-7,
+        max_iterations: int = 100,
+    ) -> IkResult:
+        """Damped least-squares (Levenberg-Marquardt) IK of the frame to a pose.
+
+        Orientation as a 3x3 `rotation` or KUKA `abc_deg`; neither: position only. Iterates
+        stay inside the joint limits (clamped); success only if the final FK is within
+        tolerance, so a failed result never poses as a solution.
+        """
+        target_p = np.asarray(position_mm, dtype=float).reshape(-1)
+        if rotation is not None and abc_deg is not None:
+            raise ValueError("give either rotation or abc_deg, not both")
+        target_r = abc_to_matrix(abc_deg) if abc_deg is not None else (None if rotation is None else np.asarray(rotation, dtype=float))
+        seed = np.array(KR210_HOME_DEG if q_seed_deg is None and self.n_joints == 6 else (q_seed_deg if q_seed_deg is not None else np.zeros(self.n_joints)), dtype=float).reshape(-1)
+        if target_p.shape != (3,) or not np.all(np.isfinite(target_p)):
+            return IkResult(False, seed, f"bad_input: position_mm must be 3 finite numbers, got {position_mm!r}", 0, math.inf, math.inf)
+        if target_r is not None and (target_r.shape != (3, 3) or not np.all(np.isfinite(target_r))):
+            return IkResult(False, seed, "bad_input: rotation must be a finite 3x3 matrix", 0, math.inf, math.inf)
+        if seed.shape != (self.n_joints,) or not np.all(np.isfinite(seed)):
+            return IkResult(False, seed, f"bad_input: q_seed_deg must be {self.n_joints} finite numbers", 0, math.inf, math.inf)
+        fid = self._frame(frame)
+        lower_rad, upper_rad = np.radians(self.lower_deg), np.radians(self.upper_deg)
+        q = np.clip(np.radians(seed), lower_rad, upper_rad)
+        target_m = target_p / _MM_PER_M
+        n_rows = 3 if target_r is None else 6
+
+        def residual(q_rad: NDArray[np.float64]) -> NDArray[np.float64]:
+            pin.forwardKinematics(self.model, self.data, q_rad + self._zero_rad)
+            placement = pin.updateFramePlacement(self.model, self.data, fid)
+            err = target_m - placement.translation
+            if target_r is None:
+                return err
+            return np.concatenate([err, pin.log3(target_r @ placement.rotation.T)])
+
+        err = residual(q)
+        cost = float(err @ err)
+        damping = 1e-4
+        iterations = 0
+        pos_tol_m = position_tol_mm / _MM_PER_M
+        rot_tol_rad = math.radians(rotation_tol_deg)
+        while iterations < max_iterations:
+            if np.linalg.norm(err[:3]) <= pos_tol_m and (n_rows == 3 or np.linalg.norm(err[3:]) <= rot_tol_rad):
+                break
+            iterations += 1
+            jac = pin.computeFrameJacobian(self.model, self.data, q + self._zero_rad, fid, pin.LOCAL_WORLD_ALIGNED)[:n_rows]
+            improved = False
+            for _ in range(12):
+                step = jac.T @ np.linalg.solve(jac @ jac.T + damping * np.eye(n_rows), err)
+                largest = float(np.max(np.abs(step)))
+                if largest > 0.35:  # at most ~20 deg per iteration keeps the linearisation honest
+                    step *= 0.35 / largest
+                q_new = np.clip(q + step, lower_rad, upper_rad)
+                err_new = residual(q_new)
+                cost_new = float(err_new @ err_new)
+                if cost_new < cost:
+                    q, err, cost = q_new, err_new, cost_new
+                    damping = max(damping / 10.0, 1e-12)
+                    improved = True
+                    break
+                damping *= 10.0
+            if not improved:
+                break
+        err = residual(q)
+        pos_err_mm = float(np.linalg.norm(err[:3])) * _MM_PER_M
+        rot_err_deg = 0.0 if n_rows == 3 else float(np.linalg.norm(err[3:])) * _DEG_PER_RAD
+        q_deg = np.degrees(q)
+        ok = pos_err_mm <= position_tol_mm and rot_err_deg <= rotation_tol_deg and self.within_limits(q_deg)
+        if ok:
+            reason = "converged"
+        else:
+            at_limit = np.isclose(q, lower_rad, atol=1e-9) | np.isclose(q, upper_rad, atol=1e-9)
+            reason = "joint_limits" if np.any(at_limit) else "no_convergence"
+            if reason == "joint_limits":
+                names = [self.description.joints[i].name for i in np.flatnonzero(at_limit)]
+                reason += f": {', '.join(names)} at limit"
+        return IkResult(ok, q_deg, reason, iterations, pos_err_mm, rot_err_deg)
+
+
+# --------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------
+
+
+def _hom(rotation: NDArray[np.float64]) -> NDArray[np.float64]:
+    t = np.eye(4)
+    t[:3, :3] = rotation
+    return t
+
+
+def _trans(x: float, y: float, z: float) -> NDArray[np.float64]:
+    t = np.eye(4)
+    t[:3, 3] = (x, y, z)
+    return t
+
+
+def _se3(placement: Placement) -> pin.SE3:
+    return pin.SE3(rpy_to_matrix(placement.rpy_deg), np.asarray(placement.xyz_mm, dtype=float) / _MM_PER_M)
+
+
+def _tuple3(values: ArrayLike) -> tuple[float, float, float]:
+    arr = np.asarray(values, dtype=float).reshape(-1)
+    if arr.shape != (3,):
+        raise ValueError(f"expected 3 values, got {values!r}")
+    return float(arr[0]), float(arr[1]), float(arr[2])
+
+
+def _rows(q_deg: ArrayLike, n: int) -> NDArray[np.float64]:
+    qs = np.asarray(q_deg, dtype=float)
+    if qs.ndim != 2 or qs.shape[1] != n:
+        raise ValueError(f"q_deg must be an m x {n} array, got shape {qs.shape}")
+    return qs
+
+
+def _floats(text: str, what: str) -> NDArray[np.float64]:
+    try:
+        values = np.array([float(v) for v in text.split()])
+    except ValueError as exc:
+        raise ValueError(f"URDF {what}: {text!r} is not a list of numbers") from exc
+    if values.shape != (3,):
+        raise ValueError(f"URDF {what}: expected 3 numbers, got {text!r}")
+    return values
+
+
+def _urdf_origin(joint: ET.Element) -> NDArray[np.float64]:
+    origin = joint.find("origin")
+    name = joint.get("name", "")
+    xyz = _floats(origin.get("xyz", "0 0 0"), f"{name} origin xyz") if origin is not None else np.zeros(3)
+    rpy = _floats(origin.get("rpy", "0 0 0"), f"{name} origin rpy") if origin is not None else np.zeros(3)
+    t = np.eye(4)
+    t[:3, :3] = rpy_to_matrix(np.degrees(rpy))
+    t[:3, 3] = xyz * _MM_PER_M
+    return t
+
+
+def _m(xyz_mm: Sequence[float]) -> str:
+    return " ".join(repr(float(v) / _MM_PER_M) for v in xyz_mm)
+
+
+def _rad(rpy_deg: Sequence[float]) -> str:
+    return " ".join(repr(math.radians(float(v))) for v in rpy_deg)
+
+
+__all__ = [
+    "DhRow",
+    "GeometryErrors",
+    "IkResult",
+    "JointSpec",
+    "KR210_HOME_DEG",
+    "Placement",
+    "Robot",
+    "RobotDescription",
+    "abc_to_matrix",
+    "description_from_dh",
+    "description_from_urdf",
+    "description_to_urdf",
+    "dh_row_matrix",
+    "draw_geometry_errors",
+    "kr210_r2700_extra",
+    "kr210_r2700_extra_description",
+    "load_urdf_description",
+    "perturbed_description",
+    "rotation_angle_deg",
+    "x_normal_tool",
+]
