@@ -1,0 +1,177 @@
+"""The paper's per-joint grating loop: coarse fixed steps, then PD, with settled detection.
+
+Per cycle and per active joint, with e(n) = target - measured (deg):
+    |e(n)| >= fine_threshold_deg:  u(n) = sign(e(n)) * coarse_step_deg          (coarse phase)
+    otherwise:                     u(n) = kp e(n) + kd (e(n) - e(n-1))          (PD phase)
+and |u(n)| is bounded by coarse_step_deg in both phases (large steps make the robot vibrate).
+u(n) is the correction *increment* for this cycle in deg; the gateway adds it to its RSI
+correction (absolute form) or sends it as is (relative form). Inactive joints get 0.
+
+Settled: every active joint within tolerance_deg for settle_cycles consecutive cycles.
+Defaults are the paper's (0.003 deg, 0.01 deg, kp = kd = 0.05, 0.0005 deg); every
+parameter may be a scalar or one value per joint.
+
+State is explicit (`JointLoopState`) and reset by `set_target` (new pose) or `reset`
+(new RSI session). `step` works on plain floats: a few microseconds per call.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+
+@dataclass(frozen=True)
+class JointLoopConfig:
+    """Controller parameters; scalars apply to every joint, sequences give one per joint."""
+
+    coarse_step_deg: float | Sequence[float] = 0.003
+    fine_threshold_deg: float | Sequence[float] = 0.01
+    kp: float | Sequence[float] = 0.05
+    kd: float | Sequence[float] = 0.05
+    tolerance_deg: float | Sequence[float] = 0.0005
+    settle_cycles: int = 10
+
+    @staticmethod
+    def paper_for_cycle(cycle_s: float, paper_cycle_s: float = 0.012, settle_time_s: float = 0.12) -> "JointLoopConfig":
+        """The paper's 12 ms tuning carried to another RSI cycle with the same behaviour in
+        time: coarse speed (0.003 deg / 12 ms = 0.25 deg/s) and integral rate kp / cycle
+        kept, kd (the proportional part of the accumulated correction) unchanged, settle
+        window settle_time_s. At 4 ms the unscaled 0.003 deg step is three times faster and,
+        with tens of ms of servo latency, overshoots the 0.01 deg band (limit cycle)."""
+        if not cycle_s > 0:
+            raise ValueError(f"cycle_s must be > 0, got {cycle_s}")
+        ratio = cycle_s / paper_cycle_s
+        return JointLoopConfig(
+            coarse_step_deg=0.003 * ratio,
+            kp=0.05 * ratio,
+            kd=0.05,
+            settle_cycles=max(1, int(round(settle_time_s / cycle_s))),
+        )
+
+    def per_joint(self, n_joints: int) -> dict[str, list[float]]:
+        """Every per-joint parameter expanded to n_joints floats (validated)."""
+        out: dict[str, list[float]] = {}
+        for name in ("coarse_step_deg", "fine_threshold_deg", "kp", "kd", "tolerance_deg"):
+            values = np.broadcast_to(np.asarray(getattr(self, name), dtype=float), (n_joints,)) if np.ndim(getattr(self, name)) == 0 else np.asarray(getattr(self, name), dtype=float)
+            if values.shape != (n_joints,):
+                raise ValueError(f"JointLoopConfig.{name} must be a scalar or {n_joints} values, got {getattr(self, name)!r}")
+            if not np.all(np.isfinite(values)) or np.any(values < 0):
+                raise ValueError(f"JointLoopConfig.{name} must be finite and >= 0, got {values.tolist()}")
+            out[name] = values.tolist()
+        if any(v <= 0 for v in out["coarse_step_deg"]):
+            raise ValueError(f"JointLoopConfig.coarse_step_deg must be > 0, got {out['coarse_step_deg']}")
+        if self.settle_cycles < 1:
+            raise ValueError(f"JointLoopConfig.settle_cycles must be >= 1, got {self.settle_cycles}")
+        return out
+
+
+@dataclass
+class JointLoopState:
+    """Everything the loop remembers between cycles."""
+
+    target_deg: list[float]
+    active: list[bool]
+    previous_error_deg: list[float | None]
+    fine_phase: list[bool]
+    cycles: int = 0
+    cycles_in_tolerance: int = 0
+    last_error_deg: list[float] = field(default_factory=list)
+
+
+class JointLoop:
+    """Coarse + PD controller for n joints (see module docstring)."""
+
+    def __init__(self, n_joints: int = 6, config: JointLoopConfig = JointLoopConfig()) -> None:
+        if n_joints < 1:
+            raise ValueError(f"n_joints must be >= 1, got {n_joints}")
+        self.n_joints = n_joints
+        self.config = config
+        p = config.per_joint(n_joints)
+        self._step = p["coarse_step_deg"]
+        self._threshold = p["fine_threshold_deg"]
+        self._kp = p["kp"]
+        self._kd = p["kd"]
+        self._tol = p["tolerance_deg"]
+        self._settle_cycles = config.settle_cycles
+        self.state = JointLoopState([0.0] * n_joints, [False] * n_joints, [None] * n_joints, [False] * n_joints)
+
+    def set_target(self, target_deg: ArrayLike, active: Sequence[bool] | Sequence[int] | None = None) -> None:
+        """New targets (deg) for the joints in `active` (mask of n bools, or joint indices;
+        None: all). Clears derivative memory and the settle counter."""
+        target = np.asarray(target_deg, dtype=float).reshape(-1)
+        if target.shape != (self.n_joints,):
+            raise ValueError(f"target_deg must have {self.n_joints} values, got shape {np.shape(target_deg)}")
+        mask = self._mask(active)
+        if not np.all(np.isfinite(target[mask])):
+            raise ValueError(f"target_deg of active joints must be finite, got {target.tolist()}")
+        self.state = JointLoopState(target.tolist(), mask.tolist(), [None] * self.n_joints, [False] * self.n_joints)
+
+    def reset(self) -> None:
+        """Forget everything (new RSI session): no active joint until set_target."""
+        self.state = JointLoopState([0.0] * self.n_joints, [False] * self.n_joints, [None] * self.n_joints, [False] * self.n_joints)
+
+    def _mask(self, active: Sequence[bool] | Sequence[int] | None) -> NDArray[np.bool_]:
+        if active is None:
+            return np.ones(self.n_joints, dtype=bool)
+        arr = np.asarray(active)
+        if arr.dtype == bool:
+            if arr.shape != (self.n_joints,):
+                raise ValueError(f"active mask must have {self.n_joints} values, got {arr.tolist()}")
+            return arr.copy()
+        mask = np.zeros(self.n_joints, dtype=bool)
+        idx = arr.astype(int).reshape(-1)
+        if np.any(idx < 0) or np.any(idx >= self.n_joints):
+            raise ValueError(f"active joint indices must be in 0..{self.n_joints - 1}, got {arr.tolist()}")
+        mask[idx] = True
+        return mask
+
+    def step(self, measured_deg: Sequence[float]) -> list[float]:
+        """One cycle: measured joint angles (deg, n values; inactive ones are ignored) ->
+        correction increments (deg, n floats)."""
+        st = self.state
+        out = [0.0] * self.n_joints
+        all_in_tolerance = True
+        errors = [0.0] * self.n_joints
+        for j in range(self.n_joints):
+            if not st.active[j]:
+                continue
+            measured = float(measured_deg[j])
+            if not math.isfinite(measured):
+                raise ValueError(f"measured_deg[{j}] is {measured} (joint {j} is under grating control)")
+            e = st.target_deg[j] - measured
+            errors[j] = e
+            step = self._step[j]
+            if abs(e) >= self._threshold[j]:
+                u = step if e > 0 else -step
+                st.fine_phase[j] = False
+            else:
+                prev = st.previous_error_deg[j]
+                u = self._kp[j] * e + self._kd[j] * (e - (e if prev is None else prev))
+                st.fine_phase[j] = True
+                if u > step:
+                    u = step
+                elif u < -step:
+                    u = -step
+            st.previous_error_deg[j] = e
+            out[j] = u
+            if abs(e) > self._tol[j]:
+                all_in_tolerance = False
+        st.cycles += 1
+        st.cycles_in_tolerance = st.cycles_in_tolerance + 1 if all_in_tolerance else 0
+        st.last_error_deg = errors
+        return out
+
+    @property
+    def settled(self) -> bool:
+        """Every active joint within tolerance for settle_cycles consecutive cycles."""
+        return self.state.cycles_in_tolerance >= self._settle_cycles
+
+    @property
+    def errors_deg(self) -> NDArray[np.float64]:
+        """Target - measured of the last step (0 for inactive joints)."""
+        return np.array(self.state.last_error_deg or [0.0] * self.n_joints)

@@ -1,0 +1,155 @@
+"""Coarse + PD joint loop: exact per-cycle arithmetic, settled detection, closed loop on a
+plant with dead time, servo lag and backlash at 12 ms and 4 ms."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from control.joint_loop import JointLoop, JointLoopConfig
+from control.joint_plant import JointServoPlant, ServoPlantConfig
+
+
+def test_coarse_phase_uses_fixed_steps_toward_the_target() -> None:
+    loop = JointLoop(3)
+    loop.set_target([1.0, -1.0, 0.5])
+    u = loop.step([0.0, 0.0, 0.49])  # errors 1, -1, 0.01 (>= threshold: still coarse)
+    assert u == [0.003, -0.003, 0.003]
+    assert loop.state.fine_phase == [False, False, False]
+
+
+def test_pd_phase_formula_and_first_step_has_no_derivative_kick() -> None:
+    cfg = JointLoopConfig(kp=[0.05, 0.2, 0.05], kd=[0.05, 0.1, 0.0])
+    loop = JointLoop(3, cfg)
+    loop.set_target([0.0, 0.0, 0.0])
+    e1 = np.array([0.008, -0.004, 0.002])
+    u1 = loop.step(-e1)
+    np.testing.assert_allclose(u1, [0.05 * 0.008, 0.2 * -0.004, 0.05 * 0.002], rtol=1e-15)
+    e2 = np.array([0.006, -0.001, 0.0025])
+    u2 = loop.step(-e2)
+    expected = [0.05 * 0.006 + 0.05 * (0.006 - 0.008), 0.2 * -0.001 + 0.1 * (-0.001 + 0.004), 0.05 * 0.0025]
+    np.testing.assert_allclose(u2, expected, rtol=1e-12)
+    assert loop.state.fine_phase == [True, True, True]
+
+
+def test_pd_output_is_bounded_by_the_coarse_step() -> None:
+    loop = JointLoop(1, JointLoopConfig(kp=1.0, kd=0.0))
+    loop.set_target([0.0])
+    assert loop.step([-0.009]) == [0.003]  # kp e = 0.009 clipped to the coarse step
+    assert loop.step([0.009]) == [-0.003]
+
+
+def test_inactive_joints_get_nothing_and_may_be_nan() -> None:
+    loop = JointLoop(6)
+    loop.set_target([0.1, 0.2, 0.3, 0, 0, 0], active=[0, 2])
+    u = loop.step([0.0, math.nan, 0.0, math.nan, math.nan, math.nan])
+    assert u == [0.003, 0.0, 0.003, 0.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match=r"measured_deg\[2\]"):
+        loop.step([0.0, 0.0, math.nan, 0.0, 0.0, 0.0])
+
+
+def test_settled_needs_n_consecutive_cycles_and_state_resets() -> None:
+    loop = JointLoop(2, JointLoopConfig(settle_cycles=3))
+    loop.set_target([0.0, 0.0])
+    for k in range(2):
+        loop.step([0.0004, -0.0004])
+        assert not loop.settled
+    loop.step([0.0006, 0.0])  # outside 0.0005: counter restarts
+    assert loop.state.cycles_in_tolerance == 0
+    for _ in range(3):
+        loop.step([0.0001, 0.0002])
+    assert loop.settled
+    loop.set_target([0.5, 0.0])
+    assert not loop.settled and loop.state.cycles == 0 and loop.state.previous_error_deg == [None, None]
+    loop.reset()
+    assert loop.step([1.0, 1.0]) == [0.0, 0.0]
+
+
+def test_per_joint_parameters_are_validated() -> None:
+    with pytest.raises(ValueError, match="kp must be a scalar or 6 values"):
+        JointLoop(6, JointLoopConfig(kp=[0.1, 0.2]))
+    with pytest.raises(ValueError, match="coarse_step_deg must be > 0"):
+        JointLoop(2, JointLoopConfig(coarse_step_deg=0.0))
+    with pytest.raises(ValueError, match="target_deg must have 6 values"):
+        JointLoop(6).set_target([0.0, 1.0])
+
+
+def test_paper_for_cycle_keeps_the_speeds_in_time() -> None:
+    cfg = JointLoopConfig.paper_for_cycle(0.004)
+    assert cfg.coarse_step_deg == pytest.approx(0.001)
+    assert cfg.kp == pytest.approx(0.05 / 3)
+    assert cfg.kd == 0.05 and cfg.settle_cycles == 30
+    assert JointLoopConfig.paper_for_cycle(0.012) == JointLoopConfig(settle_cycles=10)
+
+
+def test_plant_dead_time_lag_and_backlash() -> None:
+    plant = JointServoPlant([0.0], ServoPlantConfig(cycle_s=0.004, dead_time_s=0.012, lag_time_constant_s=0.02, backlash_deg=0.0))
+    plant.apply([1.0])
+    for _ in range(3):  # 3 cycles of dead time: the lag sees the step on the 4th cycle
+        assert plant.motor_deg[0] == 0.0
+        plant.apply([0.0])
+    alpha = 1 - math.exp(-0.004 / 0.02)
+    assert plant.motor_deg[0] == pytest.approx(alpha)
+    plant.apply([0.0])
+    assert plant.motor_deg[0] == pytest.approx(1 - (1 - alpha) ** 2)
+
+    play = JointServoPlant([0.0], ServoPlantConfig(dead_time_s=0.0, lag_time_constant_s=0.0, backlash_deg=0.02, initial_flank=-1))
+    play.apply([0.05])
+    assert play.output_deg[0] == pytest.approx(0.05 - 0.01)  # pushed on the lower flank
+    play.apply([-0.015])
+    assert play.output_deg[0] == pytest.approx(0.04)  # inside the play: output stays
+    play.apply([-0.01])
+    assert play.output_deg[0] == pytest.approx(0.025 + 0.01)  # now pulled on the upper flank
+
+
+def run_closed_loop(cycle_s: float, config: JointLoopConfig, max_cycles: int = 3000) -> dict:
+    start = np.array([0.0, -70.0, 100.0, 0.0, 60.0, 0.0])
+    plant = JointServoPlant(
+        start,
+        ServoPlantConfig(
+            cycle_s=cycle_s,
+            dead_time_s=0.024,
+            lag_time_constant_s=0.03,
+            backlash_deg=0.017,  # 1 arcmin
+            output_offset_deg=[0.004, -0.006, 0.003, 0.0, 0.0, 0.0],  # load twist seen by the grating
+        ),
+    )
+    loop = JointLoop(6, config)
+    target = start + [0.12, -0.05, 0.2, 0.0, 0.0, 0.0]
+    loop.set_target(target, active=[0, 1, 2])
+    largest_increment = 0.0
+    settle_cycle = None
+    for n in range(1, max_cycles + 1):
+        u = loop.step(plant.measure())
+        largest_increment = max(largest_increment, max(abs(v) for v in u))
+        plant.apply(u)
+        if settle_cycle is None and loop.settled:
+            settle_cycle = n
+            break
+    final_error = np.abs(target - plant.measure())[:3]
+    return {"settle_cycle": settle_cycle, "largest_increment": largest_increment, "final_error": final_error, "untouched": plant.command_deg[3:] - start[3:]}
+
+
+@pytest.mark.parametrize("cycle_s", [0.012, 0.004])
+def test_closed_loop_settles_on_plant_with_dead_time_lag_and_backlash(cycle_s: float, record_property) -> None:
+    config = JointLoopConfig.paper_for_cycle(cycle_s)
+    result = run_closed_loop(cycle_s, config)
+    assert result["settle_cycle"] is not None, result
+    settle_s = result["settle_cycle"] * cycle_s
+    record_property("settle_time_s", settle_s)
+    print(f"cycle {cycle_s * 1e3:.0f} ms: settled after {result['settle_cycle']} cycles = {settle_s:.2f} s")
+    coarse = 0.003 * cycle_s / 0.012
+    assert result["largest_increment"] <= coarse + 1e-15
+    assert np.all(result["final_error"] < 0.0005)
+    assert np.all(result["untouched"] == 0.0)
+    # A reversal through 1 arcmin of backlash at PD rate dominates: a few seconds, not minutes.
+    assert settle_s < 6.0
+
+
+def test_unscaled_paper_step_at_4ms_limit_cycles() -> None:
+    # 0.003 deg every 4 ms with ~50 ms of servo latency overshoots the 0.01 deg band.
+    result = run_closed_loop(0.004, JointLoopConfig(), max_cycles=1500)
+    assert result["settle_cycle"] is None
+    assert np.max(result["final_error"]) > 0.005
