@@ -1,0 +1,182 @@
+"""Rough grating calibration as the paper does it: counts per degree from 1-degree steps.
+
+Procedure: from any start angle q0 (e.g. inside the HOME range) the joint is moved in N
+steps of step_deg (paper: 60 x 1 deg) and the grating is read at the start and after every
+step (N + 1 readings c_0..c_N). Two estimates of the scale:
+    least squares:   c_i = zero_counts + counts_per_deg * q_i   fitted over all readings
+    mean difference: counts_per_deg = mean(c_{i+1} - c_i) / step_deg   (the paper's average)
+and the reference zero_counts (reading at joint angle 0 deg, from the commanded angles q_i).
+Apply: angle_deg = (counts - zero_counts) / (counts_per_deg (1 + cte dT)), where dT is the
+scale temperature minus the calibration temperature (0 by default: the paper ignores it).
+The arc is treated as a circle on the joint axis, as in the paper; eccentricity and shape
+errors stay in the residuals (smooth in q: the Kriging model absorbs them).
+
+Calibration file (JSON, `save_calibrations` / `load_calibrations`):
+    {"format": "hilgw-grating-calibration", "format_version": 1,
+     "joints": [{"joint": 0, "counts_per_deg": ..., "zero_counts": ..., "method": ...,
+                 "n_steps": 60, "step_deg": 1.0, "residual_rms_deg": ..., "cte_ppm_K": 0.0}, ...]}
+"joint" is 0-based (0 = A1).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Iterable, Literal, Mapping
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FORMAT_NAME = "hilgw-grating-calibration"
+FORMAT_VERSION = 1
+
+Method = Literal["least_squares", "mean_difference"]
+
+
+@dataclass(frozen=True)
+class GratingCalibration:
+    """Counts <-> joint angle for one joint's grating."""
+
+    joint: int
+    counts_per_deg: float
+    zero_counts: float
+    method: str = "least_squares"
+    n_steps: int = 0
+    step_deg: float = 1.0
+    residual_rms_deg: float = 0.0
+    cte_ppm_K: float = 0.0
+
+    def counts_to_deg(self, counts: ArrayLike, delta_temperature_K: float = 0.0) -> NDArray[np.float64] | float:
+        """Joint angle (deg) of a reading; delta_temperature_K = scale temperature minus
+        calibration temperature (expansion about the joint zero)."""
+        scale = self.counts_per_deg * (1.0 + self.cte_ppm_K * 1e-6 * delta_temperature_K)
+        out = (np.asarray(counts, dtype=float) - self.zero_counts) / scale
+        return float(out) if out.ndim == 0 else out
+
+    def deg_to_counts(self, angle_deg: ArrayLike, delta_temperature_K: float = 0.0) -> NDArray[np.float64] | float:
+        """Reading (counts, not rounded) expected at a joint angle: the inverse of counts_to_deg."""
+        scale = self.counts_per_deg * (1.0 + self.cte_ppm_K * 1e-6 * delta_temperature_K)
+        out = self.zero_counts + np.asarray(angle_deg, dtype=float) * scale
+        return float(out) if out.ndim == 0 else out
+
+
+@dataclass(frozen=True)
+class CalibrationReport:
+    """Both estimates and the residuals of the chosen one."""
+
+    calibration: GratingCalibration
+    counts_per_deg_least_squares: float
+    counts_per_deg_mean_difference: float
+    commanded_deg: NDArray[np.float64]
+    residuals_counts: NDArray[np.float64]  # reading - fit, per reading (N + 1)
+    residuals_deg: NDArray[np.float64]  # the same in degrees
+    step_counts_per_deg: NDArray[np.float64]  # (c_{i+1} - c_i) / step, per step (N)
+
+
+def calibrate_grating(
+    readings_counts: ArrayLike,
+    start_deg: float,
+    step_deg: float = 1.0,
+    joint: int = 0,
+    method: Method = "least_squares",
+    cte_ppm_K: float = 0.0,
+) -> CalibrationReport:
+    """Calibrate from N + 1 readings taken at start_deg + i * step_deg (i = 0..N)."""
+    counts = np.asarray(readings_counts, dtype=float).reshape(-1)
+    if counts.size < 2:
+        raise ValueError(f"need at least 2 readings (start + 1 step), got {counts.size}")
+    bad = np.flatnonzero(~np.isfinite(counts))
+    if bad.size:
+        raise ValueError(f"readings_counts[{int(bad[0])}] is {counts[bad[0]]} (readings must be finite)")
+    if not (math.isfinite(step_deg) and step_deg != 0 and math.isfinite(start_deg)):
+        raise ValueError(f"step_deg must be finite and non-zero and start_deg finite, got {step_deg}, {start_deg}")
+    if method not in ("least_squares", "mean_difference"):
+        raise ValueError(f"method must be 'least_squares' or 'mean_difference', got {method!r}")
+    angles = start_deg + step_deg * np.arange(counts.size)
+    steps = np.diff(counts) / step_deg
+    # Least squares line through (angle, counts); centred for numerical accuracy.
+    a_mean, c_mean = angles.mean(), counts.mean()
+    slope_ls = float(np.sum((angles - a_mean) * (counts - c_mean)) / np.sum((angles - a_mean) ** 2))
+    slope_md = float(steps.mean())
+    slope = slope_ls if method == "least_squares" else slope_md
+    if slope == 0 or not math.isfinite(slope):
+        raise ValueError("readings do not change with the joint angle (counts per degree is 0): grating not read?")
+    signs = np.sign(steps)
+    if np.any(signs != np.sign(slope)):
+        first = int(np.flatnonzero(signs != np.sign(slope))[0])
+        raise ValueError(
+            f"readings are not monotonic: readings {first} -> {first + 1} ({counts[first]} -> {counts[first + 1]}) go against the others"
+        )
+    zero = float(np.mean(counts - slope * angles))
+    residuals = counts - (zero + slope * angles)
+    cal = GratingCalibration(
+        joint=int(joint),
+        counts_per_deg=slope,
+        zero_counts=zero,
+        method=method,
+        n_steps=int(counts.size - 1),
+        step_deg=float(step_deg),
+        residual_rms_deg=float(np.sqrt(np.mean((residuals / slope) ** 2))),
+        cte_ppm_K=float(cte_ppm_K),
+    )
+    return CalibrationReport(cal, slope_ls, slope_md, angles, residuals, residuals / slope, steps)
+
+
+def joint_angles_deg(
+    calibrations: Mapping[int, GratingCalibration],
+    counts_by_joint: Mapping[int, float],
+    n_joints: int = 6,
+    delta_temperature_K: float = 0.0,
+) -> NDArray[np.float64]:
+    """Joint angles (deg) of the joints with a grating reading; NaN for the others."""
+    out = np.full(n_joints, np.nan)
+    for joint, counts in counts_by_joint.items():
+        if joint not in calibrations:
+            raise KeyError(f"no grating calibration for joint {joint} (have {sorted(calibrations)})")
+        out[joint] = calibrations[joint].counts_to_deg(counts, delta_temperature_K)
+    return out
+
+
+def calibrations_to_json(calibrations: Iterable[GratingCalibration]) -> str:
+    """JSON text of the calibration file."""
+    joints = sorted(calibrations, key=lambda c: c.joint)
+    if len({c.joint for c in joints}) != len(joints):
+        raise ValueError(f"duplicate joint in calibrations: {[c.joint for c in joints]}")
+    return json.dumps({"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "joints": [asdict(c) for c in joints]}, indent=2)
+
+
+def calibrations_from_json(text: str) -> dict[int, GratingCalibration]:
+    """Parse the calibration file's JSON text (validates format, version and fields)."""
+    doc = json.loads(text)
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT_NAME:
+        raise ValueError(f"not a {FORMAT_NAME} document (format={doc.get('format') if isinstance(doc, dict) else None!r})")
+    if doc.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"format_version {doc.get('format_version')!r} is not supported (this code reads {FORMAT_VERSION})")
+    known = set(GratingCalibration.__dataclass_fields__)
+    out: dict[int, GratingCalibration] = {}
+    for k, entry in enumerate(doc.get("joints", [])):
+        unknown = set(entry) - known
+        if unknown:
+            raise ValueError(f"joints[{k}]: unknown keys {sorted(unknown)}")
+        for key in ("joint", "counts_per_deg", "zero_counts"):
+            if key not in entry:
+                raise ValueError(f"joints[{k}]: missing key {key!r}")
+        cal = GratingCalibration(**entry)
+        if not (math.isfinite(cal.counts_per_deg) and cal.counts_per_deg != 0 and math.isfinite(cal.zero_counts)):
+            raise ValueError(f"joints[{k}]: counts_per_deg must be finite non-zero and zero_counts finite, got {entry}")
+        if cal.joint in out:
+            raise ValueError(f"joints[{k}]: joint {cal.joint} appears twice")
+        out[cal.joint] = cal
+    return out
+
+
+def save_calibrations(path: str | Path, calibrations: Iterable[GratingCalibration]) -> None:
+    """Write the calibration file (format in the module docstring)."""
+    Path(path).write_text(calibrations_to_json(calibrations) + "\n", encoding="utf-8")
+
+
+def load_calibrations(path: str | Path) -> dict[int, GratingCalibration]:
+    """Read a calibration file -> {joint index: GratingCalibration}."""
+    return calibrations_from_json(Path(path).read_text(encoding="utf-8"))
