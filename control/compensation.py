@@ -1,0 +1,203 @@
+"""Compensation planner and the gateway's one interface to the control core.
+
+Interface for the gateway ("targets in, increments out"):
+
+    comp = Compensator(CompensationPlanner(robot, mode="feedback+kriging",
+                                           error_model=kriging, feedback_joints=(0, 1, 2)),
+                       loop_config=JointLoopConfig.paper_for_cycle(0.012))
+    plan = comp.start(q_commanded_deg)   # once, when the robot has arrived at the commanded
+                                         # pose (corrections are not changed during motion)
+    every RSI cycle:
+        increments_deg = comp.step(grating_joint_deg)   # 6 floats, deg, add to the RSI
+                                                       # correction (or send as relative)
+        if comp.settled: ...             # measure / go on to the next pose
+    comp.reset()                         # new RSI session: forget plan and loop state
+
+`grating_joint_deg` holds the joint angles from the gratings (grating_cal.joint_angles_deg);
+joints without a grating may be NaN. `comp.total_correction_deg` is the sum of the increments
+since start() (what an absolute-correction RSI object needs on top of what it held before).
+
+Modes (the planner, on arrival at a pose q with the nominal robot and an error model):
+- "none":              nothing is corrected.
+- "similarity":        e = model(q) (mm), dq = error_map(q, e) on the correction joints,
+                       applied open loop: the joints are moved by -dq in bounded steps.
+- "feedback":          grating loop on the feedback joints to the commanded angles q.
+- "feedback+kriging":  the paper's method: grating loop on the feedback joints to q - dq;
+                       correction joints without a grating get -dq open loop.
+Open-loop increments are bounded by the loop's coarse step per cycle, like the loop itself.
+Joint indices are 0-based (0 = A1). The error model is anything with predict(q (6,)) -> (3,)
+in mm (control.kriging.Kriging): the error it predicts is measured minus nominal position.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+from typing import Protocol, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from control.error_map import ErrorMap
+from control.joint_loop import JointLoop, JointLoopConfig
+from control.kinematics import Robot
+
+
+class CompensationMode(str, Enum):
+    """What is corrected on arrival at a pose."""
+
+    NONE = "none"
+    SIMILARITY = "similarity"
+    FEEDBACK = "feedback"
+    FEEDBACK_KRIGING = "feedback+kriging"
+
+
+class ErrorModel(Protocol):
+    """Predicted position error (mm, measured - nominal) at commanded joint angles (deg)."""
+
+    def predict(self, X: ArrayLike) -> NDArray[np.float64]: ...
+
+
+@dataclass(frozen=True)
+class CompensationPlan:
+    """What the compensator will do at one pose (all arrays length n_joints, deg)."""
+
+    mode: CompensationMode
+    commanded_deg: NDArray[np.float64]
+    predicted_error_mm: NDArray[np.float64]
+    joint_error_deg: NDArray[np.float64]  # dq: error map of predicted_error_mm
+    target_deg: NDArray[np.float64]  # where each joint should end: commanded - dq
+    feedback_joints: tuple[int, ...]  # joints held by the grating loop (to target_deg)
+    open_loop_offset_deg: NDArray[np.float64]  # total open-loop move of the other joints
+
+
+class CompensationPlanner:
+    """Turns a commanded pose into a CompensationPlan (see module docstring)."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        mode: CompensationMode | str = CompensationMode.FEEDBACK_KRIGING,
+        error_model: ErrorModel | None = None,
+        feedback_joints: Sequence[int] = (0, 1, 2),
+        correction_joints: Sequence[int] | None = None,
+        max_condition: float = 50.0,
+    ) -> None:
+        self.robot = robot
+        self.n_joints = robot.n_joints
+        try:
+            self.mode = CompensationMode(mode)
+        except ValueError:
+            raise ValueError(f"mode must be one of {[m.value for m in CompensationMode]}, got {mode!r}") from None
+        self.feedback_joints = _joint_set(feedback_joints, self.n_joints, "feedback_joints")
+        uses_model = self.mode in (CompensationMode.SIMILARITY, CompensationMode.FEEDBACK_KRIGING)
+        uses_gratings = self.mode in (CompensationMode.FEEDBACK, CompensationMode.FEEDBACK_KRIGING)
+        if uses_model and error_model is None:
+            raise ValueError(f"mode {self.mode.value!r} needs an error_model (a fitted Kriging model)")
+        if uses_gratings and not self.feedback_joints:
+            raise ValueError(f"mode {self.mode.value!r} needs at least one joint in feedback_joints")
+        if not uses_gratings:
+            self.feedback_joints = ()
+        self.error_model = error_model if uses_model else None
+        # The paper corrects the joints that carry gratings (A1..A3); with similarity only A1..A3.
+        default_correction = self.feedback_joints if (uses_gratings and self.feedback_joints) else (0, 1, 2)
+        self.correction_joints = _joint_set(correction_joints if correction_joints is not None else default_correction, self.n_joints, "correction_joints")
+        self.error_map = (
+            ErrorMap(
+                robot,
+                self.correction_joints,
+                max_condition=max_condition,
+                damping_mm_per_deg=None if len(self.correction_joints) <= 3 else 0.0,
+            )
+            if uses_model
+            else None
+        )
+
+    def plan(self, q_commanded_deg: ArrayLike) -> CompensationPlan:
+        """Plan at a commanded pose. Raises SingularPoseError near singularities."""
+        q = np.asarray(q_commanded_deg, dtype=float).reshape(-1)
+        if q.shape != (self.n_joints,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"q_commanded_deg must be {self.n_joints} finite angles, got {np.shape(q_commanded_deg)}")
+        error = np.zeros(3)
+        dq = np.zeros(self.n_joints)
+        if self.error_model is not None and self.error_map is not None:
+            error = np.asarray(self.error_model.predict(q), dtype=float).reshape(-1)
+            if error.shape != (3,) or not np.all(np.isfinite(error)):
+                raise ValueError(f"error model must predict 3 finite components (mm), got {error.tolist()}")
+            dq = self.error_map.joint_error(q, error)
+        offset = np.zeros(self.n_joints)
+        open_loop = [j for j in self.correction_joints if j not in self.feedback_joints]
+        offset[open_loop] = -dq[open_loop]
+        return CompensationPlan(self.mode, q.copy(), error, dq, q - dq, self.feedback_joints, offset)
+
+
+class Compensator:
+    """The gateway's interface: start(q) on arrival, step(gratings) -> increments each cycle."""
+
+    def __init__(self, planner: CompensationPlanner, loop_config: JointLoopConfig = JointLoopConfig()) -> None:
+        self.planner = planner
+        self.n_joints = planner.n_joints
+        self.loop = JointLoop(self.n_joints, loop_config)
+        self._ramp_step = loop_config.per_joint(self.n_joints)["coarse_step_deg"]
+        self.plan: CompensationPlan | None = None
+        self._remaining = [0.0] * self.n_joints
+        self._total = [0.0] * self.n_joints
+
+    def start(self, q_commanded_deg: ArrayLike) -> CompensationPlan:
+        """Plan at the commanded pose and reset the loop toward its targets."""
+        plan = self.planner.plan(q_commanded_deg)
+        self.plan = plan
+        mask = np.zeros(self.n_joints, dtype=bool)
+        mask[list(plan.feedback_joints)] = True
+        if mask.any():
+            self.loop.set_target(plan.target_deg, mask)
+        else:
+            self.loop.reset()
+        self._remaining = plan.open_loop_offset_deg.tolist()
+        self._total = [0.0] * self.n_joints
+        return plan
+
+    def reset(self) -> None:
+        """Forget the plan and the loop state (new RSI session)."""
+        self.plan = None
+        self.loop.reset()
+        self._remaining = [0.0] * self.n_joints
+        self._total = [0.0] * self.n_joints
+
+    def step(self, grating_joint_deg: Sequence[float]) -> list[float]:
+        """One RSI cycle: grating joint angles (deg) -> correction increments (deg)."""
+        if self.plan is None:
+            return [0.0] * self.n_joints
+        out = self.loop.step(grating_joint_deg) if self.plan.feedback_joints else [0.0] * self.n_joints
+        remaining = self._remaining
+        for j in range(self.n_joints):
+            r = remaining[j]
+            if r != 0.0:
+                step = self._ramp_step[j]
+                u = r if abs(r) <= step else math.copysign(step, r)
+                remaining[j] = r - u
+                out[j] += u
+            self._total[j] += out[j]
+        return out
+
+    @property
+    def settled(self) -> bool:
+        """Open-loop moves done and (if any) the grating loop settled; False before start()."""
+        if self.plan is None:
+            return False
+        if any(r != 0.0 for r in self._remaining):
+            return False
+        return self.loop.settled if self.plan.feedback_joints else True
+
+    @property
+    def total_correction_deg(self) -> NDArray[np.float64]:
+        """Sum of the increments since start()."""
+        return np.array(self._total)
+
+
+def _joint_set(joints: Sequence[int], n_joints: int, name: str) -> tuple[int, ...]:
+    values = tuple(int(j) for j in joints)
+    if len(set(values)) != len(values) or any(j < 0 or j >= n_joints for j in values):
+        raise ValueError(f"{name} must be distinct 0-based joint indices below {n_joints}, got {list(joints)}")
+    return tuple(sorted(values))
