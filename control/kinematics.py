@@ -524,13 +524,17 @@ class Robot:
 
         Orientation as a 3x3 `rotation` or KUKA `abc_deg`; neither: position only. Iterates
         stay inside the joint limits (clamped); success only if the final FK is within
-        tolerance, so a failed result never poses as a solution.
+        tolerance, so a failed result never poses as a solution. q_seed_deg None: KUKA
+        HOME for a 6-joint robot, zeros otherwise (a seed near the answer picks the branch:
+        the solver does not search other configurations).
         """
         target_p = np.asarray(position_mm, dtype=float).reshape(-1)
         if rotation is not None and abc_deg is not None:
             raise ValueError("give either rotation or abc_deg, not both")
         target_r = abc_to_matrix(abc_deg) if abc_deg is not None else (None if rotation is None else np.asarray(rotation, dtype=float))
-        seed = np.array(KR210_HOME_DEG if q_seed_deg is None and self.n_joints == 6 else (q_seed_deg if q_seed_deg is not None else np.zeros(self.n_joints)), dtype=float).reshape(-1)
+        if q_seed_deg is None:
+            q_seed_deg = KR210_HOME_DEG if self.n_joints == 6 else np.zeros(self.n_joints)
+        seed = np.array(q_seed_deg, dtype=float).reshape(-1)
         if target_p.shape != (3,) or not np.all(np.isfinite(target_p)):
             return IkResult(False, seed, f"bad_input: position_mm must be 3 finite numbers, got {position_mm!r}", 0, math.inf, math.inf)
         if target_r is not None and (target_r.shape != (3, 3) or not np.all(np.isfinite(target_r))):
