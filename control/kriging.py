@@ -1,7 +1,7 @@
 """Universal Kriging, computed as the DACE toolbox does (see shared/reference/kriging.md).
 
     model = Kriging(regression="linear", correlation="gauss", theta0=0.1,
-                    theta_bounds=(1e-3, 20), shared_theta=True, n_starts=8, seed=0)
+                    theta_bounds=(1e-3, 20), shared_theta=True, n_starts=3, seed=0, n_screen=40)
     model.fit(X, Y)            # X: m x n joint angles (deg), Y: m x q errors (mm)
     model.predict(x)           # (n,) -> (q,),  (k, n) -> (k, q)
     model.mse(x)               # DACE MSE, same shapes, output units squared
@@ -13,8 +13,9 @@ Computation (per group of outputs sharing one theta):
 - C = chol(R), Ft = C^-1 F = Q G, beta = G^-1 Q^T C^-1 Y, rho = C^-1 Y - Ft beta,
   sigma2_k = |rho_k|^2 / m, gamma = C^-T rho;
 - psi(theta) = |R|^(1/m) * sum_k sigma2_k, minimised over log theta within the bounds by
-  L-BFGS-B with the analytic gradient of log psi, from theta0 plus (n_starts - 1) Latin
-  hypercube starts (deterministic given seed).
+  L-BFGS-B with the analytic gradient of log psi, from theta0 plus the (n_starts - 1) best
+  of n_screen Latin hypercube candidates (screened on psi alone, one Cholesky each);
+  deterministic given seed.
 
 shared_theta=True fits one theta for all outputs (DACE); False fits one theta per output.
 Attributes after fit: theta ((n,) shared or (q, n)), psi (float shared or (q,)),
@@ -22,7 +23,7 @@ beta (p x q, standardised space as DACE), sigma2 ((q,), output units^2, as DACE'
 
 Model file (`save` / `Kriging.load`): a NumPy .npz, no pickles, holding
     format = "hilgw-kriging", format_version = 1, settings (JSON: regression, correlation,
-    shared_theta, theta_bounds, theta0, n_starts, seed), X, Y, theta (groups x n), psi.
+    shared_theta, theta_bounds, theta0, n_starts, n_screen, seed), X, Y, theta (groups x n), psi.
 Loading refits at the stored theta (the model is a pure function of X, Y, theta) and
 refuses the file if the recomputed psi differs from the stored one.
 """
@@ -100,8 +101,9 @@ class Kriging:
         theta0: float | ArrayLike = 0.1,
         theta_bounds: tuple[float, float] = (1e-3, 20.0),
         shared_theta: bool = True,
-        n_starts: int = 8,
+        n_starts: int = 3,
         seed: int = 0,
+        n_screen: int = 40,
         max_iterations: int = 200,
     ) -> None:
         if regression not in ("constant", "linear", "quadratic"):
@@ -119,6 +121,7 @@ class Kriging:
         self.theta_bounds = (lo, hi)
         self.shared_theta = bool(shared_theta)
         self.n_starts = int(n_starts)
+        self.n_screen = int(n_screen)
         self.seed = int(seed)
         self.max_iterations = int(max_iterations)
         self._groups: list[_GroupFit] = []
@@ -139,9 +142,12 @@ class Kriging:
         ys = (y - self._y_mean) / self._y_std
         self._xs = xs
         self._f = regression_matrix(xs, self.regression)
-        diff = xs[:, None, :] - xs[None, :, :]
-        self._dist2 = np.ascontiguousarray(np.moveaxis(diff * diff, 2, 0))  # n x m x m
-        self._dist2_flat = self._dist2.reshape(n, m * m)
+        # R is symmetric with a constant diagonal: work on the strict lower triangle only.
+        rows, cols = np.tril_indices(m, -1)
+        self._lower_flat = rows * m + cols  # (i, j), i > j, in a C-ordered m x m array
+        self._lower_flat_f = cols * m + rows  # the same elements in a Fortran-ordered one
+        diff = xs[rows] - xs[cols]
+        self._dist2_lower = np.ascontiguousarray((diff * diff).T)  # n x m(m-1)/2
         self._nugget = (10.0 + m) * _EPS
         self.n_evaluations = 0
 
@@ -205,11 +211,18 @@ class Kriging:
             raise KrigingInputError(f"theta must be finite and > 0, got {th.tolist()}")
         return th
 
-    def _correlation(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
+    def _correlation_lower(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Strict lower triangle of R (row-major order of np.tril_indices)."""
+        return np.exp(-(theta @ self._dist2_lower))
+
+    def _correlation(self, theta: NDArray[np.float64], lower: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """R with its lower triangle and diagonal filled (what a lower Cholesky reads),
+        Fortran-ordered so LAPACK works on it without a copy."""
         m = self._xs.shape[0]
-        r = np.exp(-(theta @ self._dist2_flat)).reshape(m, m)
-        r[np.diag_indices(m)] += self._nugget
-        return r
+        buffer = np.zeros((m, m))
+        buffer.ravel()[self._lower_flat_f] = self._correlation_lower(theta) if lower is None else lower
+        buffer.ravel()[:: m + 1] = 1.0 + self._nugget
+        return buffer.T
 
     def _fit_at(
         self,
@@ -247,22 +260,32 @@ class Kriging:
         theta = np.exp(log_theta)
         self.n_evaluations += 1
         m = y_group.shape[0]
-        r = self._correlation(theta)
-        fit = self._fit_at(theta, y_group, np.arange(y_group.shape[1]), r)
+        r_lower = self._correlation_lower(theta)
+        fit = self._fit_at(theta, y_group, np.arange(y_group.shape[1]), self._correlation(theta, r_lower))
         if fit is None:
             return _PENALTY, np.zeros_like(log_theta)
         sum_sigma2 = float(np.sum(fit.sigma2))
         if not sum_sigma2 > 0:
             return _PENALTY, np.zeros_like(log_theta)
         # d log|R|/m = (1/m) tr(R^-1 dR);  d sum sigma2 = -(1/m) sum_k gamma_k^T dR gamma_k
-        # with dR/dtheta_j = -D_j o R  (envelope theorem: beta is optimal).
+        # with dR/dtheta_j = -D_j o R  (envelope theorem: beta is optimal). Both are sums
+        # over symmetric matrices with D_jj = 0: twice the strict lower triangle.
         r_inv, info = scipy.linalg.lapack.dpotri(fit.chol, lower=1)
         if info != 0:
             return _PENALTY, np.zeros_like(log_theta)
-        r_inv = np.tril(r_inv) + np.tril(r_inv, -1).T
-        weights = r * ((fit.gamma @ fit.gamma.T) / sum_sigma2 - r_inv)
-        grad_theta = (self._dist2_flat @ weights.reshape(-1)) / m
+        gg = fit.gamma @ fit.gamma.T
+        r_inv_lower = r_inv.ravel(order="F")[self._lower_flat_f] if r_inv.flags.f_contiguous else r_inv.ravel()[self._lower_flat]
+        weights = r_lower * (gg.ravel()[self._lower_flat] / sum_sigma2 - r_inv_lower)
+        grad_theta = (self._dist2_lower @ weights) * (2.0 / m)
         return math.log(fit.psi), grad_theta * theta
+
+    def _log_psi(self, log_theta: NDArray[np.float64], y_group: NDArray[np.float64]) -> float:
+        """log psi without the gradient (screening)."""
+        self.n_evaluations += 1
+        fit = self._fit_at(np.exp(log_theta), y_group, np.arange(y_group.shape[1]))
+        if fit is None or not fit.psi > 0:
+            return math.inf
+        return math.log(fit.psi)
 
     def _optimise(self, y_group: NDArray[np.float64], n: int) -> NDArray[np.float64]:
         lo, hi = math.log(self.theta_bounds[0]), math.log(self.theta_bounds[1])
@@ -271,8 +294,14 @@ class Kriging:
             raise KrigingInputError(f"theta0 must be a scalar or have {n} values, got shape {self.theta0.shape}")
         starts = [np.clip(np.log(theta0), lo, hi)]
         if self.n_starts > 1:
-            lhs = qmc.LatinHypercube(d=n, seed=self.seed).random(self.n_starts - 1)
-            starts.extend(lo + (hi - lo) * lhs)
+            # Screen a Latin hypercube in log theta with psi alone (one Cholesky each), then
+            # start local searches from the best candidates.
+            n_candidates = max(self.n_starts - 1, self.n_screen)
+            candidates = lo + (hi - lo) * qmc.LatinHypercube(d=n, seed=self.seed).random(n_candidates)
+            if n_candidates > self.n_starts - 1:
+                values = np.array([self._log_psi(c, y_group) for c in candidates])
+                candidates = candidates[np.argsort(values, kind="stable")[: self.n_starts - 1]]
+            starts.extend(candidates)
         best_value, best_x = math.inf, starts[0]
         bounds = [(lo, hi)] * n
         for start in starts:
@@ -453,6 +482,7 @@ class Kriging:
             "theta_bounds": list(self.theta_bounds),
             "theta0": self.theta0.tolist(),
             "n_starts": self.n_starts,
+            "n_screen": self.n_screen,
             "seed": self.seed,
         }
         with open(path, "wb") as handle:
@@ -490,6 +520,7 @@ class Kriging:
             shared_theta=settings["shared_theta"],
             n_starts=settings["n_starts"],
             seed=settings["seed"],
+            n_screen=settings.get("n_screen", 40),
         )
         model.fit(x, y, theta=theta)
         recomputed = np.array([g.psi for g in model._groups])

@@ -1,0 +1,1 @@
+"""Benchmark scripts (not part of the product); results go to bench/results/."""
