@@ -31,7 +31,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from control.rotations import abc_to_matrix, matrix_to_rpy, rotation_angle_deg, rot_x, rot_y, rot_z, rpy_to_matrix
+from control.rotations import abc_to_matrix, matrix_to_abc, matrix_to_rpy, rotation_angle_deg, rot_x, rot_y, rot_z, rpy_to_matrix
 
 _MM_PER_M = 1000.0
 _DEG_PER_RAD = 180.0 / math.pi
@@ -681,6 +681,7 @@ __all__ = [
     "kr210_r2700_extra",
     "kr210_r2700_extra_description",
     "load_urdf_description",
+    "matrix_to_abc",
     "perturbed_description",
     "rotation_angle_deg",
     "x_normal_tool",

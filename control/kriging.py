@@ -231,12 +231,13 @@ class Kriging:
         outputs: NDArray[np.intp],
         r: NDArray[np.float64] | None = None,
     ) -> _GroupFit | None:
-        """DACE fit at one theta; None if R is not positive definite or rcond(G) is too small."""
+        """DACE fit at one theta; None if R is not positive definite or rcond(G) is too small.
+        r (optional, from _correlation) is overwritten."""
         m = y_group.shape[0]
-        keep_r = r is not None
         if r is None:
             r = self._correlation(theta)
-        chol, info = scipy.linalg.lapack.dpotrf(r, lower=1, clean=1, overwrite_a=0 if keep_r else 1)
+        # r is a scratch matrix (Fortran order): factorised in place.
+        chol, info = scipy.linalg.lapack.dpotrf(r, lower=1, clean=1, overwrite_a=1)
         if info != 0:
             return None
         ft = scipy.linalg.solve_triangular(chol, self._f, lower=True, check_finite=False)
