@@ -1,7 +1,7 @@
 """Universal Kriging, computed as the DACE toolbox does (see shared/reference/kriging.md).
 
     model = Kriging(regression="linear", correlation="gauss", theta0=0.1,
-                    theta_bounds=(1e-3, 20), shared_theta=True, n_starts=3, seed=0, n_screen=40)
+                    theta_bounds=(1e-3, 20), shared_theta=True, n_starts=10, seed=0, n_screen=100)
     model.fit(X, Y)            # X: m x n joint angles (deg), Y: m x q errors (mm)
     model.predict(x)           # (n,) -> (q,),  (k, n) -> (k, q)
     model.mse(x)               # DACE MSE, same shapes, output units squared
@@ -14,8 +14,14 @@ Computation (per group of outputs sharing one theta):
   sigma2_k = |rho_k|^2 / m, gamma = C^-T rho;
 - psi(theta) = |R|^(1/m) * sum_k sigma2_k, minimised over log theta within the bounds by
   L-BFGS-B with the analytic gradient of log psi, from theta0 plus the (n_starts - 1) best
-  of n_screen Latin hypercube candidates (screened on psi alone, one Cholesky each);
-  deterministic given seed.
+  of n_screen Latin hypercube candidates (screened on psi alone, one Cholesky each) that
+  are at least min_start_separation apart in the unit cube of log theta; the best result
+  is polished with tight tolerances. Deterministic given seed. psi is multimodal on noisy
+  data: fewer starts (e.g. n_starts=3, n_screen=40) are 3x faster and enough on smooth
+  error fields, not always on noisy ones.
+- BLAS threads: a 200 x 200 Cholesky is ~20x slower when OpenBLAS threads compete on a
+  small shared machine; fit() limits BLAS to one thread while it runs if threadpoolctl is
+  installed (otherwise set OPENBLAS_NUM_THREADS=1 in the process environment).
 
 shared_theta=True fits one theta for all outputs (DACE); False fits one theta per output.
 Attributes after fit: theta ((n,) shared or (q, n)), psi (float shared or (q,)),
@@ -23,13 +29,15 @@ beta (p x q, standardised space as DACE), sigma2 ((q,), output units^2, as DACE'
 
 Model file (`save` / `Kriging.load`): a NumPy .npz, no pickles, holding
     format = "hilgw-kriging", format_version = 1, settings (JSON: regression, correlation,
-    shared_theta, theta_bounds, theta0, n_starts, n_screen, seed), X, Y, theta (groups x n), psi.
+    shared_theta, theta_bounds, theta0, n_starts, n_screen, min_start_separation, seed),
+    X, Y, theta (groups x n), psi.
 Loading refits at the stored theta (the model is a pure function of X, Y, theta) and
 refuses the file if the recomputed psi differs from the stored one.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from dataclasses import dataclass
@@ -48,6 +56,15 @@ FORMAT_VERSION = 1
 Regression = Literal["constant", "linear", "quadratic"]
 
 _EPS = float(np.finfo(float).eps)
+
+try:  # optional: keeps BLAS on one thread during fit (see module docstring)
+    from threadpoolctl import threadpool_limits as _threadpool_limits
+except ImportError:  # pragma: no cover - depends on the environment
+    _threadpool_limits = None
+
+
+def _single_thread_blas() -> contextlib.AbstractContextManager:
+    return _threadpool_limits(limits=1, user_api="blas") if _threadpool_limits is not None else contextlib.nullcontext()
 _RCOND_MIN = 1e-10
 _PENALTY = 1e30
 
@@ -101,9 +118,10 @@ class Kriging:
         theta0: float | ArrayLike = 0.1,
         theta_bounds: tuple[float, float] = (1e-3, 20.0),
         shared_theta: bool = True,
-        n_starts: int = 3,
+        n_starts: int = 10,
         seed: int = 0,
-        n_screen: int = 40,
+        n_screen: int = 100,
+        min_start_separation: float = 0.7,
         max_iterations: int = 200,
     ) -> None:
         if regression not in ("constant", "linear", "quadratic"):
@@ -122,6 +140,7 @@ class Kriging:
         self.shared_theta = bool(shared_theta)
         self.n_starts = int(n_starts)
         self.n_screen = int(n_screen)
+        self.min_start_separation = float(min_start_separation)
         self.seed = int(seed)
         self.max_iterations = int(max_iterations)
         self._groups: list[_GroupFit] = []
@@ -130,6 +149,10 @@ class Kriging:
     # ------------------------------------------------------------------ fitting
     def fit(self, X: ArrayLike, Y: ArrayLike, theta: ArrayLike | None = None) -> "Kriging":
         """Fit to samples X (m x n) and Y (m x q or m). theta given: fixed; None: max. likelihood."""
+        with _single_thread_blas():
+            return self._fit(X, Y, theta)
+
+    def _fit(self, X: ArrayLike, Y: ArrayLike, theta: ArrayLike | None) -> "Kriging":
         x, y = self._check_samples(X, Y)
         m, n = x.shape
         q = y.shape[1]
@@ -295,31 +318,44 @@ class Kriging:
             raise KrigingInputError(f"theta0 must be a scalar or have {n} values, got shape {self.theta0.shape}")
         starts = [np.clip(np.log(theta0), lo, hi)]
         if self.n_starts > 1:
-            # Screen a Latin hypercube in log theta with psi alone (one Cholesky each), then
-            # start local searches from the best candidates.
-            n_candidates = max(self.n_starts - 1, self.n_screen)
-            candidates = lo + (hi - lo) * qmc.LatinHypercube(d=n, seed=self.seed).random(n_candidates)
-            if n_candidates > self.n_starts - 1:
-                values = np.array([self._log_psi(c, y_group) for c in candidates])
-                candidates = candidates[np.argsort(values, kind="stable")[: self.n_starts - 1]]
-            starts.extend(candidates)
-        best_value, best_x = math.inf, starts[0]
+            # psi is multimodal (optima with some theta at a bound are common on noisy data):
+            # screen a Latin hypercube in log theta on psi alone (one Cholesky each) and start
+            # from the best candidates that are at least min_start_separation apart (unit cube).
+            unit = qmc.LatinHypercube(d=n, seed=self.seed).random(max(self.n_screen, self.n_starts - 1))
+            values = np.array([self._log_psi(lo + (hi - lo) * u, y_group) for u in unit])
+            chosen: list[int] = []
+            for i in np.argsort(values, kind="stable"):
+                if all(np.linalg.norm(unit[i] - unit[j]) >= self.min_start_separation for j in chosen):
+                    chosen.append(int(i))
+                if len(chosen) == self.n_starts - 1:
+                    break
+            starts.extend(lo + (hi - lo) * unit[i] for i in chosen)
         bounds = [(lo, hi)] * n
-        for start in starts:
-            result = scipy.optimize.minimize(
-                self.log_psi_and_gradient,
-                start,
-                args=(y_group,),
-                jac=True,
-                method="L-BFGS-B",
-                bounds=bounds,
-                options={"maxiter": self.max_iterations, "ftol": 1e-12, "gtol": 1e-7},
-            )
-            if result.fun < best_value:
-                best_value, best_x = float(result.fun), np.clip(result.x, lo, hi)
+        best_value, best_x = math.inf, starts[0]
+        for start in starts:  # exploratory searches, loose tolerance
+            value, x = self._local_search(start, y_group, bounds, ftol=1e-7, gtol=1e-6)
+            if value < best_value:
+                best_value, best_x = value, x
+        value, x = self._local_search(best_x, y_group, bounds, ftol=1e-13, gtol=1e-8)  # polish
+        if value < best_value:
+            best_value, best_x = value, x
         if not math.isfinite(best_value) or best_value >= math.log(_PENALTY):
             raise KrigingInputError("no theta within theta_bounds gives a positive definite correlation matrix")
-        return np.exp(best_x)
+        return np.exp(np.clip(best_x, lo, hi))
+
+    def _local_search(
+        self, start: NDArray[np.float64], y_group: NDArray[np.float64], bounds: list[tuple[float, float]], ftol: float, gtol: float
+    ) -> tuple[float, NDArray[np.float64]]:
+        result = scipy.optimize.minimize(
+            self.log_psi_and_gradient,
+            start,
+            args=(y_group,),
+            jac=True,
+            method="L-BFGS-B",
+            bounds=bounds,
+            options={"maxiter": self.max_iterations, "ftol": ftol, "gtol": gtol},
+        )
+        return float(result.fun), np.asarray(result.x, dtype=float)
 
     # ------------------------------------------------------------------ prediction
     def _precompute_predictor(self) -> None:
@@ -484,6 +520,7 @@ class Kriging:
             "theta0": self.theta0.tolist(),
             "n_starts": self.n_starts,
             "n_screen": self.n_screen,
+            "min_start_separation": self.min_start_separation,
             "seed": self.seed,
         }
         with open(path, "wb") as handle:
@@ -521,7 +558,8 @@ class Kriging:
             shared_theta=settings["shared_theta"],
             n_starts=settings["n_starts"],
             seed=settings["seed"],
-            n_screen=settings.get("n_screen", 40),
+            n_screen=settings["n_screen"],
+            min_start_separation=settings["min_start_separation"],
         )
         model.fit(x, y, theta=theta)
         recomputed = np.array([g.psi for g in model._groups])
