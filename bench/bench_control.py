@@ -16,16 +16,18 @@ plus 10 um tracker noise.
 from __future__ import annotations
 
 import os
+import sys
 
 # A 200 x 200 Cholesky is 20x slower with OpenBLAS threads fighting on 2 shared cores than
-# on one thread; pin BLAS to one thread unless the caller chose (must precede numpy).
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# on one thread; pin BLAS (for SMT too) to one thread unless the caller chose or passed
+# --default-blas-threads (must happen before numpy is imported).
+if "--default-blas-threads" not in sys.argv:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Callable  # noqa: E402
@@ -84,18 +86,21 @@ def make_samples(n_total: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, R
 def bench_kriging(x: np.ndarray, y: np.ndarray, x_val: np.ndarray, y_val: np.ndarray, use_smt: bool) -> dict:
     m = x.shape[0]
     out: dict = {}
-    t0 = time.perf_counter()
-    ours = Kriging(shared_theta=False, theta_bounds=THETA_BOUNDS).fit(x, y)
-    fit_s = time.perf_counter() - t0
-    rmse = np.sqrt(np.mean((ours.predict(x_val) - y_val) ** 2, axis=0))
-    out["ours_per_output"] = {
-        "fit_s_all_outputs": fit_s,
-        "psi": ours.psi.tolist(),
-        "theta": ours.theta.tolist(),
-        "validation_rmse_mm": rmse.tolist(),
-        "n_psi_evaluations": ours.n_evaluations,
-        "n_starts": ours.n_starts,
-    }
+    for label, settings in (("ours_per_output", {}), ("ours_per_output_fast", {"n_starts": 3, "n_screen": 40})):
+        t0 = time.perf_counter()
+        model = Kriging(shared_theta=False, theta_bounds=THETA_BOUNDS, **settings).fit(x, y)
+        fit_s = time.perf_counter() - t0
+        out[label] = {
+            "fit_s_all_outputs": fit_s,
+            "psi": model.psi.tolist(),
+            "theta": model.theta.tolist(),
+            "validation_rmse_mm": np.sqrt(np.mean((model.predict(x_val) - y_val) ** 2, axis=0)).tolist(),
+            "n_psi_evaluations": model.n_evaluations,
+            "n_starts": model.n_starts,
+            "n_screen": model.n_screen,
+        }
+        if label == "ours_per_output":
+            ours = model
     t0 = time.perf_counter()
     shared = Kriging(shared_theta=True, theta_bounds=THETA_BOUNDS).fit(x, y)
     out["ours_shared"] = {
@@ -152,12 +157,14 @@ def bench_kriging(x: np.ndarray, y: np.ndarray, x_val: np.ndarray, y_val: np.nda
         "theta": smt_theta,
         "validation_rmse_mm": smt_rmse,
     }
-    out["comparison"] = {
-        "psi_ours_over_smt": (np.array(out["ours_per_output"]["psi"]) / np.array(smt_psi)).tolist(),
-        "psi_no_worse_on_every_output": bool(np.all(np.array(out["ours_per_output"]["psi"]) <= np.array(smt_psi) * (1 + 1e-9))),
-        "fit_speedup_smt_over_ours": smt_time / fit_s,
-        "max_abs_prediction_difference_at_equal_theta_mm": max(agreement),
-    }
+    out["comparison"] = {"max_abs_prediction_difference_at_equal_theta_mm": max(agreement)}
+    for label in ("ours_per_output", "ours_per_output_fast"):
+        psi = np.array(out[label]["psi"])
+        out["comparison"][label] = {
+            "psi_ours_over_smt": (psi / np.array(smt_psi)).tolist(),
+            "psi_no_worse_on_every_output": bool(np.all(psi <= np.array(smt_psi) * (1 + 1e-9))),
+            "fit_speedup_smt_over_ours": smt_time / out[label]["fit_s_all_outputs"],
+        }
     return out
 
 
@@ -202,6 +209,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--no-smt", action="store_true", help="skip the SMT comparison")
     parser.add_argument("--output", type=Path, default=RESULTS, help=f"JSON result file (default {RESULTS})")
+    parser.add_argument(
+        "--default-blas-threads", action="store_true", help="leave OpenBLAS threading alone (default: one thread)"
+    )
     args = parser.parse_args(argv)
 
     q, err, nominal = make_samples(300)
@@ -224,13 +234,19 @@ def main(argv: list[str] | None = None) -> int:
 
     kr = results["kriging"]
     print(f"control benchmark ({results['data']['n_train']} x 6 samples, 3 outputs)  -> {args.output}")
-    print(f"  {'Kriging fit, theta per output':40s} {kr['ours_per_output']['fit_s_all_outputs']:9.3f} s   psi {np.round(kr['ours_per_output']['psi'], 6).tolist()}")
+    print(f"  BLAS threads: OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
+    for label, name in (("ours_per_output", "Kriging fit, theta per output"), ("ours_per_output_fast", "  same, n_starts=3 n_screen=40")):
+        print(f"  {name:40s} {kr[label]['fit_s_all_outputs']:9.3f} s   psi {np.round(kr[label]['psi'], 6).tolist()}")
     print(f"  {'Kriging fit, shared theta':40s} {kr['ours_shared']['fit_s']:9.3f} s   psi {kr['ours_shared']['psi']:.6f}")
     if "comparison" in kr:
         c = kr["comparison"]
         print(f"  {'SMT KRG fit, 3 outputs':40s} {kr['smt']['fit_s_all_outputs']:9.3f} s   psi {np.round(kr['smt']['psi'], 6).tolist()}")
-        print(f"  {'psi ours / SMT':40s} {np.round(c['psi_ours_over_smt'], 4).tolist()}  (no worse on every output: {c['psi_no_worse_on_every_output']})")
-        print(f"  {'fit speed-up vs SMT':40s} {c['fit_speedup_smt_over_ours']:9.1f} x")
+        for label in ("ours_per_output", "ours_per_output_fast"):
+            cc = c[label]
+            print(
+                f"  {label + ': psi / SMT':40s} {np.round(cc['psi_ours_over_smt'], 6).tolist()} "
+                f"(no worse on every output: {cc['psi_no_worse_on_every_output']}), {cc['fit_speedup_smt_over_ours']:.1f}x faster"
+            )
         print(f"  {'max |ours - SMT| at equal theta':40s} {c['max_abs_prediction_difference_at_equal_theta_mm']:9.2e} mm")
     else:
         print(f"  SMT comparison skipped: {kr['smt']['skipped']}")
