@@ -15,6 +15,9 @@ from drivers.options import ConfigError, Option, in_range, parse_options, positi
 # type name -> (module, class). The class carries OPTIONS, a dict of Option.
 BACKENDS: dict[str, tuple[str, str]] = {
     "e201": ("drivers.e201", "E201Driver"),
+    "cia406": ("drivers.cia406", "Cia406Driver"),
+    "biss-can": ("drivers.biss_can", "BissCanDriver"),
+    "modbus": ("drivers.modbus", "ModbusDriver"),
 }
 
 #: Keys every [[encoders]] entry has, whatever its type. The scale keys are used by the

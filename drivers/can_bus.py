@@ -1,0 +1,74 @@
+"""Opening a python-can bus for the CAN drivers and emulators, with errors as OSError.
+
+Any python-can interface works (`socketcan`, `slcan`, `virtual`, ...). For `slcan` on a
+`socket://` URL (the project's CAN hub) there is no adapter to reset, so python-can's 2 s
+wait after opening is skipped.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import can
+
+#: python-can bit rates of `slcan` (its S-codes); other interfaces accept any value.
+SLCAN_BITRATES = (10_000, 20_000, 50_000, 100_000, 125_000, 250_000, 500_000, 750_000, 1_000_000)
+
+#: Errors python-can raises for a bus that cannot be used: the link is down.
+BUS_ERRORS = (can.CanError, OSError, ValueError)
+
+
+def open_bus(interface: str, channel: str, bitrate: int, **extra: Any) -> can.BusABC:
+    """A python-can bus; OSError (naming interface and channel) when it cannot be opened."""
+    kwargs: dict[str, Any] = dict(extra)
+    if interface == "slcan":
+        kwargs.setdefault("sleep_after_open", 0 if channel.startswith("socket://") else 2)
+        kwargs["bitrate"] = bitrate
+    elif interface not in ("virtual", "socketcan"):
+        kwargs["bitrate"] = bitrate  # SocketCAN sets the bit rate with `ip link`; virtual has none
+    try:
+        bus = can.Bus(interface=interface, channel=channel, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise OSError(f"cannot open CAN bus interface={interface!r} channel={channel!r}: {exc}") from exc
+    serialise_sends(bus)
+    return bus
+
+
+def serialise_sends(bus: can.BusABC) -> can.BusABC:
+    """Make `bus.send` safe from several threads.
+
+    canopen guards its own sends, but python-can's periodic tasks (canopen's heartbeat
+    producer) call `bus.send` from their threads too; on a byte stream such as slcan two
+    unguarded writers could interleave one frame's characters with another's.
+    """
+    lock = threading.Lock()
+    send = bus.send
+
+    def locked_send(msg: can.Message, timeout: float | None = None) -> None:
+        with lock:
+            send(msg, timeout)
+
+    bus.send = locked_send  # type: ignore[method-assign]
+    return bus
+
+
+def bitrate_check(value: int) -> str | None:
+    """Option check: a positive bit rate (slcan additionally needs one of its codes)."""
+    return None if value > 0 else "a bit rate in bit/s > 0"
+
+
+def check_interface_bitrate(interface: str, bitrate: int) -> str | None:
+    if interface == "slcan" and bitrate not in SLCAN_BITRATES:
+        return "one of " + ", ".join(str(b) for b in SLCAN_BITRATES) + " for slcan"
+    return None
+
+
+def shutdown_quietly(bus: can.BusABC | None) -> None:
+    """Shut a bus down; a bus whose link already vanished may fail to, it is gone either way."""
+    if bus is None:
+        return
+    try:
+        bus.shutdown()
+    except Exception:  # noqa: BLE001 - see docstring
+        pass

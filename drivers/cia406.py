@@ -1,0 +1,387 @@
+"""Grating driver for a CANopen linear encoder (CiA 406), through `canopen` on any python-can bus.
+
+On start (and again after a lost link or a device boot-up) it puts the node in
+PRE-OPERATIONAL, checks 1000h (profile 406) and the measuring step 6005h:01 (6501h on
+older devices) by SDO, sets the heartbeat producer time 1017h, maps position 6004h, alarms
+6503h and warnings 6505h into one TPDO (on every SYNC, or cyclic with 6200h) and NMT-starts
+the node. Positions then arrive in TPDOs; nothing is polled.
+
+Flags: an alarm bit or an active EMCY (until the device sends EMCY 0000h) -> ERROR; a
+warning bit -> WARNING; no heartbeat within the consumer time -> TIMEOUT once, then STALE on
+every sample until it returns; a sample older than `stale_after_ms` -> STALE (base class).
+Missed PDOs (SYNCs without an answer, or cyclic gaps) count as `seq_gaps`.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import threading
+import time
+from typing import Any, Callable, ClassVar
+
+import can
+import canopen
+from canopen.sdo.exceptions import SdoAbortedError, SdoError
+
+from drivers import cia406_profile as profile
+from drivers.base import EncoderDriver
+from drivers.can_bus import BUS_ERRORS, bitrate_check, open_bus, shutdown_quietly
+from drivers.options import Option, in_range, non_negative, positive
+from drivers.sample import SampleFlags
+
+BusFactory = Callable[[], can.BusABC]
+
+#: SYNCs that may be unanswered before a missing PDO counts as lost.
+SYNCS_IN_FLIGHT = 4
+
+
+#: Receive-thread wake-up period: bounds how long stopping the driver waits for it.
+NOTIFIER_CYCLE_S = 0.05
+
+
+class _LinkWatch(can.Listener):
+    """Marks a receive error as handled: the notifier records it and the supervisor re-opens."""
+
+    def on_message_received(self, msg: can.Message) -> None:
+        pass
+
+    def on_error(self, exc: Exception) -> None:
+        time.sleep(NOTIFIER_CYCLE_S)  # a dead bus fails at once: do not spin until torn down
+
+
+class DeviceMismatch(OSError):
+    """The node answered, but it is not the encoder the configuration describes."""
+
+
+class Cia406Driver(EncoderDriver):
+    """Reads one CiA 406 linear encoder from its TPDOs."""
+
+    type_name = "cia406"
+    OPTIONS: ClassVar[dict[str, Option]] = {
+        "interface": Option(str, "socketcan", "python-can interface: socketcan, slcan, virtual, ..."),
+        "channel": Option(str, "can0", "python-can channel: can0, vcan0, socket://127.0.0.1:PORT, ..."),
+        "bitrate": Option(int, 500_000, "CAN bit rate in bit/s", check=bitrate_check),
+        "node_id": Option(int, help="CANopen node id of the encoder", check=in_range(1, 127)),
+        "sync_period_ms": Option(float, 0.0, "produce SYNC at this period; 0 = do not produce SYNC",
+                                 check=non_negative),
+        "tpdo_mode": Option(str, "auto", "TPDO trigger", choices=("auto", "sync", "cyclic")),
+        "cycle_ms": Option(int, 1, "cyclic timer 6200h for tpdo_mode cyclic", check=in_range(1, 65535)),
+        "tpdo": Option(int, 1, "which TPDO (1..4) to configure", check=in_range(1, 4)),
+        "map_status": Option(bool, True, "map alarms 6503h and warnings 6505h into the TPDO"),
+        "heartbeat_ms": Option(int, 100, "heartbeat producer time 1017h to set; 0 = no heartbeat check",
+                               check=in_range(0, 65535)),
+        "heartbeat_timeout_ms": Option(float, 0.0, "consumer time; 0 = 3 x heartbeat_ms", check=non_negative),
+        "position_bits": Option(int, 32, "readhead position width (6004h carries at most 32)",
+                                check=in_range(1, 32)),
+        "check_resolution": Option(bool, True, "require 6005h:01 (or 6501h) to equal resolution_nm"),
+        "sdo_timeout_ms": Option(float, 300.0, "time to wait for each SDO answer", check=positive),
+        "reconnect_max_s": Option(float, 2.0, "longest back-off between set-up attempts", check=positive),
+    }
+
+    def __init__(
+        self,
+        *,
+        node_id: int,
+        interface: str = "socketcan",
+        channel: str = "can0",
+        bitrate: int = 500_000,
+        sync_period_ms: float = 0.0,
+        tpdo_mode: str = "auto",
+        cycle_ms: int = 1,
+        tpdo: int = 1,
+        map_status: bool = True,
+        heartbeat_ms: int = 100,
+        heartbeat_timeout_ms: float = 0.0,
+        position_bits: int = 32,
+        check_resolution: bool = True,
+        sdo_timeout_ms: float = 300.0,
+        reconnect_min_s: float = 0.05,
+        reconnect_max_s: float = 2.0,
+        bus_factory: BusFactory | None = None,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(**kwargs)
+        if tpdo_mode == "auto":
+            tpdo_mode = "sync" if sync_period_ms > 0 else "cyclic"
+        if tpdo_mode not in ("sync", "cyclic"):
+            raise ValueError(f"tpdo_mode {tpdo_mode!r}: expected 'auto', 'sync' or 'cyclic'")
+        self.interface = interface
+        self.channel = channel
+        self.bitrate = bitrate
+        self.node_id = node_id
+        self.sync_period_ns = int(sync_period_ms * 1e6)
+        self.tpdo_mode = tpdo_mode
+        self.cycle_ms = cycle_ms
+        self.tpdo_number = tpdo
+        self.mapping = profile.POSITION_STATUS_MAPPING if map_status else profile.POSITION_ONLY_MAPPING
+        self.heartbeat_ms = heartbeat_ms
+        timeout_ms = heartbeat_timeout_ms or 3.0 * heartbeat_ms
+        self.heartbeat_timeout_ns = int(timeout_ms * 1e6)
+        self.position_mask = (1 << position_bits) - 1
+        self.check_resolution = check_resolution
+        self.sdo_timeout_s = sdo_timeout_ms / 1000.0
+        self.reconnect_min_s = reconnect_min_s
+        self.reconnect_max_s = reconnect_max_s
+        self._bus_factory = bus_factory
+        self._payload_len = sum(bits for _, _, bits in self.mapping) // 8
+        # Diagnostics beyond the shared counters.
+        self.emcy_received = 0
+        self.last_emcy_code: int | None = None
+        self.heartbeat_losses = 0
+        self.syncs_sent = 0
+        self.device_step_nm: int | None = None
+        self.link_up = False
+        # Run-time state.
+        self._lock = threading.Lock()  # PDO/EMCY/heartbeat callbacks run in the notifier thread
+        self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
+        self._network: canopen.Network | None = None
+        self._node: canopen.RemoteNode | None = None
+        self._emcy_active = False
+        self._heartbeat_ok = True
+        self._last_heartbeat_ns = 0
+        self._booted = False  # the node sent a boot-up: it lost its configuration
+        self._syncs_seen = 0
+        self._pdos_seen = 0
+        self._gaps_counted = 0
+        self._last_pdo_ns = 0
+
+    # --- lifecycle ----------------------------------------------------------------------
+    def _configure(self) -> None:
+        if self.check_resolution and math.isnan(self.mm_per_count):
+            raise ValueError("check_resolution needs resolution_nm")
+
+    def _start(self) -> None:
+        self._stopping.clear()
+        self._thread = threading.Thread(target=self._run, name=f"cia406-j{self.joint}", daemon=True)
+        self._thread.start()
+
+    def _stop(self) -> None:
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    # --- worker --------------------------------------------------------------------------
+    def _run(self) -> None:
+        backoff_s = self.reconnect_min_s
+        ever_connected = False
+        while not self._stopping.is_set():
+            try:
+                self._connect()
+            except (SdoError, *BUS_ERRORS) as exc:
+                self._teardown()
+                self._lost(f"cannot set up node {self.node_id}: {exc}",
+                           mismatch=isinstance(exc, DeviceMismatch))
+                self._stopping.wait(backoff_s)
+                backoff_s = min(backoff_s * 2.0, self.reconnect_max_s)
+                continue
+            backoff_s = self.reconnect_min_s
+            if ever_connected:
+                self.counters.reconnects += 1
+            ever_connected = True
+            self.link_up = True
+            try:
+                self._supervise()
+            except (SdoError, *BUS_ERRORS) as exc:
+                self._lost(f"link lost: {exc}")
+            finally:
+                self.link_up = False
+                self._teardown()
+        self._teardown()
+
+    def _connect(self) -> None:
+        bus = self._bus_factory() if self._bus_factory else open_bus(self.interface, self.channel, self.bitrate)
+        network = canopen.Network(bus)
+        network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
+        network.listeners.append(_LinkWatch())
+        self._network = network
+        network.connect()
+        node = canopen.RemoteNode(self.node_id, profile.build_object_dictionary(self.node_id))
+        node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
+        network.add_node(node)
+        self._node = node
+        node.nmt.state = "PRE-OPERATIONAL"
+        self._check_device(node)
+        if self.heartbeat_ms:
+            node.sdo.download(profile.PRODUCER_HEARTBEAT, 0, struct.pack("<H", self.heartbeat_ms))
+        if self.tpdo_mode == "cyclic":
+            node.sdo.download(profile.CYCLIC_TIMER, 0, struct.pack("<H", self.cycle_ms))
+        pdo = node.tpdo[self.tpdo_number]
+        pdo.clear()
+        for index, subindex, _bits in self.mapping:
+            pdo.add_variable(index, subindex)
+        pdo.cob_id = profile.tpdo_cob_id(self.tpdo_number, self.node_id)
+        pdo.trans_type = profile.TRANS_SYNC if self.tpdo_mode == "sync" else profile.TRANS_CYCLIC
+        pdo.event_timer = self.cycle_ms if self.tpdo_mode == "cyclic" else None
+        pdo.enabled = True
+        pdo.save()
+        pdo.add_callback(self._on_pdo)
+        node.emcy.add_callback(self._on_emcy)
+        node.nmt.add_heartbeat_callback(self._on_heartbeat)
+        network.subscribe(profile.SYNC_COB_ID, self._on_sync_seen)
+        now = time.monotonic_ns()
+        with self._lock:
+            self._booted = False
+            self._emcy_active = False
+            self._heartbeat_ok = True
+            self._last_heartbeat_ns = now
+            self._syncs_seen = self._pdos_seen = self._gaps_counted = 0
+            self._last_pdo_ns = 0
+        node.nmt.state = "OPERATIONAL"
+
+    def _check_device(self, node: canopen.RemoteNode) -> None:
+        (device_type,) = struct.unpack("<I", node.sdo.upload(profile.DEVICE_TYPE, 0)[:4].ljust(4, b"\0"))
+        if device_type & 0xFFFF != profile.PROFILE_NUMBER:
+            raise DeviceMismatch(f"node {self.node_id}: 1000h = {device_type:#010x}, "
+                                 f"expected profile {profile.PROFILE_NUMBER} (0x0196) in the low word")
+        try:
+            raw = node.sdo.upload(profile.LINEAR_MEASURING_STEP, 1)
+            where = "6005h:01"
+        except SdoAbortedError:
+            raw = node.sdo.upload(profile.MEASURING_STEP, 0)
+            where = "6501h"
+        (step_nm,) = struct.unpack("<I", raw[:4].ljust(4, b"\0"))
+        self.device_step_nm = step_nm
+        if self.check_resolution and abs(step_nm - self.mm_per_count * 1e6) > 1e-6:
+            raise DeviceMismatch(f"node {self.node_id}: measuring step {where} = {step_nm} nm, "
+                                 f"configured resolution_nm = {self.mm_per_count * 1e6:g}")
+
+    def _supervise(self) -> None:
+        """Produce SYNC, watch the heartbeat and the receive thread, until stopped or lost."""
+        network, node = self._network, self._node
+        assert network is not None and node is not None
+        tick_ns = self.sync_period_ns or 5_000_000
+        next_ns = time.monotonic_ns()
+        while not self._stopping.is_set():
+            if self.sync_period_ns:
+                network.send_message(profile.SYNC_COB_ID, b"")
+                self.syncs_sent += 1
+                if self.tpdo_mode == "sync":
+                    self._count_sync()
+            now = time.monotonic_ns()
+            if network.notifier is not None and network.notifier.exception is not None:
+                raise OSError(f"receive failed: {network.notifier.exception}")
+            if self._booted:
+                raise OSError(f"node {self.node_id} sent a boot-up: configuring it again")
+            self._watch_heartbeat(now)
+            next_ns += tick_ns
+            delay_ns = next_ns - time.monotonic_ns()
+            if delay_ns > 0:
+                self._stopping.wait(delay_ns / 1e9)
+            elif delay_ns < -10 * tick_ns:
+                next_ns = time.monotonic_ns()  # fell far behind: do not burst SYNCs to catch up
+
+    def _watch_heartbeat(self, now_ns: int) -> None:
+        if not self.heartbeat_ms:
+            return
+        with self._lock:
+            silent = now_ns - self._last_heartbeat_ns > self.heartbeat_timeout_ns
+            if silent and self._heartbeat_ok:
+                self._heartbeat_ok = False
+                self.heartbeat_losses += 1
+                self.counters.timeouts += 1
+                self._publish_failure(SampleFlags.TIMEOUT | SampleFlags.STALE, now_ns,
+                                      f"no heartbeat from node {self.node_id} within "
+                                      f"{self.heartbeat_timeout_ns / 1e6:.0f} ms")
+
+    def _teardown(self) -> None:
+        network, self._network, self._node = self._network, None, None
+        if network is None:
+            return
+        if network.notifier is not None:
+            try:
+                network.notifier.stop(1.0)
+            except Exception:  # noqa: BLE001 - a notifier whose bus vanished may fail to stop
+                pass
+        shutdown_quietly(network.bus)
+        network.bus = None
+
+    def _lost(self, problem: str, *, mismatch: bool = False) -> None:
+        with self._lock:
+            if mismatch:
+                self._publish_failure(SampleFlags.ERROR, time.monotonic_ns(), problem)
+                return
+            self.counters.timeouts += 1
+            self._publish_failure(SampleFlags.TIMEOUT, time.monotonic_ns(), problem)
+
+    # --- callbacks (notifier thread) -------------------------------------------------------
+    def _on_pdo(self, pdo_map: Any) -> None:
+        now = time.monotonic_ns()
+        data = bytes(pdo_map.data)
+        with self._lock:
+            counters = self.counters
+            if len(data) != self._payload_len:
+                counters.malformed += 1
+                self._publish_failure(SampleFlags.CRC_ERROR, now,
+                                      f"TPDO of {len(data)} bytes, expected {self._payload_len}")
+                return
+            counters.frames += 1
+            self._pdos_seen += 1
+            if self.tpdo_mode == "sync" and self._gaps_counted and \
+                    self._pdos_seen + self._gaps_counted > self._syncs_seen:
+                self._gaps_counted -= 1  # the PDO was late, not lost
+                self.counters.seq_gaps -= 1
+            if self.tpdo_mode == "cyclic":
+                self._count_cyclic_gap(now)
+            self._last_pdo_ns = now
+            if len(data) >= 8:
+                position, alarms, warnings = profile.unpack_position_status(data)
+            else:
+                (position,) = struct.unpack_from("<I", data)
+                alarms = warnings = 0
+            flags = SampleFlags.NONE
+            if alarms or self._emcy_active:
+                flags |= SampleFlags.ERROR
+                counters.error_bits += 1
+                self.last_problem = (f"alarms 6503h = {alarms:#06x}" if alarms
+                                     else f"EMCY {self.last_emcy_code:#06x} active")
+            if warnings:
+                flags |= SampleFlags.WARNING
+                counters.warning_bits += 1
+            if not self._heartbeat_ok:
+                flags |= SampleFlags.STALE
+            self._publish(position & self.position_mask, flags, now)
+
+    def _count_cyclic_gap(self, now_ns: int) -> None:
+        if not self._last_pdo_ns:
+            return
+        cycles = (now_ns - self._last_pdo_ns) / (self.cycle_ms * 1e6)
+        if cycles > 2.5:  # scheduling jitter of a couple of cycles is not a lost PDO
+            self.counters.seq_gaps += int(round(cycles)) - 1
+
+    def _on_sync_seen(self, can_id: int, data: bytes, timestamp: float) -> None:
+        """A SYNC from another producer (our own SYNCs are not received back)."""
+        if self.tpdo_mode == "sync":
+            self._count_sync()
+
+    def _count_sync(self) -> None:
+        with self._lock:
+            self._syncs_seen += 1
+            # A few SYNCs may be in flight (a busy device answers late); older ones without
+            # their PDO were lost. A late PDO that still comes takes its gap back (_on_pdo).
+            missing = self._syncs_seen - SYNCS_IN_FLIGHT - self._pdos_seen - self._gaps_counted
+            if missing > 0:
+                self._gaps_counted += missing
+                self.counters.seq_gaps += missing
+
+    def _on_emcy(self, error: Any) -> None:
+        with self._lock:
+            self.emcy_received += 1
+            self.last_emcy_code = error.code
+            if error.code == profile.EMCY_NO_ERROR:
+                self._emcy_active = False
+            else:
+                self._emcy_active = True
+                self.last_problem = f"EMCY {error.code:#06x} register {error.register:#04x}"
+
+    def _on_heartbeat(self, state: int) -> None:
+        now = time.monotonic_ns()
+        with self._lock:
+            self._last_heartbeat_ns = now
+            if not self._heartbeat_ok:
+                self._heartbeat_ok = True
+                self.last_problem = f"heartbeat of node {self.node_id} is back"
+            if state == 0:
+                self._booted = True

@@ -1,0 +1,346 @@
+"""An emulated CiA 406 absolute linear encoder: a canopen LocalNode fed by the readhead model.
+
+Built from the repository's EDS (`sim_devices/data/cia406_linear.eds`). A LocalNode does
+not send TPDOs by itself and its SDO values are not linked to its PDO maps, so this device
+re-reads its TPDO configuration from its own data store whenever 18xxh/1Axxh/6200h are
+written, transmits sync-type TPDOs from a SYNC subscription and cyclic ones from its own
+clock, and fills position 6004h, alarms 6503h and warnings 6505h from the readhead at each
+transmission. Heartbeat (1017h) and SDO/NMT come from canopen's LocalNode.
+
+Faults (`Cia406Faults`, change at any time): dropped PDOs, stopped heartbeat, EMCY storm,
+alarm and warning bits (an alarm sends EMCY FF00h, clearing it EMCY 0000h), frozen value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import can
+import canopen
+
+from drivers import cia406_profile as profile
+from drivers.can_bus import open_bus, shutdown_quietly
+from sim_devices.cli_options import add_can_arguments, add_readhead_arguments, readhead_from_args
+from sim_devices.readhead import Readhead
+
+DEFAULT_EDS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "cia406_linear.eds")
+
+_CONFIG_OBJECTS = frozenset(
+    [profile.TPDO_COMM_BASE + i for i in range(4)] + [profile.TPDO_MAP_BASE + i for i in range(4)]
+    + [profile.CYCLIC_TIMER]
+)
+
+
+@dataclass
+class Cia406Faults:
+    """Device faults; flip them at run time."""
+
+    drop_pdo_rate: float = 0.0  # probability that a due TPDO is not sent
+    heartbeat_stopped: bool = False
+    emcy_storm_hz: float = 0.0  # send EMCY 1000h at this rate (0 = off); EMCY 0000h after
+    alarm_bits: int = 0  # OR-ed into 6503h (bit 0 = position error)
+    warning_bits: int = 0  # OR-ed into 6505h
+    frozen: bool = False  # keep sending the position of the moment the fault was set
+
+
+class Cia406Emulator:
+    """The encoder on a python-can bus (`virtual` in-process, `slcan` to a CAN hub, `socketcan`)."""
+
+    def __init__(self, readhead: Readhead, *, node_id: int = 1, interface: str = "virtual",
+                 channel: str = "hil-can", bitrate: int = 500_000, faults: Cia406Faults | None = None,
+                 eds_path: str = DEFAULT_EDS, seed: int = 0,
+                 bus_factory: Callable[[], can.BusABC] | None = None) -> None:
+        self.readhead = readhead
+        self.node_id = node_id
+        self.faults = faults or Cia406Faults()
+        self.eds_path = eds_path
+        self._bus_args = (interface, channel, bitrate)
+        self._bus_factory = bus_factory
+        self._rng = random.Random(seed)
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._network: canopen.Network | None = None
+        self.node: canopen.LocalNode | None = None
+        self._config_dirty = True
+        self._sync_counts = [0, 0, 0, 0]
+        self._next_cyclic_ns = [0, 0, 0, 0]
+        self._preset_offset = 0
+        self._frozen_counts: int | None = None
+        self._alarm_reported = 0
+        self._storm_next_ns = 0
+        self._storming = False
+        self._heartbeat_held = False
+        # What the device did, for tests and status.
+        self.pdos_sent = 0
+        self.pdos_dropped = 0
+        self.emcy_sent = 0
+        self.syncs_received = 0
+
+    # --- public ------------------------------------------------------------------------
+    def start(self) -> Cia406Emulator:
+        interface, channel, bitrate = self._bus_args
+        bus = self._bus_factory() if self._bus_factory else open_bus(interface, channel, bitrate)
+        network = canopen.Network(bus)
+        network.NOTIFIER_CYCLE = 0.05  # stop() waits at most this long for the receive thread
+        network.connect()
+        node = canopen.LocalNode(self.node_id, self.eds_path)
+        network.add_node(node)
+        self._network, self.node = network, node
+        step_nm = int(round(self.readhead.params.resolution_nm))
+        node.set_data(profile.LINEAR_MEASURING_STEP, 1, struct.pack("<I", step_nm))
+        node.set_data(profile.MEASURING_STEP, 0, struct.pack("<I", step_nm))
+        node.add_read_callback(self._on_read)
+        node.add_write_callback(self._on_write)
+        network.subscribe(profile.SYNC_COB_ID, self._on_sync)
+        node.nmt.send_command(0x81)  # reset node: state INITIALISING, boot-up message
+        node.nmt.send_command(0x80)  # automatic transition to PRE-OPERATIONAL, heartbeat starts
+        self._thread = threading.Thread(target=self._run, name=f"cia406-node{self.node_id}", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        network, self._network = self._network, None
+        if network is not None:
+            if self.node is not None:
+                self.node.nmt.stop_heartbeat()
+            if network.notifier is not None:
+                network.notifier.stop(1.0)
+            shutdown_quietly(network.bus)
+            network.bus = None
+
+    def __enter__(self) -> Cia406Emulator:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def nmt_state(self) -> str:
+        return self.node.nmt.state if self.node is not None else "STOPPED"
+
+    def reboot(self) -> None:
+        """A power cycle: configuration back to the EDS defaults, boot-up, PRE-OPERATIONAL."""
+        node = self.node
+        assert node is not None
+        with self._lock:
+            node.data_store.clear()
+            step_nm = int(round(self.readhead.params.resolution_nm))
+            node.set_data(profile.LINEAR_MEASURING_STEP, 1, struct.pack("<I", step_nm))
+            node.set_data(profile.MEASURING_STEP, 0, struct.pack("<I", step_nm))
+            self._config_dirty = True
+        node.nmt.stop_heartbeat()
+        node.nmt.send_command(0x81)
+        node.nmt.send_command(0x80)
+
+    # --- object values -------------------------------------------------------------------
+    def _reading(self) -> tuple[int, int, int]:
+        """(6004h position, 6503h alarms, 6505h warnings) now."""
+        counts, error, warning = self.readhead.read()
+        faults = self.faults
+        if faults.frozen:
+            if self._frozen_counts is None:
+                self._frozen_counts = counts
+            counts = self._frozen_counts
+        else:
+            self._frozen_counts = None
+        alarms = (profile.ALARM_POSITION_ERROR if error else 0) | faults.alarm_bits
+        warnings = (profile.WARNING_SIGNAL_DEGRADED if warning else 0) | faults.warning_bits
+        return (counts + self._preset_offset) & 0xFFFF_FFFF, alarms & 0xFFFF, warnings & 0xFFFF
+
+    def _on_read(self, index: int, subindex: int, od: Any) -> int | None:
+        if index in (profile.POSITION_VALUE, profile.ALARMS, profile.WARNINGS):
+            position, alarms, warnings = self._reading()
+            return {profile.POSITION_VALUE: position, profile.ALARMS: alarms, profile.WARNINGS: warnings}[index]
+        return None
+
+    def _on_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
+        if index in _CONFIG_OBJECTS:
+            self._config_dirty = True  # the value is stored after this callback returns
+        elif index == profile.PRESET_VALUE:
+            (preset,) = struct.unpack("<I", data)
+            counts, _, _ = self.readhead.read()
+            self._preset_offset = (preset - counts) & 0xFFFF_FFFF
+
+    # --- transmission --------------------------------------------------------------------
+    def _refresh_config(self) -> None:
+        node = self.node
+        assert node is not None
+        if not self._config_dirty:
+            return
+        self._config_dirty = False
+        node.tpdo.read()  # from the node's own data store: the values the master wrote by SDO
+        now = time.monotonic_ns()
+        for i in range(4):
+            self._next_cyclic_ns[i] = now
+            self._sync_counts[i] = 0
+
+    def _cyclic_period_ns(self, number: int, pdo: Any) -> int:
+        if pdo.trans_type not in (254, 255):
+            return 0
+        period_ms = pdo.event_timer or 0
+        if not period_ms and number == 1:
+            period_ms = struct.unpack("<H", self.node.get_data(profile.CYCLIC_TIMER, 0))[0]  # type: ignore[union-attr]
+        return int(period_ms * 1e6)
+
+    def _transmit(self, pdo: Any) -> None:
+        if self.faults.drop_pdo_rate and self._rng.random() < self.faults.drop_pdo_rate:
+            self.pdos_dropped += 1
+            return
+        position, alarms, warnings = self._reading()
+        for var in pdo.map:
+            if var.index == profile.POSITION_VALUE:
+                var.raw = position
+            elif var.index == profile.ALARMS:
+                var.raw = alarms
+            elif var.index == profile.WARNINGS:
+                var.raw = warnings
+        pdo.transmit()
+        self.pdos_sent += 1
+
+    def _operational(self) -> bool:
+        return self.node is not None and self.node.nmt.state == "OPERATIONAL"
+
+    def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
+        self.syncs_received += 1
+        with self._lock:
+            self._refresh_config()
+            if not self._operational():
+                return
+            for i in range(4):
+                pdo = self.node.tpdo[i + 1]  # type: ignore[union-attr]
+                if not pdo.enabled or not 1 <= (pdo.trans_type or 0) <= 240:
+                    continue
+                self._sync_counts[i] += 1
+                if self._sync_counts[i] >= pdo.trans_type:
+                    self._sync_counts[i] = 0
+                    self._transmit(pdo)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            now_ns = time.monotonic_ns()
+            try:
+                wake_ns = self._tick(now_ns)
+            except (can.CanError, OSError):
+                wake_ns = now_ns + 10_000_000  # a vanished bus: keep the device inspectable until close()
+            delay_ns = wake_ns - time.monotonic_ns()
+            if delay_ns > 0:
+                self._stop.wait(delay_ns / 1e9)
+
+    def _tick(self, now_ns: int) -> int:
+        """Handle faults and due cyclic TPDOs; return when the next one is due (at most 2 ms on)."""
+        node = self.node
+        assert node is not None
+        wake_ns = now_ns + 2_000_000
+        with self._lock:
+            self._refresh_config()
+            self._faults_tick(node, now_ns)
+            if self.faults.emcy_storm_hz > 0:
+                wake_ns = min(wake_ns, self._storm_next_ns)
+            if not self._operational():
+                return wake_ns
+            for i in range(4):
+                pdo = node.tpdo[i + 1]
+                if not pdo.enabled:
+                    continue
+                period_ns = self._cyclic_period_ns(i + 1, pdo)
+                if not period_ns:
+                    continue
+                if now_ns >= self._next_cyclic_ns[i]:
+                    # absolute schedule; after a stall resume from now instead of bursting
+                    self._next_cyclic_ns[i] = max(self._next_cyclic_ns[i] + period_ns, now_ns)
+                    self._transmit(pdo)
+                wake_ns = min(wake_ns, self._next_cyclic_ns[i])
+        return wake_ns
+
+    def _faults_tick(self, node: canopen.LocalNode, now_ns: int) -> None:
+        faults = self.faults
+        if faults.heartbeat_stopped:
+            node.nmt.stop_heartbeat()  # idempotent; also undoes a restart by a 1017h write
+            self._heartbeat_held = True
+        elif self._heartbeat_held:
+            self._heartbeat_held = False
+            (period_ms,) = struct.unpack("<H", node.get_data(profile.PRODUCER_HEARTBEAT, 0))
+            node.nmt.start_heartbeat(period_ms)
+        _, alarms, _ = self._reading()
+        if alarms != self._alarm_reported:
+            if alarms:
+                node.emcy.send(profile.EMCY_POSITION_ERROR, 0x81, struct.pack("<H", alarms))
+            elif not self._storming:
+                node.emcy.reset()
+            self.emcy_sent += 1
+            self._alarm_reported = alarms
+            node.set_data(profile.ERROR_REGISTER, 0, bytes([0x81 if alarms else 0]))
+        if faults.emcy_storm_hz > 0:
+            self._storming = True
+            if now_ns >= self._storm_next_ns:
+                node.emcy.send(profile.EMCY_GENERIC, 0x01, struct.pack("<I", self.emcy_sent & 0xFFFF_FFFF))
+                self.emcy_sent += 1
+                self._storm_next_ns = now_ns + int(1e9 / faults.emcy_storm_hz)
+        elif self._storming:
+            self._storming = False
+            if not self._alarm_reported:
+                node.emcy.reset()
+                self.emcy_sent += 1
+
+
+# --- CLI ------------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `hilgw emulate cia406`."""
+    add_can_arguments(parser, default_channel="socket://127.0.0.1:29536")
+    parser.add_argument("--node-id", type=int, default=1, help="CANopen node id 1..127")
+    add_readhead_arguments(parser)
+    faults = parser.add_argument_group("faults")
+    faults.add_argument("--drop-pdo-rate", type=float, default=0.0, help="probability of a dropped TPDO")
+    faults.add_argument("--no-heartbeat", action="store_true", help="never send a heartbeat")
+    faults.add_argument("--emcy-storm-hz", type=float, default=0.0, help="send EMCY at this rate")
+    faults.add_argument("--alarm-bits", type=lambda s: int(s, 0), default=0, help="6503h bits to set")
+    faults.add_argument("--warning-bits", type=lambda s: int(s, 0), default=0, help="6505h bits to set")
+
+
+def run(args: argparse.Namespace) -> int:
+    """`hilgw emulate cia406`: serve until interrupted."""
+    if not 1 <= args.node_id <= 127:
+        print(f"--node-id {args.node_id}: expected 1..127")
+        return 2
+    faults = Cia406Faults(drop_pdo_rate=args.drop_pdo_rate, heartbeat_stopped=args.no_heartbeat,
+                          emcy_storm_hz=args.emcy_storm_hz, alarm_bits=args.alarm_bits,
+                          warning_bits=args.warning_bits)
+    try:
+        emulator = Cia406Emulator(readhead_from_args(args), node_id=args.node_id, interface=args.interface,
+                                  channel=args.channel, bitrate=args.bitrate, faults=faults).start()
+    except (OSError, ValueError) as exc:
+        print(f"emulate cia406: {exc}")
+        return 1
+    print(f"cia406 node {args.node_id} listening on {args.channel} ({args.interface})", flush=True)
+    try:
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        emulator.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim_devices.cia406", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
