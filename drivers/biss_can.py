@@ -1,0 +1,198 @@
+"""Grating driver for raw BiSS frames over CAN (the mapping of `drivers.biss_can_protocol`).
+
+Listens on one COB-ID of any python-can bus in its own thread; nothing is polled. Each frame
+is decoded with the BiSS codec, so a CRC error anywhere between readhead and PC shows.
+Flags: CRC mismatch -> CRC_ERROR; wrong length or adapter frame error -> CRC_ERROR
+(`malformed`); adapter readhead-timeout bit, or no frame for `silence_ms` -> TIMEOUT; nE ->
+ERROR; nW -> WARNING. Missing sequence numbers count as `seq_gaps`; a repeated sequence
+number (an adapter resending a stale frame) is not a new sample, so its age keeps growing.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any, Callable, ClassVar
+
+import can
+
+from drivers.base import EncoderDriver
+from drivers.biss import CrcSpec, decode, frame_bits
+from drivers.biss_can_protocol import BissCanFrameError, missed_frames, unpack_frame
+from drivers.can_bus import BUS_ERRORS, bitrate_check, open_bus, shutdown_quietly
+from drivers.options import Option, in_range, positive
+from drivers.sample import SampleFlags
+
+BusFactory = Callable[[], can.BusABC]
+
+
+def _fits_payload(bits: int) -> str | None:
+    return None if 1 <= bits <= 40 else "1..40 (the frame word must fit in 6 bytes)"
+
+
+class BissCanDriver(EncoderDriver):
+    """Reads one readhead whose adapter forwards raw BiSS frames on a CAN id."""
+
+    type_name = "biss-can"
+    OPTIONS: ClassVar[dict[str, Option]] = {
+        "interface": Option(str, "socketcan", "python-can interface: socketcan, slcan, virtual, ..."),
+        "channel": Option(str, "can0", "python-can channel: can0, vcan0, socket://127.0.0.1:PORT, ..."),
+        "bitrate": Option(int, 500_000, "CAN bit rate in bit/s", check=bitrate_check),
+        "can_id": Option(int, help="COB-ID the adapter sends this readhead's frames on",
+                         check=in_range(0, 0x1FFF_FFFF)),
+        "extended_id": Option(bool, False, "the COB-ID is a 29-bit id (implied when can_id > 0x7FF)"),
+        "position_bits": Option(int, help="readhead position width, 18/26/32/36", check=_fits_payload),
+        "silence_ms": Option(float, 20.0, "no frame for this long is a timeout", check=positive),
+        "crc_poly": Option(int, 0x43, "BiSS CRC polynomial including the top term"),
+        "crc_inverted": Option(bool, True, "the CRC is sent inverted (RESOLUTE)"),
+        "reconnect_max_s": Option(float, 2.0, "longest back-off between bus re-opens", check=positive),
+    }
+
+    def __init__(
+        self,
+        *,
+        can_id: int,
+        position_bits: int,
+        interface: str = "socketcan",
+        channel: str = "can0",
+        bitrate: int = 500_000,
+        extended_id: bool = False,
+        silence_ms: float = 20.0,
+        crc_poly: int = 0x43,
+        crc_inverted: bool = True,
+        reconnect_min_s: float = 0.05,
+        reconnect_max_s: float = 2.0,
+        bus_factory: BusFactory | None = None,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(**kwargs)
+        self.interface = interface
+        self.channel = channel
+        self.bitrate = bitrate
+        self.can_id = can_id
+        self.extended_id = extended_id or can_id > 0x7FF
+        self.position_bits = position_bits
+        self.crc = CrcSpec(crc_poly, crc_inverted)
+        if frame_bits(position_bits, self.crc) > 48:
+            raise ValueError(f"position_bits {position_bits} with a {self.crc.width}-bit CRC does not fit 6 bytes")
+        self.silence_ns = int(silence_ms * 1e6)
+        self.reconnect_min_s = reconnect_min_s
+        self.reconnect_max_s = reconnect_max_s
+        self._bus_factory = bus_factory
+        self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
+        self._bus: can.BusABC | None = None
+        self._last_seq: int | None = None
+        self._last_frame_ns = 0
+        self._silent = False
+        self.duplicates = 0  # frames that repeated the previous sequence number
+        self.link_up = False
+
+    # --- lifecycle ------------------------------------------------------------------------
+    def _start(self) -> None:
+        self._stopping.clear()
+        self._thread = threading.Thread(target=self._run, name=f"biss-can-j{self.joint}", daemon=True)
+        self._thread.start()
+
+    def _stop(self) -> None:
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    def _open(self) -> can.BusABC:
+        mask = 0x1FFF_FFFF if self.extended_id else 0x7FF
+        filters = [{"can_id": self.can_id, "can_mask": mask, "extended": self.extended_id}]
+        if self._bus_factory is not None:
+            bus = self._bus_factory()
+            bus.set_filters(filters)
+            return bus
+        return open_bus(self.interface, self.channel, self.bitrate, can_filters=filters)
+
+    # --- worker ---------------------------------------------------------------------------
+    def _run(self) -> None:
+        backoff_s = self.reconnect_min_s
+        ever_connected = False
+        wait_s = min(self.silence_ns / 4e9, 0.05)
+        while not self._stopping.is_set():
+            try:
+                bus = self._open()
+            except BUS_ERRORS as exc:
+                self._failure(SampleFlags.TIMEOUT, f"cannot open: {exc}")
+                self._stopping.wait(backoff_s)
+                backoff_s = min(backoff_s * 2.0, self.reconnect_max_s)
+                continue
+            self._bus = bus
+            backoff_s = self.reconnect_min_s
+            if ever_connected:
+                self.counters.reconnects += 1
+            ever_connected = True
+            self.link_up = True
+            self._last_frame_ns = time.monotonic_ns()
+            self._last_seq = None
+            try:
+                while not self._stopping.is_set():
+                    message = bus.recv(wait_s)
+                    now = time.monotonic_ns()
+                    if message is not None and self._ours(message):
+                        self._on_frame(bytes(message.data), now)
+                    elif now - self._last_frame_ns > self.silence_ns and not self._silent:
+                        self._silent = True
+                        self._failure(SampleFlags.TIMEOUT, f"no frame on {self.can_id:#x} for "
+                                                           f"{self.silence_ns / 1e6:.0f} ms")
+            except BUS_ERRORS as exc:
+                self._failure(SampleFlags.TIMEOUT, f"link lost: {exc}")
+            finally:
+                self.link_up = False
+                self._bus = None
+                shutdown_quietly(bus)
+
+    def _ours(self, message: can.Message) -> bool:
+        # slcan and virtual filter in software already; a factory-made bus may not filter at all
+        return (message.arbitration_id == self.can_id and message.is_extended_id == self.extended_id
+                and not message.is_remote_frame and not message.is_error_frame)
+
+    def _failure(self, flags: SampleFlags, problem: str) -> None:
+        if flags & SampleFlags.TIMEOUT:
+            self.counters.timeouts += 1
+        self._publish_failure(flags, time.monotonic_ns(), problem)
+
+    def _on_frame(self, data: bytes, now_ns: int) -> None:
+        counters = self.counters
+        self._last_frame_ns = now_ns
+        self._silent = False
+        try:
+            frame = unpack_frame(data)
+        except BissCanFrameError as exc:
+            counters.malformed += 1
+            self._publish_failure(SampleFlags.CRC_ERROR, now_ns, str(exc))
+            return
+        if self._last_seq is not None:
+            if frame.seq == self._last_seq:
+                self.duplicates += 1
+                self.last_problem = f"adapter repeated sequence number {frame.seq}"
+                return
+            counters.seq_gaps += missed_frames(self._last_seq, frame.seq)
+        self._last_seq = frame.seq
+        if frame.readhead_timeout:
+            self._failure(SampleFlags.TIMEOUT, "adapter: readhead did not answer")
+            return
+        if frame.frame_error:
+            counters.malformed += 1
+            self._publish_failure(SampleFlags.CRC_ERROR, now_ns, "adapter: BiSS frame error")
+            return
+        reading = decode(frame.word, self.position_bits, self.crc)
+        if not reading.crc_ok:
+            counters.crc_errors += 1
+            self._publish_failure(SampleFlags.CRC_ERROR, now_ns, f"CRC error in word {frame.word:#x}")
+            return
+        counters.frames += 1
+        flags = SampleFlags.NONE
+        if reading.error:
+            counters.error_bits += 1
+            flags |= SampleFlags.ERROR
+            self.last_problem = "readhead error bit (nE) active"
+        if reading.warning:
+            counters.warning_bits += 1
+            flags |= SampleFlags.WARNING
+        self._publish(reading.position, flags, now_ns)
