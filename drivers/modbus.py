@@ -1,0 +1,243 @@
+"""Grating driver for a readhead behind a Modbus interface module, over Modbus TCP or RTU.
+
+Polls the input registers of `drivers.modbus_map` with function 04 on its own clock through
+the pinned pymodbus client. `url` is `tcp://host:port` for Modbus TCP; anything else is a
+serial port (a device path or pty) for Modbus RTU at `baudrate`. On connect it reads HR 0-1
+and checks them against `resolution_nm` and `position_bits`.
+
+Flags: no answer -> TIMEOUT; an exception response or registers that are not a reading ->
+CRC_ERROR (`malformed`); status bit2 -> CRC_ERROR (`crc_errors`), bit3 -> TIMEOUT, bit0 ->
+ERROR, bit1 -> WARNING. An unchanged sequence counter means the module has not acquired a
+new frame since the previous poll: no new sample is published, so a frozen module goes
+STALE by age instead of passing old positions off as fresh.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from typing import Any, ClassVar
+from urllib.parse import urlsplit
+
+from pymodbus.client import ModbusSerialClient, ModbusTcpClient
+from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
+
+from drivers import modbus_map as regmap
+from drivers.base import LinkSilent, PollingDriver
+from drivers.options import ConfigError, Option, in_range, positive
+from drivers.sample import SampleFlags
+
+#: Exception codes of the Modbus application protocol, for readable problems.
+EXCEPTION_NAMES = {
+    1: "illegal function",
+    2: "illegal data address",
+    3: "illegal data value",
+    4: "server device failure",
+    5: "acknowledge",
+    6: "server device busy",
+    10: "gateway path unavailable",
+    11: "gateway target failed to respond",
+}
+
+# pymodbus logs every missing answer at error level; the driver counts and reports them itself.
+logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
+
+
+def parse_modbus_url(url: str) -> tuple[str, str, int]:
+    """("tcp", host, port) for tcp://host:port, ("rtu", port_path, 0) for anything else."""
+    if url.startswith("tcp://"):
+        parts = urlsplit(url)
+        try:
+            port = parts.port
+        except ValueError:
+            port = None
+        if not parts.hostname or port is None:
+            raise ConfigError("url", url, "tcp://HOST:PORT, e.g. tcp://192.168.1.20:502")
+        return "tcp", parts.hostname, port
+    if not url or "://" in url:
+        raise ConfigError("url", url, "tcp://HOST:PORT for Modbus TCP, or a serial port such as /dev/ttyUSB0")
+    return "rtu", url, 0
+
+
+def _url_check(value: str) -> str | None:
+    try:
+        parse_modbus_url(value)
+    except ConfigError as exc:
+        return exc.expected
+    return None
+
+
+class ModbusDriver(PollingDriver):
+    """Reads one grating through a Modbus interface module."""
+
+    type_name = "modbus"
+    OPTIONS: ClassVar[dict[str, Option]] = {
+        "url": Option(str, help="tcp://host:port, or a serial port for RTU", check=_url_check),
+        "baudrate": Option(int, 19200, "RTU baud rate", check=positive),
+        "parity": Option(str, "N", "RTU parity", choices=("N", "E", "O")),
+        "device_id": Option(int, 1, "Modbus device (unit) id", check=in_range(0, 247)),
+        "position_bits": Option(int, help="readhead position width, 18/26/32/36", check=in_range(1, 64)),
+        "poll_ms": Option(float, 5.0, "polling period", check=in_range(0.2, 10_000.0)),
+        "timeout_ms": Option(float, 50.0, "time to wait for an answer", check=positive),
+        "word_order": Option(str, "msw_first", "order of the words of 32/64-bit values",
+                             choices=regmap.WORD_ORDERS),
+        "check_registers": Option(bool, True, "require HR 0-1 to match resolution_nm and position_bits"),
+        "reopen_after_timeouts": Option(int, 20, "re-open the link after this many unanswered polls",
+                                        check=positive),
+        "reconnect_max_s": Option(float, 2.0, "longest back-off between re-opens", check=positive),
+    }
+
+    def __init__(
+        self,
+        *,
+        url: str,
+        position_bits: int,
+        baudrate: int = 19200,
+        parity: str = "N",
+        device_id: int = 1,
+        poll_ms: float = 5.0,
+        timeout_ms: float = 50.0,
+        word_order: str = "msw_first",
+        check_registers: bool = True,
+        reopen_after_timeouts: int = 20,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(poll_hz=1000.0 / poll_ms, **kwargs)
+        self.transport, self.address, self.port = parse_modbus_url(url)
+        self.url = url
+        self.baudrate = baudrate
+        self.parity = parity
+        self.device_id = device_id
+        self.position_bits = position_bits
+        self.position_mask = (1 << position_bits) - 1
+        self.timeout_s = timeout_ms / 1000.0
+        self.word_order = word_order
+        self.check_registers = check_registers
+        self.reopen_after_timeouts = reopen_after_timeouts
+        self._client: ModbusTcpClient | ModbusSerialClient | None = None
+        self._silent_polls = 0
+        self._last_sequence: int | None = None
+        # Diagnostics: what the module itself reports, and polls that found no new frame.
+        self.module_frames = 0
+        self.module_crc_errors = 0
+        self.unchanged_polls = 0
+        self.exceptions = 0
+
+    # --- link -----------------------------------------------------------------------------
+    def _open(self) -> None:
+        if self.transport == "tcp":
+            client: Any = ModbusTcpClient(self.address, port=self.port, timeout=self.timeout_s, retries=0,
+                                          reconnect_delay=0, reconnect_delay_max=0)
+        else:
+            client = ModbusSerialClient(self.address, baudrate=self.baudrate, parity=self.parity,
+                                        timeout=self.timeout_s, retries=0, reconnect_delay=0,
+                                        reconnect_delay_max=0)
+        if not client.connect():
+            client.close()
+            raise OSError(f"cannot connect to {self.url}")
+        self._silent_polls = 0
+        self._last_sequence = None
+        if self.check_registers:
+            try:
+                self._check_holding_registers(client)
+            except OSError:
+                client.close()
+                raise
+        self._client = client
+
+    def _check_holding_registers(self, client: Any) -> None:
+        response = self._request(client.read_holding_registers, regmap.HR_RESOLUTION_NM,
+                                 regmap.HOLDING_REGISTER_COUNT)
+        if response is None or response.isError():
+            raise OSError(f"{self.url}: no valid answer to reading HR 0-1 (resolution, position bits)")
+        resolution_nm, position_bits = response.registers[:2]
+        problems = []
+        if position_bits != self.position_bits:
+            problems.append(f"HR 1 position bits = {position_bits}, configured position_bits = {self.position_bits}")
+        configured_nm = self.mm_per_count * 1e6
+        if not math.isnan(configured_nm) and abs(resolution_nm - configured_nm) > 1e-6:
+            problems.append(f"HR 0 resolution = {resolution_nm} nm, configured resolution_nm = {configured_nm:g}")
+        if problems:
+            raise OSError(f"{self.url} device {self.device_id}: " + "; ".join(problems))
+
+    def _close(self) -> None:
+        client, self._client = self._client, None
+        if client is not None:
+            try:
+                client.close()
+            except Exception:  # noqa: BLE001 - a vanished peer may fail to close; it is gone anyway
+                pass
+
+    def _request(self, method: Any, address: int, count: int) -> Any:
+        """One read; None when nothing answered in time; OSError when the link is gone."""
+        try:
+            return method(address, count=count, device_id=self.device_id)
+        except ConnectionException as exc:
+            raise OSError(str(exc)) from exc
+        except ModbusIOException:
+            return None
+        except ModbusException as exc:
+            raise OSError(str(exc)) from exc
+
+    # --- polling ----------------------------------------------------------------------------
+    def _poll_once(self) -> None:
+        client = self._client
+        assert client is not None
+        response = self._request(client.read_input_registers, regmap.IR_POSITION, regmap.INPUT_REGISTER_COUNT)
+        now_ns = time.monotonic_ns()
+        counters = self.counters
+        if response is None:
+            counters.timeouts += 1
+            self._silent_polls += 1
+            self._publish_failure(SampleFlags.TIMEOUT, now_ns,
+                                  f"no answer from device {self.device_id} within {self.timeout_s * 1e3:.0f} ms")
+            if self._silent_polls >= self.reopen_after_timeouts:
+                raise LinkSilent(f"{self._silent_polls} polls without an answer")
+            return
+        self._silent_polls = 0
+        if response.isError():
+            code = getattr(response, "exception_code", 0)
+            self.exceptions += 1
+            counters.malformed += 1
+            self._publish_failure(SampleFlags.CRC_ERROR, now_ns,
+                                  f"exception response {code} ({EXCEPTION_NAMES.get(code, 'unknown')})")
+            return
+        try:
+            reading = regmap.decode_input_registers(list(response.registers), self.word_order)
+        except regmap.RegisterMapError as exc:
+            counters.malformed += 1
+            self._publish_failure(SampleFlags.CRC_ERROR, now_ns, str(exc))
+            return
+        self.module_frames, self.module_crc_errors = reading.good_frames, reading.crc_errors
+        if reading.sequence == self._last_sequence:
+            self.unchanged_polls += 1
+            return
+        self._last_sequence = reading.sequence
+        self._accept(reading, now_ns)
+
+    def _accept(self, reading: regmap.ModuleReading, now_ns: int) -> None:
+        counters = self.counters
+        if reading.readhead_timeout:
+            counters.timeouts += 1
+            self._publish_failure(SampleFlags.TIMEOUT, now_ns, "module: readhead did not answer")
+            return
+        if reading.crc_error:
+            counters.crc_errors += 1
+            self._publish_failure(SampleFlags.CRC_ERROR, now_ns, "module: BiSS CRC error")
+            return
+        if reading.position > self.position_mask:
+            counters.malformed += 1
+            self._publish_failure(SampleFlags.CRC_ERROR, now_ns,
+                                  f"position {reading.position:#x} exceeds {self.position_bits} bits")
+            return
+        counters.frames += 1
+        flags = SampleFlags.NONE
+        if reading.error:
+            counters.error_bits += 1
+            flags |= SampleFlags.ERROR
+            self.last_problem = "readhead error bit (nE) active"
+        if reading.warning:
+            counters.warning_bits += 1
+            flags |= SampleFlags.WARNING
+        self._publish(reading.position, flags, now_ns)
