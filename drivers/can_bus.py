@@ -8,6 +8,7 @@ wait after opening is skipped.
 from __future__ import annotations
 
 import threading
+import time
 from typing import Any
 
 import can
@@ -51,6 +52,22 @@ def serialise_sends(bus: can.BusABC) -> can.BusABC:
 
     bus.send = locked_send  # type: ignore[method-assign]
     return bus
+
+
+class ReceiveErrorPause(can.Listener):
+    """Marks a receive error as handled so python-can's notifier keeps its thread alive.
+
+    The notifier records the error in `notifier.exception`, where the owner sees it and
+    re-opens the bus; a dead bus fails at once, so pause instead of spinning until then.
+    """
+
+    PAUSE_S = 0.05
+
+    def on_message_received(self, msg: can.Message) -> None:
+        pass
+
+    def on_error(self, exc: Exception) -> None:
+        time.sleep(self.PAUSE_S)
 
 
 def bitrate_check(value: int) -> str | None:

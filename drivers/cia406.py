@@ -26,7 +26,7 @@ from canopen.sdo.exceptions import SdoAbortedError, SdoError
 
 from drivers import cia406_profile as profile
 from drivers.base import EncoderDriver
-from drivers.can_bus import BUS_ERRORS, bitrate_check, open_bus, shutdown_quietly
+from drivers.can_bus import BUS_ERRORS, ReceiveErrorPause, bitrate_check, open_bus, shutdown_quietly
 from drivers.options import Option, in_range, non_negative, positive
 from drivers.sample import SampleFlags
 
@@ -38,16 +38,6 @@ SYNCS_IN_FLIGHT = 4
 
 #: Receive-thread wake-up period: bounds how long stopping the driver waits for it.
 NOTIFIER_CYCLE_S = 0.05
-
-
-class _LinkWatch(can.Listener):
-    """Marks a receive error as handled: the notifier records it and the supervisor re-opens."""
-
-    def on_message_received(self, msg: can.Message) -> None:
-        pass
-
-    def on_error(self, exc: Exception) -> None:
-        time.sleep(NOTIFIER_CYCLE_S)  # a dead bus fails at once: do not spin until torn down
 
 
 class DeviceMismatch(OSError):
@@ -195,7 +185,7 @@ class Cia406Driver(EncoderDriver):
         bus = self._bus_factory() if self._bus_factory else open_bus(self.interface, self.channel, self.bitrate)
         network = canopen.Network(bus)
         network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
-        network.listeners.append(_LinkWatch())
+        network.listeners.append(ReceiveErrorPause())
         self._network = network
         network.connect()
         node = canopen.RemoteNode(self.node_id, profile.build_object_dictionary(self.node_id))

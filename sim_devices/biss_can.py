@@ -63,6 +63,8 @@ class BissCanEmulator:
         self.frames_sent = 0
         self.frames_dropped = 0
         self.send_errors = 0
+        self.reconnects = 0
+        self._reopen_at_ns = 0
 
     def start(self) -> BissCanEmulator:
         interface, channel, bitrate = self._bus_args
@@ -111,17 +113,33 @@ class BissCanEmulator:
             return None
         return payload
 
+    def _reopen(self, now_ns: int) -> None:
+        """The bus failed (e.g. the CAN hub went away): try again every 200 ms, clock running."""
+        if now_ns < self._reopen_at_ns:
+            return
+        self._reopen_at_ns = now_ns + 200_000_000
+        interface, channel, bitrate = self._bus_args
+        try:
+            self._bus = self._bus_factory() if self._bus_factory else open_bus(interface, channel, bitrate)
+        except OSError:
+            return
+        self.reconnects += 1
+
     def _run(self) -> None:
         next_ns = time.monotonic_ns()
         while not self._stop.is_set():
             payload = self.next_payload()
-            if payload is not None and self._bus is not None:
+            if self._bus is None:
+                self._reopen(time.monotonic_ns())
+            elif payload is not None:
                 try:
                     self._bus.send(can.Message(arbitration_id=self.can_id, data=payload,
                                                is_extended_id=self.extended_id))
                     self.frames_sent += 1
                 except (can.CanError, OSError):
-                    self.send_errors += 1  # bus gone: keep the clock running until close()
+                    self.send_errors += 1
+                    shutdown_quietly(self._bus)
+                    self._bus = None
             next_ns += self.period_ns
             delay_ns = next_ns - time.monotonic_ns()
             if delay_ns > 0:

@@ -26,7 +26,7 @@ import can
 import canopen
 
 from drivers import cia406_profile as profile
-from drivers.can_bus import open_bus, shutdown_quietly
+from drivers.can_bus import ReceiveErrorPause, open_bus, shutdown_quietly
 from sim_devices.cli_options import add_can_arguments, add_readhead_arguments, readhead_from_args
 from sim_devices.readhead import Readhead
 
@@ -83,42 +83,80 @@ class Cia406Emulator:
         self.pdos_dropped = 0
         self.emcy_sent = 0
         self.syncs_received = 0
+        self.reconnects = 0  # bus re-opens after the bus (CAN hub) went away
 
     # --- public ------------------------------------------------------------------------
     def start(self) -> Cia406Emulator:
-        interface, channel, bitrate = self._bus_args
-        bus = self._bus_factory() if self._bus_factory else open_bus(interface, channel, bitrate)
-        network = canopen.Network(bus)
-        network.NOTIFIER_CYCLE = 0.05  # stop() waits at most this long for the receive thread
-        network.connect()
-        node = canopen.LocalNode(self.node_id, self.eds_path)
-        network.add_node(node)
-        self._network, self.node = network, node
-        step_nm = int(round(self.readhead.params.resolution_nm))
-        node.set_data(profile.LINEAR_MEASURING_STEP, 1, struct.pack("<I", step_nm))
-        node.set_data(profile.MEASURING_STEP, 0, struct.pack("<I", step_nm))
-        node.add_read_callback(self._on_read)
-        node.add_write_callback(self._on_write)
-        network.subscribe(profile.SYNC_COB_ID, self._on_sync)
+        self._open_network()
+        node = self.node
+        assert node is not None
         node.nmt.send_command(0x81)  # reset node: state INITIALISING, boot-up message
         node.nmt.send_command(0x80)  # automatic transition to PRE-OPERATIONAL, heartbeat starts
         self._thread = threading.Thread(target=self._run, name=f"cia406-node{self.node_id}", daemon=True)
         self._thread.start()
         return self
 
+    def _open_network(self) -> None:
+        """Open the bus and attach the node (created on first use); OSError when the bus is not there."""
+        interface, channel, bitrate = self._bus_args
+        bus = self._bus_factory() if self._bus_factory else open_bus(interface, channel, bitrate)
+        network = canopen.Network(bus)
+        network.NOTIFIER_CYCLE = 0.05  # close() waits at most this long for the receive thread
+        network.listeners.append(ReceiveErrorPause())
+        network.connect()
+        if self.node is None:
+            node = canopen.LocalNode(self.node_id, self.eds_path)
+            self._set_measuring_step(node)
+            node.add_read_callback(self._on_read)
+            node.add_write_callback(self._on_write)
+        else:
+            node = self.node
+            node.remove_network()
+        network.add_node(node)
+        network.subscribe(profile.SYNC_COB_ID, self._on_sync)
+        self._network, self.node = network, node
+
+    def _close_network(self) -> None:
+        network, self._network = self._network, None
+        if network is None:
+            return
+        if self.node is not None:
+            self.node.nmt.stop_heartbeat()
+        if network.notifier is not None:
+            try:
+                network.notifier.stop(1.0)
+            except Exception:  # noqa: BLE001 - a notifier whose bus vanished may fail to stop
+                pass
+        shutdown_quietly(network.bus)
+        network.bus = None
+
+    def _link_failed(self) -> bool:
+        network = self._network
+        return network is None or (network.notifier is not None and network.notifier.exception is not None)
+
+    def _reattach(self) -> bool:
+        """After the bus failed (e.g. the CAN hub went away): re-open it, keep the node's state."""
+        with self._lock:
+            self._close_network()
+            try:
+                self._open_network()
+            except OSError:
+                return False
+            self.reconnects += 1
+            node = self.node
+            assert node is not None
+            (period_ms,) = struct.unpack("<H", node.get_data(profile.PRODUCER_HEARTBEAT, 0))
+            if period_ms and not self.faults.heartbeat_stopped:
+                node.nmt.start_heartbeat(period_ms)
+            return True
+
     def close(self) -> None:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
-        network, self._network = self._network, None
-        if network is not None:
-            if self.node is not None:
-                self.node.nmt.stop_heartbeat()
-            if network.notifier is not None:
-                network.notifier.stop(1.0)
-            shutdown_quietly(network.bus)
-            network.bus = None
+        with self._lock:
+            self._close_network()
 
     def __enter__(self) -> Cia406Emulator:
         return self.start()
@@ -136,15 +174,18 @@ class Cia406Emulator:
         assert node is not None
         with self._lock:
             node.data_store.clear()
-            step_nm = int(round(self.readhead.params.resolution_nm))
-            node.set_data(profile.LINEAR_MEASURING_STEP, 1, struct.pack("<I", step_nm))
-            node.set_data(profile.MEASURING_STEP, 0, struct.pack("<I", step_nm))
+            self._set_measuring_step(node)
             self._config_dirty = True
         node.nmt.stop_heartbeat()
         node.nmt.send_command(0x81)
         node.nmt.send_command(0x80)
 
     # --- object values -------------------------------------------------------------------
+    def _set_measuring_step(self, node: canopen.LocalNode) -> None:
+        step_nm = int(round(self.readhead.params.resolution_nm))
+        node.set_data(profile.LINEAR_MEASURING_STEP, 1, struct.pack("<I", step_nm))
+        node.set_data(profile.MEASURING_STEP, 0, struct.pack("<I", step_nm))
+
     def _reading(self) -> tuple[int, int, int]:
         """(6004h position, 6503h alarms, 6505h warnings) now."""
         counts, error, warning = self.readhead.read()
@@ -230,10 +271,14 @@ class Cia406Emulator:
     def _run(self) -> None:
         while not self._stop.is_set():
             now_ns = time.monotonic_ns()
+            if self._link_failed():
+                if not self._reattach():
+                    self._stop.wait(0.2)  # the bus (hub) is not back yet
+                continue
             try:
                 wake_ns = self._tick(now_ns)
             except (can.CanError, OSError):
-                wake_ns = now_ns + 10_000_000  # a vanished bus: keep the device inspectable until close()
+                wake_ns = now_ns + 10_000_000  # a failing send: the receive side will notice too
             delay_ns = wake_ns - time.monotonic_ns()
             if delay_ns > 0:
                 self._stop.wait(delay_ns / 1e9)

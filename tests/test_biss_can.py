@@ -203,3 +203,22 @@ def test_across_processes_through_the_hub() -> None:
             wait_for(lambda: driver.counters.frames >= 50, timeout_s=20.0, what="50 frames over the hub")
             assert driver.latest().raw_counts == Readhead(ReadheadParams()).counts_at(7.5)
             assert driver.latest().ok and driver.counters.crc_errors == 0
+
+
+def test_hub_restart_is_survived_by_adapter_and_driver() -> None:
+    with child("sim_devices.canhub", "--listen", "127.0.0.1:0") as (hub, address):
+        port = address.rsplit(":", 1)[1]
+        with child("sim_devices.biss_can", "--channel", address, "--can-id", "0x1A6", "--rate-hz", "500"):
+            driver = open_encoder({"type": "biss-can", "joint": 5, "interface": "slcan", "channel": address,
+                                   "can_id": 0x1A6, "position_bits": 26, "radius_mm": 400.0,
+                                   "reconnect_max_s": 0.2})
+            with driver:
+                wait_for(lambda: driver.counters.frames >= 20, timeout_s=20.0, what="frames over the hub")
+                hub.kill()
+                hub.wait()
+                wait_for(lambda: driver.latest().flags & SampleFlags.TIMEOUT, what="the loss")
+                frames = driver.counters.frames
+                with child("sim_devices.canhub", "--listen", f"127.0.0.1:{port}"):
+                    wait_for(lambda: driver.counters.frames > frames + 20 and driver.latest().ok, timeout_s=20.0,
+                             what="frames after the hub restart")
+                    assert driver.counters.reconnects >= 1

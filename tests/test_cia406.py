@@ -328,19 +328,15 @@ def test_across_processes_through_hub_and_recovers_from_hub_restart() -> None:
                 driver.start()
                 wait_for(lambda: driver.counters.frames >= 20, timeout_s=20.0, what="20 TPDOs over the hub")
                 assert driver.latest().raw_counts == expected and driver.latest().ok
-                hub.kill()
+                hub.kill()  # the bus goes away under both the driver and the device
                 hub.wait()
                 wait_for(lambda: driver.latest().flags & (SampleFlags.TIMEOUT | SampleFlags.STALE), what="the loss")
-            finally:
-                pass
-        # the emulator process was stopped with the hub gone; a new hub and emulator come up
-        with child("sim_devices.canhub", "--listen", f"127.0.0.1:{port}"), \
-                child("sim_devices.cia406", "--interface", "slcan", "--channel", address, "--node-id", str(NODE),
-                      "--position-bits", "32", "--angle-deg", "3.0"):
-            try:
-                wait_for(lambda: driver.counters.reconnects >= 1 and driver.latest().ok, timeout_s=20.0,
-                         what="recovery after the hub restart")
-                assert driver.latest().raw_counts == expected
+                frames = driver.counters.frames
+                # a new hub on the same port: the device re-attaches, the driver re-configures it
+                with child("sim_devices.canhub", "--listen", f"127.0.0.1:{port}"):
+                    wait_for(lambda: driver.counters.reconnects >= 1 and driver.counters.frames > frames + 10
+                             and driver.latest().ok, timeout_s=20.0, what="recovery after the hub restart")
+                    assert driver.latest().raw_counts == expected
             finally:
                 driver.stop()
 
