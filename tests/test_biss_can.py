@@ -14,6 +14,7 @@ from drivers.options import ConfigError
 from drivers.registry import open_encoder
 from drivers.sample import SampleFlags
 from sim_devices.biss_can import BissCanEmulator, BissCanFaults
+from sim_devices.canhub import socketcan_available
 from sim_devices.readhead import Readhead, ReadheadParams
 from tests.procs import child
 from tests.waiting import wait_for
@@ -222,3 +223,18 @@ def test_hub_restart_is_survived_by_adapter_and_driver() -> None:
                     wait_for(lambda: driver.counters.frames > frames + 20 and driver.latest().ok, timeout_s=20.0,
                              what="frames after the hub restart")
                     assert driver.counters.reconnects >= 1
+
+
+_VCAN_OK, _VCAN_REASON = socketcan_available("vcan0")
+
+
+@pytest.mark.socketcan
+@pytest.mark.skipif(not _VCAN_OK, reason=f"SocketCAN vcan0 not available: {_VCAN_REASON}")
+def test_streams_over_socketcan_vcan0() -> None:
+    readhead = Readhead(ReadheadParams())
+    with BissCanEmulator(readhead, can_id=0x1A7, interface="socketcan", channel="vcan0"):
+        driver = open_encoder({"type": "biss-can", "joint": 1, "interface": "socketcan", "channel": "vcan0",
+                               "can_id": 0x1A7, "position_bits": 26, "radius_mm": 400.0})
+        with driver:
+            wait_for(lambda: driver.counters.frames >= 20, what="20 frames on vcan0")
+            assert driver.latest().raw_counts == readhead.counts_at(0.0)
