@@ -19,8 +19,8 @@ import can
 from drivers.base import EncoderDriver
 from drivers.biss import CrcSpec, decode, frame_bits
 from drivers.biss_can_protocol import BissCanFrameError, missed_frames, unpack_frame
-from drivers.can_bus import BUS_ERRORS, bitrate_check, open_bus, shutdown_quietly
-from drivers.options import Option, in_range, positive
+from drivers.can_bus import BUS_ERRORS, bitrate_check, check_interface_bitrate, open_bus, shutdown_quietly
+from drivers.options import ConfigError, Option, in_range, positive
 from drivers.sample import SampleFlags
 
 BusFactory = Callable[[], can.BusABC]
@@ -89,6 +89,11 @@ class BissCanDriver(EncoderDriver):
         self.link_up = False
 
     # --- lifecycle ------------------------------------------------------------------------
+    def _configure(self) -> None:
+        problem = check_interface_bitrate(self.interface, self.bitrate)
+        if problem:
+            raise ConfigError("bitrate", self.bitrate, problem)
+
     def _start(self) -> None:
         self._stopping.clear()
         self._thread = threading.Thread(target=self._run, name=f"biss-can-j{self.joint}", daemon=True)

@@ -26,8 +26,15 @@ from canopen.sdo.exceptions import SdoAbortedError, SdoError
 
 from drivers import cia406_profile as profile
 from drivers.base import EncoderDriver
-from drivers.can_bus import BUS_ERRORS, ReceiveErrorPause, bitrate_check, open_bus, shutdown_quietly
-from drivers.options import Option, in_range, non_negative, positive
+from drivers.can_bus import (
+    BUS_ERRORS,
+    ReceiveErrorPause,
+    bitrate_check,
+    check_interface_bitrate,
+    open_bus,
+    shutdown_quietly,
+)
+from drivers.options import ConfigError, Option, in_range, non_negative, positive
 from drivers.sample import SampleFlags
 
 BusFactory = Callable[[], can.BusABC]
@@ -140,7 +147,10 @@ class Cia406Driver(EncoderDriver):
     # --- lifecycle ----------------------------------------------------------------------
     def _configure(self) -> None:
         if self.check_resolution and math.isnan(self.mm_per_count):
-            raise ValueError("check_resolution needs resolution_nm")
+            raise ConfigError("resolution_nm", math.nan, "a measuring step in nm when check_resolution is on")
+        problem = check_interface_bitrate(self.interface, self.bitrate)
+        if problem:
+            raise ConfigError("bitrate", self.bitrate, problem)
 
     def _start(self) -> None:
         self._stopping.clear()
@@ -160,9 +170,10 @@ class Cia406Driver(EncoderDriver):
         while not self._stopping.is_set():
             try:
                 self._connect()
-            except (SdoError, *BUS_ERRORS) as exc:
+            except Exception as exc:  # noqa: BLE001 - SDO, bus, or a library error: retry, never die
                 self._teardown()
-                self._lost(f"cannot set up node {self.node_id}: {exc}",
+                detail = str(exc) if isinstance(exc, (SdoError, *BUS_ERRORS)) else f"{type(exc).__name__}: {exc}"
+                self._lost(f"cannot set up node {self.node_id}: {detail}",
                            mismatch=isinstance(exc, DeviceMismatch))
                 self._stopping.wait(backoff_s)
                 backoff_s = min(backoff_s * 2.0, self.reconnect_max_s)
@@ -174,7 +185,7 @@ class Cia406Driver(EncoderDriver):
             self.link_up = True
             try:
                 self._supervise()
-            except (SdoError, *BUS_ERRORS) as exc:
+            except Exception as exc:  # noqa: BLE001 - see above
                 self._lost(f"link lost: {exc}")
             finally:
                 self.link_up = False

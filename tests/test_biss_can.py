@@ -238,3 +238,10 @@ def test_streams_over_socketcan_vcan0() -> None:
         with driver:
             wait_for(lambda: driver.counters.frames >= 20, what="20 frames on vcan0")
             assert driver.latest().raw_counts == readhead.counts_at(0.0)
+
+
+def test_slcan_bitrate_is_checked_before_start() -> None:
+    driver = open_encoder({"type": "biss-can", "joint": 1, "interface": "slcan", "channel": "socket://127.0.0.1:1",
+                           "bitrate": 800_000, "can_id": 0x1A0, "position_bits": 26, "radius_mm": 400.0})
+    with pytest.raises(ConfigError, match="bitrate = 800000: expected one of .*750000, 1000000 for slcan"):
+        driver.configure()
