@@ -348,20 +348,22 @@ class CanHub:
                 line = stamped
             else:
                 line = plain
-            if len(client.outgoing) + len(line) > CLIENT_BUFFER_LIMIT:
-                client.dropped_frames += 1
-                client.channel.status_flags |= FLAG_DATA_OVERRUN
-                continue
-            self._queue(client, line)
-            self._flush(client)
+            if self._queue(client, line):
+                self._flush(client)
         if source is not None and self._bridge is not None:
             try:
                 self._bridge.send(_pack_socketcan(frame))
             except OSError:
                 pass  # a full SocketCAN queue drops the frame, as a bus-off adapter would
 
-    def _queue(self, client: _Client, data: bytes) -> None:
+    def _queue(self, client: _Client, data: bytes) -> bool:
+        """Buffer bytes for a client; a client that stopped reading loses them (data overrun)."""
+        if len(client.outgoing) + len(data) > CLIENT_BUFFER_LIMIT:
+            client.dropped_frames += 1
+            client.channel.status_flags |= FLAG_DATA_OVERRUN
+            return False
         client.outgoing += data
+        return True
 
     def _flush(self, client: _Client) -> None:
         if client.outgoing:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import configparser
 import math
-import time
 import uuid
 
 import canopen
