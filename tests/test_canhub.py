@@ -156,6 +156,10 @@ bus = can.Bus(interface="slcan", channel=sys.argv[1], sleep_after_open=0, bitrat
 reply = bus.recv(10.0)
 for i in range(50):
     bus.send(can.Message(arbitration_id=0x200 + reply.data[0], data=bytes([i, 0xA5]), is_extended_id=False))
+# Closing a TCP socket with unread input (the hub's z acks) resets the connection, and a reset
+# discards what the hub had not read yet: wait until the receiver says it has everything.
+while (m := bus.recv(10.0)) is not None and m.arbitration_id != 0x101:
+    pass
 bus.shutdown()
 """
 
@@ -177,6 +181,7 @@ def test_python_can_across_processes_through_hub_process() -> None:
                 message = rx.recv(1.0)
                 if message is not None:
                     got.append(message)
+            rx.send(can.Message(arbitration_id=0x101, data=b"", is_extended_id=False))
             assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x207, bytes([i, 0xA5])) for i in range(50)]
         finally:
             rx.shutdown()
