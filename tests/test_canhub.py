@@ -234,14 +234,18 @@ def test_hub_bridges_to_socketcan() -> None:
 def test_a_client_that_does_not_read_loses_frames_and_sees_overrun() -> None:
     import sim_devices.canhub as canhub_module
 
-    with CanHub() as hub:
-        slow = _raw_client(hub)
-        slow.sendall(b"O\r")
-        _expect(slow, b"\r")
-        client = next(iter(hub._clients.values()))
+    hub = CanHub()  # not started: _forward is driven directly, in this thread only
+    near, far = socket.socketpair()
+    try:
+        client = canhub_module._Client(near, SlcanChannel(is_open=True))
+        hub._clients[near] = client
         client.outgoing += b"x" * canhub_module.CLIENT_BUFFER_LIMIT  # as if the peer stopped reading
         hub._forward(CanFrame(0x123, b"\x01"), source=None)
-        assert client.dropped_frames == 1
+        assert client.dropped_frames == 1 and len(client.outgoing) == canhub_module.CLIENT_BUFFER_LIMIT
         assert client.channel.handle(b"F") == (b"F08\r", None)  # data overrun, cleared by reading
         assert client.channel.handle(b"F") == (b"F00\r", None)
-        slow.close()
+    finally:
+        hub._clients.clear()
+        hub.close()
+        near.close()
+        far.close()
