@@ -315,3 +315,17 @@ def test_across_processes_rtu_on_a_pty_pair() -> None:
         with driver:
             wait_for(lambda: driver.counters.frames >= 10, timeout_s=20.0, what="10 RTU readings")
             assert driver.latest().raw_counts == Readhead(ReadheadParams(position_bits=36)).counts_at(0.0)
+
+
+def test_rtu_silence_and_exceptions_on_a_pty_pair_recover() -> None:
+    with PtyPair() as pty, ModbusEmulator(_readhead(), serial_port=pty.a_path, baudrate=115200) as emulator:
+        driver = _driver(pty.b_path, baudrate=115200, poll_ms=5.0)
+        with driver:
+            wait_for(lambda: driver.latest().ok, what="a first RTU reading")
+            emulator.faults.exception_rate = 1.0
+            wait_for(lambda: driver.exceptions >= 3 and driver.latest().flags & SampleFlags.CRC_ERROR,
+                     what="exception responses")
+            emulator.faults = ModbusFaults(silent=True)
+            wait_for(lambda: driver.counters.timeouts >= 6, what="re-open after silent polls")
+            _recovers(emulator, driver)
+            assert driver.counters.reconnects >= 1
