@@ -280,7 +280,10 @@ class Kriging:
         default: all outputs of the last fit). Needs fit() to have set up the samples."""
         if y_group is None:
             y_group = (self._y_raw - self._y_mean) / self._y_std
-        log_theta = np.asarray(log_theta, dtype=float)
+        with _single_thread_blas():
+            return self._log_psi_and_gradient(np.asarray(log_theta, dtype=float), y_group)
+
+    def _log_psi_and_gradient(self, log_theta: NDArray[np.float64], y_group: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
         theta = np.exp(log_theta)
         self.n_evaluations += 1
         m = y_group.shape[0]
@@ -347,7 +350,7 @@ class Kriging:
         self, start: NDArray[np.float64], y_group: NDArray[np.float64], bounds: list[tuple[float, float]], ftol: float, gtol: float
     ) -> tuple[float, NDArray[np.float64]]:
         result = scipy.optimize.minimize(
-            self.log_psi_and_gradient,
+            self._log_psi_and_gradient,
             start,
             args=(y_group,),
             jac=True,

@@ -203,7 +203,9 @@ def test_save_load_round_trip_and_refusals(tmp_path) -> None:
 def test_agrees_with_smt_at_equal_theta() -> None:
     smt = pytest.importorskip("smt.surrogate_models")
     x, y = samples(m=30, n=3)
-    smt_model = smt.KRG(poly="linear", corr="squar_exp", theta0=[0.5] * 3, print_global=False, nugget=(10 + 30) * np.finfo(float).eps)
+    smt_model = smt.KRG(
+        poly="linear", corr="squar_exp", theta0=[0.5] * 3, n_start=2, print_global=False, nugget=(10 + 30) * np.finfo(float).eps
+    )
     smt_model.set_training_values(x, y[:, 0])
     smt_model.train()
     theta = np.asarray(smt_model.optimal_theta)
