@@ -102,7 +102,8 @@ class TraceRing:
         if shm.size < expected:
             raise RingError(f"trace ring {shm.name!r}: {shm.size} bytes, layout needs {expected}")
         self._buf = shm.buf
-        self._words = shm.buf[:HEADER_BYTES].cast("Q")
+        self._header_view = shm.buf[:HEADER_BYTES]
+        self._words = self._header_view.cast("Q")
         self._pack_into = self.schema.struct.pack_into
         # Local views: each side owns one index; the other side's index is a cached, never-ahead copy.
         self._write = self._read_counter(_WRITE_A, _WRITE_B, 0)
@@ -156,7 +157,8 @@ class TraceRing:
         if self._buf is None:
             return
         self._words.release()
-        self._words = None  # type: ignore[assignment]
+        self._header_view.release()
+        self._words = self._header_view = None  # type: ignore[assignment]
         self._buf = None  # type: ignore[assignment]
         self._shm.close()
         if self._owner:
