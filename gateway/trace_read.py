@@ -129,10 +129,21 @@ def _segment_summary(path: Path) -> tuple[dict[str, Any], np.ndarray | None]:
         "has_sidecar": sidecar is not None,
         "closed": bool(sidecar and sidecar.get("closed")),
         "dropped_during_segment": ring.get("dropped_during_segment"),
+        "ring_name": ring.get("name"),
+        "ring_dropped_total": ring.get("dropped_total"),
         "records_lost_to_write_errors": (sidecar or {}).get("records_lost_to_write_errors"),
         "software_version": (sidecar or {}).get("software_version"),
     }
     return summary, seq
+
+
+def _ring_drops(segments: list[dict[str, Any]]) -> int:
+    # dropped_total counts over a ring's life, whichever writer (restarted or not) saw it last.
+    per_ring: dict[str, int] = {}
+    for s in segments:
+        if s["ring_name"] is not None and s["ring_dropped_total"] is not None:
+            per_ring[s["ring_name"]] = max(per_ring.get(s["ring_name"], 0), s["ring_dropped_total"])
+    return sum(per_ring.values())
 
 
 def trace_info(directory: str | Path) -> dict[str, Any]:
@@ -164,7 +175,7 @@ def trace_info(directory: str | Path) -> dict[str, Any]:
         "segments": segments,
         "records": sum(s["records"] for s in segments),
         "duration_s": round((max(lasts) - min(firsts)) / 1e9, 6) if firsts else 0.0,
-        "dropped": sum(s["dropped_during_segment"] or 0 for s in segments),
+        "dropped": _ring_drops(segments),
         "lost_to_write_errors": sum(s["records_lost_to_write_errors"] or 0 for s in segments),
         "partial_rows": sum(s["partial_rows"] for s in segments),
         "gaps": gaps,

@@ -194,6 +194,8 @@ class TraceWriter:
         self._next_open_ns = 0
         self._next_write_ns = 0
         self._segment_counter = 0
+        # Ring drops are attributed to the segment during (or before) which they happened.
+        self._dropped_mark = ring.dropped
         self._closed = False
         # Totals over the writer's life.
         self.records_drained = 0
@@ -317,7 +319,7 @@ class TraceWriter:
             # O_APPEND: after a failed write is cut back with ftruncate, the next one lands at the end.
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
             _write_all(fd, self._header)
-            segment = _Segment(path, fd, now, anchor, self.ring.dropped, len(self._header))
+            segment = _Segment(path, fd, now, anchor, self._dropped_mark, len(self._header))
             write_json_atomic(segment.sidecar, self._sidecar(segment, closed=False))
             os.replace(tmp, path)
         except OSError as exc:
@@ -340,6 +342,7 @@ class TraceWriter:
         if segment is None:
             return
         self._segment = None
+        self._dropped_mark = self.ring.dropped  # later drops belong to the next segment
         try:
             os.fsync(segment.fd)
         except OSError as exc:
