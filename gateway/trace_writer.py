@@ -466,11 +466,38 @@ class TraceWriter:
         }
 
 
+class StopFlag:
+    """A lock-free stop request shared with a child process (a byte in shared memory).
+
+    Preferred over multiprocessing.Event: waiting on an Event goes through its Condition, and a
+    process SIGKILLed while waiting leaves the Condition expecting a wake-up that never comes,
+    so the next `set()` in the supervisor blocks forever. Reading and writing this byte cannot
+    leave anything held.
+    """
+
+    def __init__(self, context: Any = None) -> None:
+        import multiprocessing
+
+        self._value = (context or multiprocessing).RawValue("B", 0)
+
+    def set(self) -> None:
+        self._value.value = 1
+
+    def clear(self) -> None:
+        self._value.value = 0
+
+    def is_set(self) -> bool:
+        return bool(self._value.value)
+
+
 def run_writer(ring_name: str, schema_json_or_fields: str | TraceSchema | Sequence[Any] | None,
                trace_config: TraceConfig, sidecar_meta: Mapping[str, Any] | None, stop_event: Any, *,
                directory: str | Path | None = None, cycle_ms: float = 4.0, fault_state_code: int | None = None,
                poll_s: float | None = None) -> dict[str, Any]:
     """Writer process main: attach the ring, drain it until `stop_event.is_set()` or SIGTERM.
+
+    `stop_event` is anything with `is_set()`; only that is called (never `wait()`, see StopFlag,
+    the recommended kind).
 
     `schema_json_or_fields`, when given, must equal the ring's own schema (a guard against
     attaching the wrong ring). Returns the final status. Ignores SIGINT (the supervisor stops it
@@ -493,7 +520,7 @@ def run_writer(ring_name: str, schema_json_or_fields: str | TraceSchema | Sequen
         try:
             while not terminated and not stop_event.is_set():
                 writer.poll()
-                stop_event.wait(interval)
+                time.sleep(interval)
         finally:
             writer.close()
         return writer.status()

@@ -1,0 +1,134 @@
+"""SIGKILL of the writer process and of the producer process mid-run (real processes).
+
+After each kill every CSV left behind must parse completely with the csv module (no partial
+row), every sidecar must be valid JSON, and the records on disk must be exactly the expected
+sequence. The loss bound after a writer kill is checked loosely (scheduling on a shared
+machine); the exact flush deadline is checked with a hand-driven clock in test_trace_writer.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from gateway.trace_read import trace_info
+from gateway.trace_ring import TraceRing
+from gateway.trace_writer import StopFlag, run_writer
+from trace_helpers import FAULT, SCHEMA, check_record, config, produce, read_csv_strict
+
+FORK = multiprocessing.get_context("fork")
+FLUSH_MS = 20.0
+POLL_S = 0.005
+PERIOD_S = 0.001  # the producer runs at 1 kHz (a 4 ms loop would make the test 4x longer)
+
+
+def start_writer(ring: TraceRing, directory: Path, stop) -> multiprocessing.Process:
+    process = FORK.Process(target=run_writer, args=(
+        ring.name, SCHEMA.to_json(), config(directory, flush_ms=FLUSH_MS, segment_s=0.25),
+        {"config_sha256": "kill-test"}, stop), kwargs={"cycle_ms": 1.0, "fault_state_code": FAULT,
+                                                      "poll_s": POLL_S})
+    process.start()
+    return process
+
+
+def wait_for(condition, timeout_s: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError("timed out waiting for the trace processes")
+        time.sleep(0.01)
+
+
+def check_directory(directory: Path) -> list[int]:
+    """Every file parses completely; returns the seqs on disk in segment order."""
+    seqs: list[int] = []
+    for path in sorted(directory.iterdir()):
+        if path.suffix == ".json":
+            json.loads(path.read_text())
+        elif path.name.startswith("trace-"):
+            rows = read_csv_strict(path)
+            assert rows[0] == list(SCHEMA.names)
+            seqs += [check_record([float(c) if f.is_float else int(c) for c, f in zip(row, SCHEMA.fields)])
+                     for row in rows[1:]]
+        else:
+            assert path.suffix == ".csv", f"unexpected file left behind: {path.name}"
+    return seqs
+
+
+@pytest.fixture
+def ring():
+    created = TraceRing.create(None, SCHEMA, 1 << 16)
+    yield created
+    created.close()
+
+
+def test_sigkill_of_the_writer_loses_at_most_the_unflushed_rows(ring, tmp_path):
+    stop_producer, stop_writer = StopFlag(FORK), StopFlag(FORK)
+    producer = FORK.Process(target=produce, args=(ring.name, stop_producer, PERIOD_S))
+    producer.start()
+    writer = start_writer(ring, tmp_path, stop_writer)
+    second = None
+    try:
+        wait_for(lambda: ring.consumer_stats()["records_written"] >= 600)  # > 2 segments in
+        os.kill(writer.pid, signal.SIGKILL)
+        writer.join(5)
+        taken_by_killed_writer = ring.drained
+        seqs = check_directory(tmp_path)  # what the killed writer left, before anyone repairs it
+        assert len(list(tmp_path.glob("trace-*.csv"))) >= 2
+        assert seqs == list(range(len(seqs)))
+        lost = taken_by_killed_writer - len(seqs)
+        assert 0 <= lost <= (FLUSH_MS / 1000 + POLL_S + 0.5) / PERIOD_S  # loose: see module docstring
+        killed_segment = sorted(tmp_path.glob("trace-*.json"))[-1]
+        assert json.loads(killed_segment.read_text())["closed"] is False
+
+        # the supervisor restarts the writer: it resumes where the killed one had drained to
+        second = start_writer(ring, tmp_path, stop_writer)
+        done = ring.consumer_stats()["records_written"]
+        wait_for(lambda: ring.consumer_stats()["records_written"] > done + 100)
+        stop_producer.set()
+        producer.join(5)
+        stop_writer.set()
+        second.join(10)
+        assert second.exitcode == 0
+        final = check_directory(tmp_path)
+        assert ring.dropped == 0
+        assert final == seqs + list(range(taken_by_killed_writer, ring.accepted))
+        info = trace_info(tmp_path)
+        assert info["missing_records"] == lost and info["records"] == len(final)
+    finally:
+        for process in (producer, writer, second):
+            if process is not None and process.is_alive():
+                process.kill()
+
+
+def test_sigkill_of_the_producer_loses_nothing_published(ring, tmp_path):
+    stop_producer, stop_writer = StopFlag(FORK), StopFlag(FORK)
+    producer = FORK.Process(target=produce, args=(ring.name, stop_producer, PERIOD_S))
+    producer.start()
+    writer = start_writer(ring, tmp_path, stop_writer)
+    try:
+        wait_for(lambda: ring.consumer_stats()["records_written"] >= 400)
+        os.kill(producer.pid, signal.SIGKILL)
+        producer.join(5)
+        published = ring.accepted
+        seqs = check_directory(tmp_path)  # readable while the writer is still running
+        assert seqs == list(range(len(seqs)))
+        stop_writer.set()
+        writer.join(10)
+        assert writer.exitcode == 0
+        final = check_directory(tmp_path)
+        assert final == list(range(published)) and ring.dropped == 0
+        sidecars = [json.loads(p.read_text()) for p in sorted(tmp_path.glob("trace-*.json"))]
+        assert all(s["closed"] for s in sidecars)
+        assert sum(s["records"] for s in sidecars) == published
+        assert ring.consumer_stats()["records_written"] == published
+    finally:
+        for process in (producer, writer):
+            if process.is_alive():
+                process.kill()
