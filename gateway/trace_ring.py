@@ -19,9 +19,10 @@ order, which x86-64 (TSO) guarantees; Python has no memory fence for weaker CPUs
 
 Torn reads: an 8-byte aligned store is a single instruction on x86-64, but nothing in Python
 promises that. So every counter is stored twice (A then B) and read in the opposite order
-(B then A): a reader that overlaps a store sees two different values and falls back to the last
-value it read consistently, which is never ahead of the truth. The published counters only grow,
-so a torn mixture cannot equal a later value of the other copy.
+(B then A); a value is accepted only when both reads agree, else the reader keeps the last value
+it accepted (never ahead of the truth). If one of the two reads was torn, the accepted value
+equals the other, untorn read: a value that was really published (A and B are each stored only
+after the slot). Only two torn reads that happen to agree could slip through.
 """
 
 from __future__ import annotations
@@ -124,7 +125,11 @@ class TraceRing:
         schema_json = schema.to_json().encode("utf-8")
         stride = _round_up(schema.size, 8)
         size = _round_up(HEADER_BYTES + len(schema_json), 64) + capacity * stride
-        shm = shared_memory.SharedMemory(name, create=True, size=size)
+        try:
+            shm = shared_memory.SharedMemory(name, create=True, size=size)
+        except FileExistsError:
+            raise RingError(f"a shared memory segment named {name!r} exists already (another gateway running, "
+                            f"or a stale one: remove /dev/shm/{name})") from None
         shm.buf[:HEADER_BYTES] = bytes(HEADER_BYTES)
         _HEADER.pack_into(shm.buf, 0, MAGIC, LAYOUT_VERSION, schema.size, stride, 0, capacity, len(schema_json))
         shm.buf[HEADER_BYTES:HEADER_BYTES + len(schema_json)] = schema_json

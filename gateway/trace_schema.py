@@ -123,6 +123,14 @@ class TraceSchema:
         position = self.index(name)
         return struct.calcsize("<" + "".join(item.code for item in self.fields[:position]))
 
+    def blank_record(self) -> list:
+        """A value list in schema order: 0 for integer fields, 0.0 for float fields.
+
+        The loop keeps one, overwrites the slots that change (positions from `index`) and calls
+        `ring.push(*record)`: no per-cycle allocation beyond the argument tuple.
+        """
+        return [0.0 if item.is_float else 0 for item in self.fields]
+
     def pack(self, *values: Any) -> bytes:
         return self.struct.pack(*values)
 

@@ -526,3 +526,23 @@ def run_writer(ring_name: str, schema_json_or_fields: str | TraceSchema | Sequen
         return writer.status()
     finally:
         ring.close()
+
+
+def start_writer_process(ring: TraceRing, trace_config: TraceConfig, sidecar_meta: Mapping[str, Any] | None, *,
+                         directory: str | Path | None = None, cycle_ms: float = 4.0,
+                         fault_state_code: int | None = None, start_method: str = "spawn") -> tuple[Any, StopFlag]:
+    """Start `run_writer` on `ring` in a new process; returns (process, stop flag).
+
+    Stop it with `flag.set()` then `process.join()` (or SIGTERM): it drains, flushes, fsyncs.
+    `spawn` (default) starts a clean interpreter that inherits no threads or locks of the caller.
+    """
+    import multiprocessing
+
+    context = multiprocessing.get_context(start_method)
+    flag = StopFlag(context)
+    process = context.Process(target=run_writer, name="hilgw-trace-writer", daemon=False, args=(
+        ring.name, ring.schema.to_json(), trace_config, dict(sidecar_meta or {}), flag),
+        kwargs={"directory": None if directory is None else str(directory), "cycle_ms": cycle_ms,
+                "fault_state_code": fault_state_code})
+    process.start()
+    return process, flag

@@ -20,7 +20,7 @@ import pytest
 from gateway.trace_read import trace_info
 from gateway.trace_ring import TraceRing
 from gateway.trace_writer import StopFlag, run_writer
-from trace_helpers import FAULT, SCHEMA, check_record, config, produce, read_csv_strict
+from trace_helpers import FAULT, SCHEMA, check_record, config, make_record, produce, read_csv_strict
 
 FORK = multiprocessing.get_context("fork")
 FLUSH_MS = 20.0
@@ -132,3 +132,23 @@ def test_sigkill_of_the_producer_loses_nothing_published(ring, tmp_path):
         for process in (producer, writer):
             if process.is_alive():
                 process.kill()
+
+
+def test_sigterm_stops_a_spawned_writer_cleanly(ring, tmp_path):
+    from gateway.trace_writer import start_writer_process
+
+    process, flag = start_writer_process(ring, config(tmp_path, flush_ms=FLUSH_MS), {"config_sha256": "t"},
+                                         cycle_ms=4.0, fault_state_code=FAULT)
+    try:
+        for seq in range(300):
+            assert ring.push(*make_record(seq))
+        wait_for(lambda: ring.consumer_stats()["heartbeat_ns"] > 0)  # the writer is up
+        process.terminate()  # SIGTERM: drain, flush, fsync, final sidecar
+        process.join(10)
+        assert process.exitcode == 0 and not flag.is_set()
+        assert check_directory(tmp_path) == list(range(300))
+        sidecar = json.loads(sorted(tmp_path.glob("trace-*.json"))[-1].read_text())
+        assert sidecar["closed"] is True and sidecar["meta"] == {"config_sha256": "t"}
+    finally:
+        if process.is_alive():
+            process.kill()

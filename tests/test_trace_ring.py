@@ -156,3 +156,17 @@ def test_concurrent_producer_process_nothing_corrupted_counts_exact():
         if child.is_alive():
             child.kill()
         ring.close()
+
+
+def test_create_refuses_an_existing_name(ring):
+    with pytest.raises(RingError, match="exists already"):
+        TraceRing.create(ring.name, SCHEMA, 8)
+
+
+def test_blank_record_fills_in_place_and_pushes(ring):
+    record = SCHEMA.blank_record()
+    angle, seq = SCHEMA.index("j2.angle_deg"), SCHEMA.index("seq")
+    record[seq], record[angle] = 41, -12.25
+    assert ring.push(*record)
+    (taken,) = ring.drain()
+    assert taken[seq] == 41 and taken[angle] == -12.25 and sum(taken) == 41 - 12.25
