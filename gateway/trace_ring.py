@@ -113,6 +113,8 @@ class TraceRing:
         self._read_seen = self._read
         self._write_seen = self._write
         self._stats_seen = [0] * len(CONSUMER_STATS)
+        self._push = self._build_push()
+        self.push = self._push  # type: ignore[method-assign]
 
     # -- construction -------------------------------------------------------------------------
 
@@ -130,7 +132,11 @@ class TraceRing:
         except FileExistsError:
             raise RingError(f"a shared memory segment named {name!r} exists already (another gateway running, "
                             f"or a stale one: remove /dev/shm/{name})") from None
-        shm.buf[:HEADER_BYTES] = bytes(HEADER_BYTES)
+        # Touch every page now: a first-touch page fault inside push() costs microseconds.
+        chunk = bytes(1 << 20)
+        for start in range(0, size, len(chunk)):
+            end = min(size, start + len(chunk))
+            shm.buf[start:end] = chunk[: end - start]
         _HEADER.pack_into(shm.buf, 0, MAGIC, LAYOUT_VERSION, schema.size, stride, 0, capacity, len(schema_json))
         shm.buf[HEADER_BYTES:HEADER_BYTES + len(schema_json)] = schema_json
         try:
@@ -161,6 +167,7 @@ class TraceRing:
         """Unmap; the creator also removes the segment name."""
         if self._buf is None:
             return
+        self._push = self.push = None  # type: ignore[assignment]  # drop the closure's views
         self._words.release()
         self._header_view.release()
         self._words = self._header_view = None  # type: ignore[assignment]
@@ -200,21 +207,41 @@ class TraceRing:
         """Pack one record into the next slot; False (and counted as dropped) when the ring is full.
 
         Never blocks. `values` in schema order; a wrong count or type raises struct.error.
+        (The instance's `push` is a closure built by `_build_push`; this method documents it.)
         """
+        return self._push(*values)
+
+    def _build_push(self) -> Any:
+        # Locals of a closure instead of attributes: fewer lookups on the loop's hot path,
+        # which matters most when the loop sleeps between cycles and runs with cold caches.
+        buf, words, pack_into = self._buf, self._words, self._pack_into
+        capacity, stride, base = self.capacity, self.stride, self._data_offset
+        end = base + capacity * stride
         write = self._write
-        if write - self._read_seen >= self.capacity:
-            self._read_seen = self._read_counter(_READ_A, _READ_B, self._read_seen)
-            if write - self._read_seen >= self.capacity:
-                self._dropped += 1
-                self._store(_DROPPED_A, _DROPPED_B, self._dropped)
-                return False
-        self._pack_into(self._buf, self._data_offset + (write % self.capacity) * self.stride, *values)
-        write += 1
-        self._write = write
-        words = self._words
-        words[_WRITE_A] = write
-        words[_WRITE_B] = write
-        return True
+        read_seen = self._read_seen
+        dropped = self._dropped
+        offset = base + (write % capacity) * stride
+        read_counter = self._read_counter
+
+        def push(*values: Any) -> bool:
+            nonlocal write, read_seen, dropped, offset
+            if write - read_seen >= capacity:
+                read_seen = read_counter(_READ_A, _READ_B, read_seen)
+                if write - read_seen >= capacity:
+                    dropped += 1
+                    words[_DROPPED_A] = dropped
+                    words[_DROPPED_B] = dropped
+                    return False
+            pack_into(buf, offset, *values)
+            write += 1
+            words[_WRITE_A] = write  # publish only after the slot is complete
+            words[_WRITE_B] = write
+            offset += stride
+            if offset == end:
+                offset = base
+            return True
+
+        return push
 
     # -- consumer -----------------------------------------------------------------------------
 
@@ -265,7 +292,8 @@ class TraceRing:
     @property
     def dropped(self) -> int:
         """Records refused because the ring was full."""
-        return self._read_counter(_DROPPED_A, _DROPPED_B, self._dropped)
+        self._dropped = self._read_counter(_DROPPED_A, _DROPPED_B, self._dropped)
+        return self._dropped
 
     @property
     def pushed(self) -> int:
@@ -301,6 +329,16 @@ class TraceRing:
             value = self._read_counter(_STATS_BASE + 2 * k, _STATS_BASE + 2 * k + 1, self._stats_seen[k])
             self._stats_seen[k] = value
             out[key] = value
+        return out
+
+    def status(self) -> dict[str, Any]:
+        """Ring counters plus the writer's published statistics and the age of its heartbeat
+        (None before the first one): what the gateway's status shows about the trace."""
+        out: dict[str, Any] = self.counters()
+        stats = self.consumer_stats()
+        heartbeat = stats.pop("heartbeat_ns")
+        out["writer"] = stats
+        out["writer_heartbeat_age_s"] = (time.monotonic_ns() - heartbeat) / 1e9 if heartbeat else None
         return out
 
     def heartbeat(self) -> None:

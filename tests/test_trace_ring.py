@@ -63,6 +63,11 @@ def test_attach_reads_schema_and_counters_from_the_segment(ring):
         other.publish_consumer_stats(records_written=3, write_errors=2)
         stats = ring.consumer_stats()
         assert stats["records_written"] == 3 and stats["write_errors"] == 2
+        status = ring.status()
+        assert status["writer_heartbeat_age_s"] is None and status["pending"] == 13
+        assert status["writer"] == {"records_written": 3, "records_lost": 0, "write_errors": 2, "flight_dumps": 0}
+        other.heartbeat()
+        assert 0 <= ring.status()["writer_heartbeat_age_s"] < 60
     finally:
         other.close()
     # a non-owner close leaves the segment in place
