@@ -47,6 +47,10 @@ FLIGHT_PREFIX = "flight-"
 FORMAT_NAME = "hil-gateway cycle trace"
 FORMAT_VERSION = 1
 BYTES_PER_MB = 1_000_000
+TIME_SOURCE = "recv_ns"
+TIME_FIELD = {"name": "time_s", "code": "d", "type": "f64", "unit": "s",
+              "description": "wall-clock time of recv_ns, UTC seconds since 1970, from the sidecar's "
+                             "clock_anchor (written by the trace writer, not part of the record)"}
 
 
 def utc_stamp(wall_ns: int) -> str:
@@ -157,7 +161,8 @@ class TraceWriter:
 
     def __init__(self, ring: TraceRing, config: TraceConfig, sidecar_meta: Mapping[str, Any] | None = None, *,
                  directory: str | Path | None = None, cycle_ms: float = 4.0, fault_state_code: int | None = None,
-                 state_field: str = "state", seq_field: str = "seq", retry_s: float = 1.0,
+                 state_field: str = "state", seq_field: str = "seq", time_column: bool = True,
+                 retry_s: float = 1.0,
                  max_batch: int = 8192, clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
         if cycle_ms <= 0:
             raise ValueError(f"cycle_ms = {cycle_ms!r}: expected a cycle time > 0 ms")
@@ -173,8 +178,20 @@ class TraceWriter:
         self._retry_ns = int(retry_s * 1e9)
         self._max_batch = max_batch
         self._row_format = self.schema.csv_row_format()
-        self._header = self.schema.csv_header().encode("ascii")
         names = self.schema.names
+        # A wall-clock seconds column first, computed from recv_ns with the segment's anchor:
+        # the time axis PlotJuggler and Excel want (monotonic ns mean nothing to them).
+        self._time_index = names.index(TIME_SOURCE) if time_column and TIME_SOURCE in names else None
+        if self._time_index is not None and TIME_FIELD["name"] in names:
+            raise ValueError(f"schema field {TIME_FIELD['name']!r} collides with the writer's time column "
+                             "(rename it or pass time_column=False)")
+        self._fields = [item.to_dict() for item in self.schema.fields]
+        header = self.schema.csv_header()
+        if self._time_index is not None:
+            self._fields.insert(0, TIME_FIELD)
+            header = TIME_FIELD["name"] + "," + header
+        self._header = header.encode("ascii")
+        self._anchor = clock_anchor()  # used for the rows of the next segment to open
         self._seq_index = names.index(seq_field) if seq_field in names else None
         self._state_index = names.index(state_field) if state_field in names else None
         if fault_state_code is not None and self._state_index is None:
@@ -231,27 +248,32 @@ class TraceWriter:
 
     def _take(self, records: list[tuple]) -> None:
         self.records_drained += len(records)
-        fmt = self._row_format
         if self._seq_index is not None:
             if self._pending_first_seq is None:
                 self._pending_first_seq = records[0][self._seq_index]
             self._pending_last_seq = records[-1][self._seq_index]
-        if self._fault_code is None or self._state_index is None:
-            self._pending.extend([fmt % record for record in records])
+        self._pending.extend(self._format_rows(records, self._anchor))
+        if self._flight is None or self._state_index is None or self._fault_code is None:
             if self._flight is not None:
                 self._flight.extend(records)
             return
-        state_index, fault, flight, pending = self._state_index, self._fault_code, self._flight, self._pending
+        state_index, fault, flight = self._state_index, self._fault_code, self._flight
         last = self._last_state
         for record in records:
-            pending.append(fmt % record)
             state = record[state_index]
-            if flight is not None:
-                flight.append(record)
-                if state == fault and last is not None and last != fault:
-                    self._dump_flight(record)
+            flight.append(record)
+            if state == fault and last is not None and last != fault:
+                self._dump_flight(record)
             last = state
         self._last_state = last
+
+    def _format_rows(self, records: Sequence[tuple], anchor: Mapping[str, int]) -> list[str]:
+        fmt = self._row_format
+        k = self._time_index
+        if k is None:
+            return [fmt % record for record in records]
+        offset_ns = anchor["wall_time_ns"] - anchor["monotonic_ns"]
+        return [f"{(record[k] + offset_ns) / 1e9!r}," + fmt % record for record in records]
 
     def flush(self) -> None:
         """Write the pending rows (whole rows, one write) to the current segment."""
@@ -310,8 +332,8 @@ class TraceWriter:
     def _open_segment(self, now: int) -> bool:
         if now < self._next_open_ns:
             return False
-        anchor = clock_anchor()
-        path = self._new_path(SEGMENT_PREFIX, anchor["wall_time_ns"])
+        anchor = self._anchor  # the one the pending rows' time column was computed with
+        path = self._new_path(SEGMENT_PREFIX, time.time_ns())
         tmp = path.with_name("." + path.name + ".tmp")
         fd = -1
         try:
@@ -343,6 +365,7 @@ class TraceWriter:
             return
         self._segment = None
         self._dropped_mark = self.ring.dropped  # later drops belong to the next segment
+        self._anchor = clock_anchor()  # fresh for the next segment: wall time may have been slewed
         try:
             os.fsync(segment.fd)
         except OSError as exc:
@@ -400,7 +423,8 @@ class TraceWriter:
             "ring": {"name": self.ring.name, "capacity": self.ring.capacity, "dropped_total": dropped,
                      "dropped_at_open": segment.dropped_at_open,
                      "dropped_during_segment": dropped - segment.dropped_at_open},
-            "fields": [item.to_dict() for item in self.schema.fields],
+            "time_column": TIME_FIELD["name"] if self._time_index is not None else None,
+            "fields": self._fields,
         }
 
     # -- flight recorder ----------------------------------------------------------------------
@@ -408,14 +432,13 @@ class TraceWriter:
     def _dump_flight(self, trigger: tuple) -> None:
         assert self._flight is not None
         records = list(self._flight)
-        anchor = clock_anchor()
-        path = self._new_path(FLIGHT_PREFIX, anchor["wall_time_ns"])
+        anchor = self._anchor
+        path = self._new_path(FLIGHT_PREFIX, time.time_ns())
         segment = _Segment(path, -1, self._clock(), anchor, self.ring.dropped, len(self._header))
         segment.records = len(records)
         if self._seq_index is not None:
             segment.first_seq, segment.last_seq = records[0][self._seq_index], records[-1][self._seq_index]
-        fmt = self._row_format
-        data = self._header + "".join([fmt % record for record in records]).encode("ascii")
+        data = self._header + "".join(self._format_rows(records, anchor)).encode("ascii")
         tmp = path.with_name("." + path.name + ".tmp")
         try:
             self.directory.mkdir(parents=True, exist_ok=True)

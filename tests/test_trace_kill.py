@@ -20,7 +20,7 @@ import pytest
 from gateway.trace_read import trace_info
 from gateway.trace_ring import TraceRing
 from gateway.trace_writer import StopFlag, run_writer
-from trace_helpers import FAULT, SCHEMA, check_record, config, make_record, produce, read_csv_strict
+from trace_helpers import FAULT, SCHEMA, config, make_record, produce, segment_seqs
 
 FORK = multiprocessing.get_context("fork")
 FLUSH_MS = 20.0
@@ -52,10 +52,7 @@ def check_directory(directory: Path) -> list[int]:
         if path.suffix == ".json":
             json.loads(path.read_text())
         elif path.name.startswith("trace-"):
-            rows = read_csv_strict(path)
-            assert rows[0] == list(SCHEMA.names)
-            seqs += [check_record([float(c) if f.is_float else int(c) for c, f in zip(row, SCHEMA.fields)])
-                     for row in rows[1:]]
+            seqs += segment_seqs(path)
         else:
             assert path.suffix == ".csv", f"unexpected file left behind: {path.name}"
     return seqs

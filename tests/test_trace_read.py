@@ -35,7 +35,9 @@ def trace_dir(tmp_path):
 
 def test_read_trace_gives_typed_exact_columns(trace_dir):
     data = read_trace(trace_dir)
-    assert list(data) == list(SCHEMA.names)
+    assert list(data) == ["time_s", *SCHEMA.names]
+    assert data["time_s"].dtype == np.float64 and 1.7e9 < data["time_s"][0] < 2.2e9
+    assert np.diff(data["time_s"][:40]) == pytest.approx(0.004, abs=1e-6)  # recv_ns 4 ms apart
     expected_seqs = [s for s in range(120) if not 50 <= s < 60]
     assert data["seq"].dtype == np.uint64 and list(data["seq"]) == expected_seqs
     assert data["state"].dtype == np.uint8 and data["j3.angle_deg"].dtype == np.float64

@@ -16,7 +16,7 @@ from gateway import __version__
 from gateway.trace_read import read_trace, trace_info
 from gateway.trace_ring import TraceRing
 from gateway.trace_writer import TraceWriter
-from trace_helpers import ARMED, FAULT, SCHEMA, FakeClock, check_record, config, make_record, read_csv_strict
+from trace_helpers import ARMED, FAULT, SCHEMA, FakeClock, config, make_record, read_csv_strict, segment_seqs
 
 FORK = multiprocessing.get_context("fork")
 
@@ -35,10 +35,7 @@ def segments(directory: Path, prefix: str = "trace-") -> list[Path]:
 def on_disk_seqs(directory: Path, prefix: str = "trace-") -> list[int]:
     seqs = []
     for path in segments(directory, prefix):
-        rows = read_csv_strict(path)
-        assert rows[0] == list(SCHEMA.names)
-        seqs += [check_record([float(c) if f.is_float else int(c) for c, f in zip(row, SCHEMA.fields)])
-                 for row in rows[1:]]
+        seqs += segment_seqs(path)
     return seqs
 
 
@@ -94,15 +91,16 @@ def test_rotation_by_time_with_sidecars_at_open_and_close(ring, tmp_path):
     assert opened_sidecar["meta"] == {"config_sha256": "ab12"}
     anchor = opened_sidecar["clock_anchor"]
     assert anchor["monotonic_ns"] > 0 and anchor["wall_time_ns"] > 1.7e18 and 0 <= anchor["uncertainty_ns"] < 1e9
-    assert [f["name"] for f in opened_sidecar["fields"]] == list(SCHEMA.names)
-    assert opened_sidecar["fields"][SCHEMA.index("j2.angle_deg")]["unit"] == "deg"
+    assert [f["name"] for f in opened_sidecar["fields"]] == ["time_s", *SCHEMA.names]
+    assert opened_sidecar["time_column"] == "time_s"
+    assert opened_sidecar["fields"][1 + SCHEMA.index("j2.angle_deg")]["unit"] == "deg"
     total = 0
     for path in files:
         sidecar = json.loads(path.with_suffix(".json").read_text())
         rows = read_csv_strict(path)[1:]
         assert sidecar["closed"] is True and sidecar["file"] == path.name
         assert sidecar["records"] == len(rows)
-        assert sidecar["first_seq"] == int(rows[0][0]) and sidecar["last_seq"] == int(rows[-1][0])
+        assert sidecar["first_seq"] == int(rows[0][1]) and sidecar["last_seq"] == int(rows[-1][1])
         assert sidecar["ring"]["dropped_total"] == 0
         total += len(rows)
     assert total == 125 and on_disk_seqs(tmp_path) == list(range(125))

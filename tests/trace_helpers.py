@@ -89,3 +89,23 @@ class FakeClock:
 
     def advance_ms(self, ms: float) -> None:
         self.now_ns += int(ms * 1e6)
+
+
+HEADER = ["time_s", *SCHEMA.names]  # the writer puts a wall-clock seconds column first
+
+
+def segment_seqs(path: Path) -> list[int]:
+    """Seqs of a segment/dump, checking header, every record's content and the time column."""
+    import json
+
+    rows = read_csv_strict(path)
+    assert rows[0] == HEADER, f"{path.name}: unexpected header"
+    anchor = json.loads(path.with_suffix(".json").read_text())["clock_anchor"]
+    offset_ns = anchor["wall_time_ns"] - anchor["monotonic_ns"]
+    recv = SCHEMA.index("recv_ns")
+    seqs = []
+    for row in rows[1:]:
+        values = [float(c) if f.is_float else int(c) for c, f in zip(row[1:], SCHEMA.fields)]
+        assert float(row[0]) == (values[recv] + offset_ns) / 1e9
+        seqs.append(check_record(values))
+    return seqs
