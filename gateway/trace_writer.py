@@ -5,7 +5,9 @@ loop's GIL. `TraceWriter` is the same machinery for use in-process (tests, tools
 
 Guarantees and how they are kept:
 - One row per record, one header row of field names first (units are name suffixes and in the
-  sidecar), so every segment opens in pandas, PlotJuggler and Excel as it is.
+  sidecar), so every segment opens in pandas, PlotJuggler and Excel as it is. A `time_s`
+  column (wall-clock seconds of recv_ns, from the segment's clock anchor) comes first: the
+  time axis those tools expect.
 - Rows are formatted into one buffer and written with os.write only as whole rows, at least
   every `flush_ms` while records arrive; nothing else buffers them, so a SIGKILL of the writer
   loses only the rows drained since the last flush. Records still in the ring survive it: the
@@ -299,6 +301,16 @@ class TraceWriter:
             _write_all(segment.fd, data)
         except OSError as exc:
             self._write_failed(segment, exc, len(rows), now)
+            return
+        try:
+            removed = os.fstat(segment.fd).st_nlink == 0
+        except OSError:
+            removed = False
+        if removed:  # someone deleted the segment (or its directory): these rows went nowhere
+            self._error(f"writing {segment.path}", OSError(0, "the segment file was removed; starting a new one"))
+            self.records_lost += len(rows)
+            self._segment = None
+            os.close(segment.fd)  # no sidecar update: there is no segment left to describe
             return
         segment.bytes += len(data)
         segment.records += len(rows)

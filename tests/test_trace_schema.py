@@ -104,3 +104,39 @@ def test_errors_name_the_bad_input(make, words):
 def test_struct_has_no_padding():
     schema = cycle_schema([1, 2, 3, 4, 5, 6])
     assert schema.size == sum(struct.calcsize("<" + f.code) for f in schema.fields)
+
+
+ALL_CODES = TraceSchema([TraceField(f"f{k}_{code}", code) for k, code in enumerate("BHIQbhiqfd")])
+_INT_BOUNDS = {"B": (0, 2**8 - 1), "H": (0, 2**16 - 1), "I": (0, 2**32 - 1), "Q": (0, 2**64 - 1),
+               "b": (-(2**7), 2**7 - 1), "h": (-(2**15), 2**15 - 1), "i": (-(2**31), 2**31 - 1),
+               "q": (-(2**63), 2**63 - 1)}
+
+
+def _value_strategy(code):
+    from hypothesis import strategies as st
+
+    if code == "f":
+        return st.floats(width=32)
+    if code == "d":
+        return st.floats()
+    low, high = _INT_BOUNDS[code]
+    return st.integers(low, high)
+
+
+def test_every_code_round_trips_through_struct_and_csv_text():
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    @settings(max_examples=300, deadline=None)
+    @given(st.tuples(*[_value_strategy(f.code) for f in ALL_CODES.fields]))
+    def check(values):
+        unpacked = ALL_CODES.unpack(ALL_CODES.pack(*values))
+        cells = (ALL_CODES.csv_row_format() % unpacked).rstrip("\n").split(",")
+        parsed = [float(c) if f.is_float else int(c) for c, f in zip(cells, ALL_CODES.fields)]
+        for field, got, want in zip(ALL_CODES.fields, parsed, unpacked):
+            if field.is_float and math.isnan(want):
+                assert math.isnan(got)  # the text is "nan"; the payload bits are not kept
+            else:  # bit-exact, including the sign of zero
+                assert struct.pack("<" + field.code, got) == struct.pack("<" + field.code, want), field.name
+
+    check()

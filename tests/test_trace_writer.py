@@ -247,3 +247,34 @@ def test_no_flight_dump_without_a_prior_non_fault_record(ring, tmp_path):
     writer.poll()
     writer.close()
     assert segments(tmp_path, "flight-") == [] and len(on_disk_seqs(tmp_path)) == 10
+
+
+def test_a_removed_trace_directory_is_noticed_and_recreated(ring, tmp_path):
+    import shutil
+
+    directory = tmp_path / "traces"
+    clock = FakeClock()
+    writer = TraceWriter(ring, config(directory, flush_ms=10.0), clock_ns=clock)
+    push(ring, range(10))
+    clock.advance_ms(10)
+    writer.poll()
+    shutil.rmtree(directory)  # an operator "cleaning up" while the gateway runs
+    push(ring, range(10, 20))
+    clock.advance_ms(10)
+    writer.poll()  # written into the unlinked file: noticed, counted as lost, segment closed
+    push(ring, range(20, 30))
+    clock.advance_ms(10)
+    writer.poll()  # a new segment in a recreated directory
+    writer.close()
+    status = writer.status()
+    assert status["records_lost"] == 10 and status["records_written"] == 20 and status["write_errors"] >= 1
+    assert "removed" in status["last_error"]
+    assert on_disk_seqs(directory) == list(range(20, 30))
+
+
+def test_run_writer_refuses_a_ring_with_another_schema(ring, tmp_path):
+    from gateway.trace_schema import cycle_schema
+    from gateway.trace_writer import StopFlag, run_writer
+
+    with pytest.raises(ValueError, match="different schema"):
+        run_writer(ring.name, cycle_schema([1]).to_json(), config(tmp_path), {}, StopFlag())
