@@ -105,7 +105,9 @@ class TraceRing:
         self._buf = shm.buf
         self._header_view = shm.buf[:HEADER_BYTES]
         self._words = self._header_view.cast("Q")
-        self._pack_into = self.schema.struct.pack_into
+        # The record plus pad bytes up to the stride: packs and unpacks whole slots in one call.
+        self._slot_struct = struct.Struct(self.schema.format + f"{stride - record_size}x")
+        self._pack_into = self._slot_struct.pack_into
         # Local views: each side owns one index; the other side's index is a cached, never-ahead copy.
         self._write = self._read_counter(_WRITE_A, _WRITE_B, 0)
         self._dropped = self._read_counter(_DROPPED_A, _DROPPED_B, 0)
@@ -276,10 +278,7 @@ class TraceRing:
         count, data = self.drain_bytes(max_records)
         if not count:
             return []
-        if self.stride == self.schema.size:
-            return list(self.schema.struct.iter_unpack(data))
-        unpack_from = self.schema.struct.unpack_from
-        return [unpack_from(data, k * self.stride) for k in range(count)]
+        return list(self._slot_struct.iter_unpack(data))
 
     # -- counters readable by both sides -------------------------------------------------------
 
