@@ -37,12 +37,14 @@ import signal
 import time
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 from gateway import __version__
-from gateway.config import TraceConfig
 from gateway.trace_ring import TraceRing
 from gateway.trace_schema import TraceSchema, as_schema
+
+if TYPE_CHECKING:  # the writer process needs only the values, not the config loader
+    from gateway.config import TraceConfig
 
 SEGMENT_PREFIX = "trace-"
 FLIGHT_PREFIX = "flight-"
