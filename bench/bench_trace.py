@@ -163,7 +163,7 @@ def main() -> int:
         gc.disable()
         clock = time.perf_counter_ns
         overhead = np.array([-(clock() - clock()) for _ in range(10000)], dtype=np.int64)
-        results["timer_overhead"] = percentiles_us(-overhead)
+        results["timer_overhead"] = percentiles_us(overhead)
         for name, fn, between in (("baseline_pack_into_bytearray", baseline, None),
                                   ("push_tuple", push_tuple, drain),
                                   ("push_from_list", push_list, drain)):
@@ -198,6 +198,9 @@ def main() -> int:
     results["paced_with_writer_process"] = paced_with_writer(schema, args.seconds, args.period_ms)
     base, push = results["baseline_pack_into_bytearray"]["mean_us"], results["push_from_list"]["mean_us"]
     results["ratio_push_from_list_vs_baseline_mean"] = round(push / base, 2) if base else None
+    import os
+
+    results["load_average_1_5_15"] = [round(x, 2) for x in os.getloadavg()]  # the machine is shared
     path = write_result("trace", results)
     for key in ("baseline_pack_into_bytearray", "push_tuple", "push_from_list", "push_when_full_drop"):
         r = results[key]
