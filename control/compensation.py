@@ -144,8 +144,14 @@ class Compensator:
         self._remaining = [0.0] * self.n_joints
         self._total = [0.0] * self.n_joints
 
-    def start(self, q_commanded_deg: ArrayLike) -> CompensationPlan:
-        """Plan at the commanded pose and reset the loop toward its targets."""
+    def start(self, q_commanded_deg: ArrayLike, held_correction_deg: Sequence[float] | None = None) -> CompensationPlan:
+        """Plan at the commanded pose and reset the loop toward its targets.
+
+        `held_correction_deg` is the correction the robot already carries from earlier poses
+        (an absolute RSI correction persists across moves). Open-loop joints then move only by
+        what is still missing to reach their planned offset; grating joints need no such care,
+        the grating measures where the joint really is.
+        """
         plan = self.planner.plan(q_commanded_deg)
         self.plan = plan
         mask = np.zeros(self.n_joints, dtype=bool)
@@ -154,7 +160,12 @@ class Compensator:
             self.loop.set_target(plan.target_deg, mask)
         else:
             self.loop.reset()
-        self._remaining = plan.open_loop_offset_deg.tolist()
+        remaining = plan.open_loop_offset_deg.tolist()
+        if held_correction_deg is not None:
+            for j in range(self.n_joints):
+                if not mask[j] and (remaining[j] != 0.0 or held_correction_deg[j] != 0.0):
+                    remaining[j] -= float(held_correction_deg[j])
+        self._remaining = remaining
         self._total = [0.0] * self.n_joints
         return plan
 

@@ -1,0 +1,514 @@
+"""The RSI cycle loop: one datagram in, one reply out, as fast as possible, every cycle.
+
+Robot-paced: the loop blocks on the socket (with a one-cycle timeout to notice silence),
+drains to the newest datagram, and answers it from data that is already there: the latest
+grating samples sit in shared memory, the controller step is a few microseconds. Everything
+that is not needed for the reply (trace record, status, transition messages, commands)
+happens after the reply has left.
+
+`CycleLoop.handle()` is the whole per-cycle logic without sockets, so tests drive it with
+bytes; `CycleLoop.serve()` adds the socket.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol, Sequence
+
+from drivers.sample import EncoderSample
+from gateway.rsi import CorrectionMode, EmptyRobFrame, RobParser, RsiRejected, SenBuilder, SenLayout
+from gateway.safety import Clamp, SafetyStage
+from gateway.session import IpocEvent, IpocTracker
+from gateway.states import GatewayState, HoldReason, StateMachine
+from gateway.status_block import COUNTER_NAMES, N_BUCKETS, Command, StatusBlock, bucket_index
+
+SLOW_SERVICE_NS = 2_000_000  # the best public driver warns above 2 ms receive-to-send
+_RECV_BUFFER = 65536
+
+
+class SampleSource(Protocol):
+    def read(self, joint: int) -> EncoderSample | None: ...
+
+
+class Controller(Protocol):
+    """What the loop needs of control.compensation.Compensator."""
+
+    def start(self, q_commanded_deg: Sequence[float], held_correction_deg: Sequence[float] | None = None) -> object: ...
+    def reset(self) -> None: ...
+    def step(self, grating_joint_deg: Sequence[float]) -> list[float]: ...
+    @property
+    def settled(self) -> bool: ...
+
+
+class TraceSink(Protocol):
+    def push(self, *values: object) -> bool: ...
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    robot_ip: str
+    listen: str
+    port: int
+    mode: CorrectionMode
+    cycle_ms: int
+    sen_layout: SenLayout
+    grating_joints: tuple[int, ...]  # 1-based joints whose gratings the loop reads
+    stale_after_ns: int = 20_000_000
+    lost_after_cycles: int = 25
+    standstill_cycles: int = 10
+    standstill_tolerance_deg: float = 1e-6
+    fault_after_degraded_cycles: int = 250
+    stop_on_fault: bool = False
+    aspos_includes_correction: bool = True
+    fault_on_clamp: int = int(Clamp.NONFINITE | Clamp.TOTAL | Clamp.JOINT_LIMIT)
+    max_datagram_bytes: int = 4096
+
+
+@dataclass
+class LoopCounters:
+    values: list[int] = field(default_factory=lambda: [0] * len(COUNTER_NAMES))
+
+    def __getitem__(self, name: str) -> int:
+        return self.values[_COUNTER_INDEX[name]]
+
+
+_COUNTER_INDEX = {name: i for i, name in enumerate(COUNTER_NAMES)}
+_C_PACKETS, _C_REPLIES, _C_REJECTED, _C_WRONG_SOURCE = (_COUNTER_INDEX[n] for n in
+                                                        ("packets", "replies", "rejected", "wrong_source"))
+_C_DUP, _C_REORDER, _C_GAPS, _C_LOST, _C_SESSIONS = (_COUNTER_INDEX[n] for n in
+                                                     ("duplicates", "reordered", "gaps", "lost_cycles", "sessions"))
+_C_DRAINED, _C_HOLDS, _C_CLAMPS, _C_SLOW, _C_TRACE_DROP, _C_INTERNAL = (
+    _COUNTER_INDEX[n] for n in ("drained", "holds", "clamps", "slow_service", "trace_dropped", "internal_errors"))
+
+
+class CycleLoop:
+    """Per-cycle logic of the gateway (see module docstring)."""
+
+    def __init__(
+        self,
+        settings: LoopSettings,
+        samples: SampleSource,
+        to_angle_deg: dict[int, Callable[[int], float]],
+        controller: Controller | None,
+        safety: SafetyStage,
+        *,
+        trace: TraceSink | None = None,
+        trace_fields: Sequence[str] = (),
+        status: StatusBlock | None = None,
+        log: Callable[[str], None] = print,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        self.settings = settings
+        self.samples = samples
+        self.to_angle_deg = to_angle_deg
+        self.controller = controller
+        self.safety = safety
+        self.trace = trace
+        self.status = status
+        self.log = log
+        self.clock_ns = clock_ns
+        self.parser = RobParser(max_bytes=settings.max_datagram_bytes)
+        self.sen = SenBuilder(settings.sen_layout)
+        self.n_axes = len(self.sen.correction_attributes)
+        self.tracker = IpocTracker()
+        self._messages: list[str] = []
+        self.machine = StateMachine(settings.fault_after_degraded_cycles,
+                                    on_transition=lambda a, b, why: self._messages.append(
+                                        f"state {a.name} -> {b.name}: {why}"))
+        self.counters = LoopCounters()
+        self.histogram = [0] * N_BUCKETS
+        self.heartbeat = 0
+        # Correction state: the total offset from the pose at RSI start, per axis (deg).
+        self.total_deg = [0.0] * 6
+        self._desired = [0.0] * 6
+        self._allowed = [0.0] * 6
+        self._sent = [0.0] * self.n_axes
+        self._increments = [0.0] * 6
+        self._angles = [math.nan] * 6
+        self._program_deg = [math.nan] * 6
+        self._previous_program_deg = [math.nan] * 6
+        self._still_cycles = 0
+        self._last_step_deg = 0.0
+        self.arrived = False
+        self.settled = False
+        self.robot_port: int | None = None
+        self._last_valid_ns = 0
+        self.robot_delay = 0
+        self.last_ipoc = 0
+        self.hold_reason = HoldReason.NOT_ARMED
+        self.clamp_flags = 0
+        self.last_frame = None
+        self._samples: list[EncoderSample | None] = [None] * 6
+        self._trace_index = {name: i for i, name in enumerate(trace_fields)}
+        self._trace_record: list[object] = [0] * len(trace_fields)
+        self._trace_seq = 0
+
+    # --- commands ----------------------------------------------------------------------
+    def arm(self) -> None:
+        self.machine.arm()
+
+    def disarm(self) -> None:
+        self.machine.disarm()
+
+    def reset_fault(self) -> None:
+        self.machine.reset()
+
+    @property
+    def state(self) -> GatewayState:
+        return self.machine.state
+
+    # --- the cycle ---------------------------------------------------------------------
+    def handle(self, datagram: bytes | memoryview, address: tuple[str, int], recv_ns: int) -> bytes | None:
+        """Everything between receiving a datagram and sending its reply (None: no reply)."""
+        c = self.counters.values
+        settings = self.settings
+        if address[0] != settings.robot_ip:
+            c[_C_WRONG_SOURCE] += 1
+            return None
+        if self.robot_port is not None and address[1] != self.robot_port:
+            # Another port of the robot's address: a restarted controller, or someone else.
+            # Only take it over once the old session has gone quiet.
+            silent_ns = recv_ns - self._last_valid_ns
+            if silent_ns < settings.lost_after_cycles * settings.cycle_ms * 1_000_000:
+                c[_C_WRONG_SOURCE] += 1
+                return None
+            self.robot_port = None
+        c[_C_PACKETS] += 1
+        try:
+            frame = self.parser.parse(datagram)
+        except RsiRejected:
+            c[_C_REJECTED] += 1
+            return None
+        if type(frame) is EmptyRobFrame:
+            return None
+        event, _missing = self.tracker.observe(frame.ipoc)
+        if event is IpocEvent.DUPLICATE:
+            c[_C_DUP] += 1
+            return None
+        if event is IpocEvent.REORDERED:
+            c[_C_REORDER] += 1
+            return None
+        hold = HoldReason.NONE
+        if event is IpocEvent.NEW_SESSION:
+            c[_C_SESSIONS] += 1
+            self._new_session()
+            hold |= HoldReason.NEW_SESSION
+        elif event is IpocEvent.GAP:
+            c[_C_GAPS] += 1
+            c[_C_LOST] += _missing
+        if self.robot_port is None:
+            self.robot_port = address[1]
+        self._last_valid_ns = recv_ns
+        self.machine.set_lost(False)
+        self.last_frame = frame
+        self.last_ipoc = frame.ipoc
+        if frame.delay_count is not None:
+            self.robot_delay = frame.delay_count
+        hold |= self._update_program_pose(frame.aspos_deg)
+        healthy = self._read_gratings(recv_ns)
+        if not healthy:
+            hold |= HoldReason.SAMPLE_UNUSABLE
+        state = self.machine.cycle(healthy and not (hold & HoldReason.ROBOT_DATA),
+                                   "grating sample unusable" if not healthy else "robot data unusable")
+        if state is not GatewayState.ARMED:
+            hold |= HoldReason.FAULT if state is GatewayState.FAULT else (
+                HoldReason.NOT_ARMED if state is GatewayState.PASSIVE else HoldReason.NONE)
+        if not self.arrived:
+            hold |= HoldReason.MOVING
+        desired = self._desired
+        total = self.total_deg
+        increments = self._increments
+        for axis in range(6):
+            desired[axis] = total[axis]
+            increments[axis] = 0.0
+        settled = False
+        if state is GatewayState.ARMED and not hold and self.controller is not None:
+            try:
+                step = self.controller.step(self._angles)
+                for axis in range(6):
+                    increments[axis] = step[axis]
+                    desired[axis] = total[axis] + step[axis]
+                settled = self.controller.settled
+            except Exception as exc:  # a controller bug must become a hold, never a crash
+                c[_C_INTERNAL] += 1
+                self.machine.fault(f"controller failed: {exc!r}")
+                hold |= HoldReason.CONTROLLER
+        elif hold & ~HoldReason.NOT_ARMED and state is not GatewayState.PASSIVE:
+            c[_C_HOLDS] += 1
+        allowed = self._allowed
+        clamps = self.safety.apply(desired, total, self._setpoint_for_limits(frame.aspos_deg), allowed)
+        self.clamp_flags = clamps
+        if clamps:
+            c[_C_CLAMPS] += 1
+            if any(flag & settings.fault_on_clamp for flag in self.safety.flags):
+                self.machine.fault(f"correction limit reached (clamp flags {clamps:#x})")
+                allowed[:] = total  # a breach holds: the clamped value is not sent either
+                settled = False
+        sent = self._sent
+        if settings.mode is CorrectionMode.ABSOLUTE:
+            for axis in range(self.n_axes):
+                sent[axis] = allowed[axis]
+        else:
+            for axis in range(self.n_axes):
+                sent[axis] = allowed[axis] - total[axis]
+        largest_step = 0.0
+        for axis in range(6):
+            change = abs(allowed[axis] - total[axis])
+            if change > largest_step:
+                largest_step = change
+            total[axis] = allowed[axis]
+        self._last_step_deg = largest_step
+        self.settled = settled
+        self.hold_reason = hold
+        stop = settings.stop_on_fault and self.machine.state is GatewayState.FAULT
+        try:
+            return self.sen.build(sent, frame.ipoc_text, stop=stop, settled=settled)
+        except ValueError as exc:  # cannot happen with finite numbers; never send garbage
+            c[_C_INTERNAL] += 1
+            self.machine.fault(f"reply could not be built: {exc}")
+            return None
+
+    def _new_session(self) -> None:
+        """A controller restart: its correction starts again from zero."""
+        for axis in range(6):
+            self.total_deg[axis] = 0.0
+        self.robot_port = None
+        self._still_cycles = 0
+        self.arrived = False
+        if self.controller is not None:
+            self.controller.reset()
+
+    def _update_program_pose(self, aspos: Sequence[float] | None) -> HoldReason:
+        """Track the program's own setpoint and detect arrival (standstill for N cycles)."""
+        program = self._program_deg
+        previous = self._previous_program_deg
+        if aspos is None or len(aspos) < 6:
+            self._still_cycles = 0
+            self._leave_pose()
+            return HoldReason.ROBOT_DATA
+        includes = self.settings.aspos_includes_correction
+        moved = False
+        # Our own corrections move ASPos too; a late reply makes the robot apply one step
+        # more or less than we think, so allow twice the last step on top of the tolerance.
+        tolerance = self.settings.standstill_tolerance_deg + 2.0 * self._last_step_deg
+        for axis in range(6):
+            value = aspos[axis] - self.total_deg[axis] if includes else aspos[axis]
+            if not (abs(value - previous[axis]) <= tolerance):  # also true for NaN
+                moved = True
+            previous[axis] = program[axis] = value
+        if moved:
+            self._still_cycles = 0
+            self._leave_pose()
+            return HoldReason.MOVING
+        self._still_cycles += 1
+        if not self.arrived and self._still_cycles >= self.settings.standstill_cycles:
+            self.arrived = True
+            if self.controller is not None:
+                try:
+                    self.controller.start(program, self.total_deg)
+                except Exception as exc:  # e.g. a singular pose: no plan, hold, say why
+                    self.arrived = False
+                    self.counters.values[_C_INTERNAL] += 1
+                    self._messages.append(f"no compensation plan at {program}: {exc}")
+                    return HoldReason.CONTROLLER
+        return HoldReason.NONE
+
+    def _leave_pose(self) -> None:
+        if self.arrived:
+            self.arrived = False
+            if self.controller is not None:
+                self.controller.reset()
+
+    def _setpoint_for_limits(self, aspos: Sequence[float] | None) -> Sequence[float] | None:
+        return self._program_deg if aspos is not None and len(aspos) >= 6 else None
+
+    def _read_gratings(self, now_ns: int) -> bool:
+        """Newest sample per grating joint; True when every one is usable and fresh."""
+        healthy = True
+        stale_ns = self.settings.stale_after_ns
+        angles = self._angles
+        for joint in self.settings.grating_joints:
+            sample = self.samples.read(joint)
+            self._samples[joint - 1] = sample
+            if sample is None or not sample.ok or now_ns - sample.time_ns > stale_ns:
+                angles[joint - 1] = math.nan
+                healthy = False
+            else:
+                angles[joint - 1] = self.to_angle_deg[joint](sample.raw_counts)
+        return healthy
+
+    # --- after the reply ---------------------------------------------------------------
+    def after_reply(self, recv_ns: int, send_ns: int) -> None:
+        """Trace, status, messages, commands: off the reply path, before the next receive."""
+        c = self.counters.values
+        service_ns = send_ns - recv_ns
+        self.heartbeat += 1
+        self.histogram[bucket_index(service_ns)] += 1
+        if service_ns > SLOW_SERVICE_NS:
+            c[_C_SLOW] += 1
+        if self.trace is not None and self._trace_record:
+            if not self.trace.push(*self._fill_trace(recv_ns, send_ns, service_ns)):
+                c[_C_TRACE_DROP] += 1
+        self.publish_status()
+        if self._messages:
+            for message in self._messages:
+                self.log(message)
+            self._messages.clear()
+        if self.status is not None:
+            command = self.status.take_command()
+            if command is Command.ARM:
+                self.arm()
+            elif command is Command.DISARM:
+                self.disarm()
+            elif command is Command.RESET:
+                self.reset_fault()
+
+    def publish_status(self) -> None:
+        if self.status is None:
+            return
+        joints = []
+        now = self.clock_ns()
+        for joint in range(1, 7):
+            sample = self._samples[joint - 1]
+            error = self._joint_error_deg(joint)
+            age = now - sample.time_ns if sample is not None else -1
+            flags = int(sample.flags) if sample is not None else 0xFFFF
+            joints.append((error, self.total_deg[joint - 1], age, flags))
+        self.status.write(self.heartbeat, self.last_ipoc, int(self.machine.state), self.machine.armed, self.settled,
+                          int(self.hold_reason), self.robot_delay, self.counters.values, joints, self.histogram)
+
+    def _joint_error_deg(self, joint: int) -> float:
+        loop = getattr(self.controller, "loop", None)
+        if loop is None or not self.arrived:
+            return math.nan
+        try:
+            return float(loop.errors_deg[joint - 1])
+        except (AttributeError, IndexError, TypeError):
+            return math.nan
+
+    def _fill_trace(self, recv_ns: int, send_ns: int, service_ns: int) -> list[object]:
+        record = self._trace_record
+        index = self._trace_index
+        frame = self.last_frame
+
+        def put(name: str, value: object) -> None:
+            position = index.get(name)
+            if position is not None:
+                record[position] = value
+
+        self._trace_seq += 1
+        put("seq", self._trace_seq)
+        put("ipoc", self.last_ipoc)
+        put("recv_ns", recv_ns)
+        put("send_ns", send_ns)
+        put("service_ns", service_ns)
+        put("state", int(self.machine.state))
+        put("hold_reason", int(self.hold_reason))
+        put("flags", int(self.settled) | int(self.arrived) << 1)
+        put("robot_delay", self.robot_delay)
+        for axis in range(6):
+            name = f"a{axis + 1}_deg"
+            put(f"aipos.{name}", _finite_or_nan(frame.aipos_deg, axis) if frame is not None else math.nan)
+            put(f"aspos.{name}", _finite_or_nan(frame.aspos_deg, axis) if frame is not None else math.nan)
+            put(f"corr.{name}", self.total_deg[axis])
+        for joint in self.settings.grating_joints:
+            sample = self._samples[joint - 1]
+            prefix = f"j{joint}."
+            put(prefix + "raw_counts", sample.raw_counts if sample is not None else 0)
+            put(prefix + "angle_deg", self._angles[joint - 1])
+            put(prefix + "sample_age_ns", recv_ns - sample.time_ns if sample is not None else -1)
+            put(prefix + "sample_flags", int(sample.flags) if sample is not None else 0xFFFF)
+            plan = getattr(self.controller, "plan", None) if self.arrived else None
+            target = float(plan.target_deg[joint - 1]) if plan is not None else math.nan
+            put(prefix + "target_deg", target)
+            put(prefix + "error_deg", self._joint_error_deg(joint))
+            put(prefix + "increment_deg", self._increments[joint - 1])
+            put(prefix + "clamp_flags", (self.clamp_flags >> (4 * (joint - 1))) & 0xF)
+        c = self.counters.values
+        put("packets", c[_C_PACKETS])
+        put("duplicates", c[_C_DUP])
+        put("gaps", c[_C_GAPS])
+        put("rejected", c[_C_REJECTED])
+        put("late", c[_C_SLOW])
+        return record
+
+    # --- sockets -----------------------------------------------------------------------
+    def bind(self) -> socket.socket:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((self.settings.listen, self.settings.port))
+        return sock
+
+    def serve(self, sock: socket.socket, should_stop: Callable[[], bool]) -> None:
+        """Answer datagrams on `sock` until `should_stop()`; counts silence as LOST."""
+        settings = self.settings
+        cycle_s = settings.cycle_ms / 1000.0
+        buffer = bytearray(_RECV_BUFFER)
+        view = memoryview(buffer)
+        silent_cycles = 0
+        c = self.counters.values
+        sock.settimeout(cycle_s)
+        recv_into = sock.recvfrom_into
+        clock = self.clock_ns
+        while not should_stop():
+            try:
+                size, address = recv_into(buffer)
+            except socket.timeout:
+                silent_cycles += 1
+                if silent_cycles >= settings.lost_after_cycles:
+                    self.machine.set_lost(True, f"no packet for {silent_cycles} cycles")
+                self.publish_status()
+                self._flush_messages()
+                self._poll_command()
+                continue
+            except OSError:
+                continue
+            recv_ns = clock()
+            silent_cycles = 0
+            # Answer only the newest: a backlog answered in order keeps every reply late.
+            sock.setblocking(False)
+            try:
+                while True:
+                    try:
+                        newer_size, newer_address = recv_into(buffer)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    size, address = newer_size, newer_address
+                    c[_C_DRAINED] += 1
+                    recv_ns = clock()
+            finally:
+                sock.settimeout(cycle_s)
+            reply = self.handle(view[:size], address, recv_ns)
+            if reply is None:
+                continue
+            try:
+                sock.sendto(reply, address)
+            except OSError:
+                c[_C_INTERNAL] += 1
+                continue
+            send_ns = clock()
+            c[_C_REPLIES] += 1
+            self.after_reply(recv_ns, send_ns)
+
+    def _flush_messages(self) -> None:
+        if self._messages:
+            for message in self._messages:
+                self.log(message)
+            self._messages.clear()
+
+    def _poll_command(self) -> None:
+        if self.status is not None:
+            command = self.status.take_command()
+            if command is Command.ARM:
+                self.arm()
+            elif command is Command.DISARM:
+                self.disarm()
+            elif command is Command.RESET:
+                self.reset_fault()
+
+
+def _finite_or_nan(values: Sequence[float] | None, axis: int) -> float:
+    return values[axis] if values is not None and axis < len(values) else math.nan

@@ -1,0 +1,237 @@
+"""The cycle logic of the gateway, driven with real RSI bytes but without sockets."""
+
+import math
+
+import pytest
+
+from drivers.sample import EncoderSample, SampleFlags
+from gateway.loop import CycleLoop, LoopSettings
+from gateway.rsi import CorrectionMode, RobBuilder, RobLayout, RsiDataType, SenLayout, parse_sen
+from gateway.safety import SafetyLimits, SafetyStage
+from gateway.states import GatewayState, HoldReason
+
+ROBOT = ("10.0.0.2", 6008)
+HOME = [0.0, -90.0, 90.0, 0.0, 0.0, 0.0]
+SEN = SenLayout(sentype="ImFree", stop_tag="Stop", settled_tag="Settled")
+ROB = RobBuilder(RobLayout(elements=("RIst", "AIPos", "ASPos", "Delay")))
+
+
+class Board:
+    def __init__(self, now_ns=0):
+        self.samples = {j: EncoderSample(1000 * j, 0.0, SampleFlags.NONE, now_ns, 1, j) for j in (1, 2, 3)}
+
+    def read(self, joint):
+        return self.samples.get(joint)
+
+
+class FakeController:
+    def __init__(self, increment=(0.001, -0.002, 0.0005, 0, 0, 0)):
+        self.increment = list(increment)
+        self.starts, self.resets, self.steps = [], 0, []
+        self.settled = False
+
+    def start(self, q, held=None):
+        self.starts.append((list(q), list(held) if held is not None else None))
+
+    def reset(self):
+        self.resets += 1
+
+    def step(self, angles):
+        self.steps.append(list(angles))
+        return list(self.increment)
+
+
+def make_loop(mode=CorrectionMode.ABSOLUTE, controller=None, board=None, **overrides):
+    settings = LoopSettings(robot_ip=ROBOT[0], listen="127.0.0.1", port=0, mode=mode, cycle_ms=4, sen_layout=SEN,
+                            grating_joints=(1, 2, 3), standstill_cycles=3, **overrides)
+    board = board or Board()
+    loop = CycleLoop(settings, board, {j: (lambda c: c / 1000.0) for j in (1, 2, 3)},
+                     controller if controller is not None else FakeController(),
+                     SafetyStage(SafetyLimits(step_deg=0.005, total_deg=0.5)), log=lambda m: None,
+                     clock_ns=lambda: 0)
+    return loop, board
+
+
+def rob(ipoc, aspos=HOME, delay=0):
+    return ROB.build(ipoc, rist_mm_deg=[1765, 0, 1784, 0, 90, 0], aipos_deg=aspos, aspos_deg=aspos, delay_count=delay)
+
+
+def reply(loop, ipoc, aspos=HOME, address=ROBOT, now_ns=1000):
+    data = loop.handle(rob(ipoc, aspos), address, now_ns)
+    if data is None:
+        return None
+    return parse_sen(data, expected_sentype="ImFree", correction_tag="AKorr", expected_ipoc_text=str(ipoc),
+                     text_elements={"Stop": RsiDataType.BOOL, "Settled": RsiDataType.BOOL})
+
+
+def test_passive_answers_every_packet_with_a_hold():
+    controller = FakeController()
+    loop, _ = make_loop(controller=controller)
+    for k in range(10):
+        sen = reply(loop, 1000 + k)
+        assert sen.correction == (0.0,) * 6 and sen.ipoc == 1000 + k
+        assert sen.text_values["Settled"] is False and sen.text_values["Stop"] is False
+    assert loop.state is GatewayState.PASSIVE and not controller.steps
+    assert loop.hold_reason & HoldReason.NOT_ARMED
+
+
+@pytest.mark.parametrize("mode", [CorrectionMode.ABSOLUTE, CorrectionMode.RELATIVE])
+def test_armed_arrival_then_corrections_in_either_mode(mode):
+    controller = FakeController()
+    loop, _ = make_loop(mode=mode, controller=controller)
+    loop.arm()
+    sent = []
+    for k in range(8):
+        aspos = [a + loop.total_deg[i] for i, a in enumerate(HOME)]  # the robot adds our correction
+        sent.append(reply(loop, 2000 + k, aspos).correction)
+    assert len(controller.starts) == 1
+    q, held = controller.starts[0]
+    assert q == pytest.approx(HOME) and held == [0.0] * 6
+    assert controller.steps[0][:3] == [1.0, 2.0, 3.0] and math.isnan(controller.steps[0][3])
+    n_steps = len(controller.steps)
+    assert n_steps == 8 - 3  # cycles 0..2 detect the standstill, then every cycle steps
+    assert loop.total_deg[0] == pytest.approx(0.001 * n_steps)
+    if mode is CorrectionMode.ABSOLUTE:
+        assert sent[-1][0] == pytest.approx(0.001 * n_steps)
+        assert sent[-1][1] == pytest.approx(-0.002 * n_steps)
+    else:
+        assert sent[-1][:3] == pytest.approx((0.001, -0.002, 0.0005))
+        assert sum(s[0] for s in sent) == pytest.approx(0.001 * n_steps)
+
+
+@pytest.mark.parametrize("mode", [CorrectionMode.ABSOLUTE, CorrectionMode.RELATIVE])
+@pytest.mark.parametrize("fault", ["crc", "stale", "missing", "timeout"])
+def test_unusable_sample_holds_and_never_reaches_the_controller(mode, fault):
+    controller = FakeController()
+    loop, board = make_loop(mode=mode, controller=controller)
+    loop.arm()
+    for k in range(6):
+        reply(loop, 3000 + k, [a + loop.total_deg[i] for i, a in enumerate(HOME)])
+    held = list(loop.total_deg)
+    steps_before = len(controller.steps)
+    now = 1000
+    if fault == "crc":
+        board.samples[2] = board.samples[2].with_flags(SampleFlags.CRC_ERROR)
+    elif fault == "timeout":
+        board.samples[2] = board.samples[2].with_flags(SampleFlags.TIMEOUT)
+    elif fault == "missing":
+        del board.samples[2]
+    else:
+        now = 10**9  # the sample is a second old
+    aspos = [a + held[i] for i, a in enumerate(HOME)]
+    sen = reply(loop, 3006, aspos, now_ns=now)
+    assert len(controller.steps) == steps_before
+    assert loop.state is GatewayState.DEGRADED and loop.hold_reason & HoldReason.SAMPLE_UNUSABLE
+    expected = tuple(held) if mode is CorrectionMode.ABSOLUTE else (0.0,) * 6
+    assert sen.correction == pytest.approx(expected)
+
+
+def test_moving_robot_holds_and_replans_on_the_next_arrival():
+    controller = FakeController()
+    loop, _ = make_loop(controller=controller)
+    loop.arm()
+    ipoc = 100
+    for k in range(5):
+        reply(loop, ipoc := ipoc + 1, [a + loop.total_deg[i] for i, a in enumerate(HOME)])
+    steps = len(controller.steps)
+    held = list(loop.total_deg)
+    for k in range(4):  # the program moves A1
+        sen = reply(loop, ipoc := ipoc + 1, [HOME[0] + 0.1 * (k + 1) + held[0]] + [a + held[i + 1] for i, a in enumerate(HOME[1:])])
+        assert sen.correction == pytest.approx(tuple(held))
+        assert loop.hold_reason & HoldReason.MOVING
+    assert len(controller.steps) == steps and controller.resets >= 1
+    target = [HOME[0] + 0.4] + HOME[1:]
+    for k in range(4):
+        reply(loop, ipoc := ipoc + 1, [a + loop.total_deg[i] for i, a in enumerate(target)])
+    assert len(controller.starts) == 2
+    assert controller.starts[1][0] == pytest.approx(target) and controller.starts[1][1] == pytest.approx(held)
+
+
+def test_duplicates_reordering_wrong_source_and_hostile_xml_get_no_reply():
+    loop, _ = make_loop()
+    assert reply(loop, 500) is not None
+    assert reply(loop, 501) is not None
+    assert reply(loop, 501) is None
+    assert reply(loop, 499) is None
+    assert reply(loop, 502, address=("10.0.0.99", 6008)) is None
+    assert reply(loop, 502, address=(ROBOT[0], 7000)) is None  # same IP, other port, session alive
+    assert loop.handle(b'<!DOCTYPE x [<!ENTITY a "b">]><Rob/>', ROBOT, 0) is None
+    assert loop.handle(rob(503).replace(b'A1="0.000000"', b'A1="nan"', 1), ROBOT, 0) is None
+    c = loop.counters
+    assert (c["duplicates"], c["reordered"], c["wrong_source"], c["rejected"]) == (1, 1, 2, 2)
+    assert reply(loop, 504) is not None
+
+
+def test_other_port_takes_over_only_after_silence():
+    loop, _ = make_loop()
+    reply(loop, 10, now_ns=0)
+    assert reply(loop, 11, address=(ROBOT[0], 7000), now_ns=50_000_000) is None
+    sen = reply(loop, 12, address=(ROBOT[0], 7000), now_ns=200_000_000)  # > 25 cycles of 4 ms
+    assert sen is not None and loop.robot_port == 7000
+
+
+def test_new_session_resets_the_correction():
+    controller = FakeController()
+    loop, _ = make_loop(controller=controller)
+    loop.arm()
+    for k in range(8):
+        reply(loop, 90_000 + k, [a + loop.total_deg[i] for i, a in enumerate(HOME)])
+    assert loop.total_deg[0] > 0
+    sen = reply(loop, 7)  # controller restarted RSI
+    assert sen.correction == (0.0,) * 6 and loop.total_deg == [0.0] * 6
+    assert controller.resets >= 1 and loop.counters["sessions"] == 2
+
+
+@pytest.mark.parametrize("increment,clamp", [((0.02, 0, 0, 0, 0, 0), "step"), ((math.nan, 0, 0, 0, 0, 0), "nan")])
+def test_controller_output_is_clamped_or_held(increment, clamp):
+    controller = FakeController(increment)
+    loop, _ = make_loop(controller=controller)
+    loop.arm()
+    for k in range(4):
+        sen = reply(loop, 40 + k, [a + loop.total_deg[i] for i, a in enumerate(HOME)])
+    if clamp == "step":
+        assert sen.correction[0] == pytest.approx(0.005)  # limited to the step, not a fault
+        assert loop.state is GatewayState.ARMED and loop.counters["clamps"] == 1
+    else:
+        assert sen.correction == (0.0,) * 6
+        assert loop.state is GatewayState.FAULT
+
+
+def test_total_limit_breach_faults_holds_and_sends_stop_when_configured():
+    controller = FakeController((0.004, 0, 0, 0, 0, 0))
+    loop, _ = make_loop(controller=controller, stop_on_fault=True)
+    loop.arm()
+    sen = None
+    for k in range(200):
+        sen = reply(loop, 60 + k, [a + loop.total_deg[i] for i, a in enumerate(HOME)])
+        if loop.state is GatewayState.FAULT:
+            break
+    assert loop.state is GatewayState.FAULT
+    assert sen.correction[0] <= 0.5 and sen.text_values["Stop"] is True
+    held = sen.correction
+    sen = reply(loop, 60 + k + 1, [a + loop.total_deg[i] for i, a in enumerate(HOME)])
+    assert sen.correction == held  # FAULT holds
+    loop.reset_fault()
+    assert loop.state is GatewayState.PASSIVE
+
+
+def test_persistent_degradation_becomes_fault():
+    loop, board = make_loop(fault_after_degraded_cycles=5)
+    loop.arm()
+    board.samples[1] = board.samples[1].with_flags(SampleFlags.ERROR)
+    for k in range(6):
+        reply(loop, 70 + k)
+    assert loop.state is GatewayState.FAULT and "degraded for 5 cycles" in loop.machine.fault_reason
+
+
+def test_controller_exception_becomes_fault_not_crash():
+    class Broken(FakeController):
+        def step(self, angles):
+            raise ZeroDivisionError("boom")
+
+    loop, _ = make_loop(controller=Broken())
+    loop.arm()
+    for k in range(5):
+        sen = reply(loop, 80 + k)
+    assert sen.correction == (0.0,) * 6 and loop.state is GatewayState.FAULT
+    assert loop.counters["internal_errors"] == 1
