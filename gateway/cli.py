@@ -97,6 +97,20 @@ def build_parser() -> argparse.ArgumentParser:
     stream.add_argument("--joints", default="", help="only these joints, e.g. 1,2")
     stream.set_defaults(handler=_stream)
 
+    for name, module, help_text in COMMANDS:
+        sub = commands.add_parser(name, help=help_text)
+        add_arguments, run = _load_emulator(module)
+        add_arguments(sub)
+        sub.set_defaults(handler=run)
+
+    trace = commands.add_parser("trace", help="inspect cycle traces")
+    trace_commands = trace.add_subparsers(dest="trace_command", metavar="ACTION", required=True)
+    for name, module, help_text in TRACE_COMMANDS:
+        sub = trace_commands.add_parser(name, help=help_text)
+        add_arguments, run = _load_emulator(module)
+        add_arguments(sub)
+        sub.set_defaults(handler=run)
+
     emulate = commands.add_parser("emulate", help="run an emulated device (no hardware needed)")
     devices = emulate.add_subparsers(dest="device", metavar="DEVICE", required=True)
     for name, module, help_text in EMULATORS:
@@ -110,6 +124,21 @@ def build_parser() -> argparse.ArgumentParser:
 #: (device name, module with add_arguments/run, help)
 EMULATORS: list[tuple[str, str, str]] = [
     ("e201", "sim_devices.e201_cli", "RLS E201 USB BiSS interface with a readhead (pty or TCP)"),
+    ("canhub", "sim_devices.canhub", "a CAN bus on loopback: TCP hub speaking slcan to every client"),
+    ("cia406", "sim_devices.cia406", "CANopen CiA 406 linear encoder (TPDO on SYNC or cyclic, EMCY, heartbeat)"),
+    ("biss-can", "sim_devices.biss_can", "CAN module forwarding raw BiSS frames"),
+    ("modbus", "sim_devices.modbus", "Modbus TCP/RTU interface module with a readhead"),
+    ("robot", "sim_devices.robot_rsi", "KUKA controller: the RSI client, from the robot's Ethernet config"),
+]
+
+#: (trace action, module with add_arguments/run, help)
+TRACE_COMMANDS: list[tuple[str, str, str]] = [
+    ("info", "gateway.trace_read", "segments, duration, records, drops and gaps of a trace directory"),
+]
+
+#: (command, module with add_arguments/run, help)
+COMMANDS: list[tuple[str, str, str]] = [
+    ("run", "gateway.supervisor", "run the gateway (drivers, trace writer, RSI loop) from a cell file"),
 ]
 
 

@@ -35,6 +35,10 @@ RSI_OPTIONS: dict[str, Option] = {
                               check=positive),
     "lost_after_cycles": Option(int, 25, "cycles without a valid packet before the state is LOST",
                                 check=positive),
+    "stop_tag": Option(str, "Stop", "text element for <Stop>1</Stop>; empty = none"),
+    "settled_tag": Option(str, "Settled", "text element for the Settled signal; empty = none"),
+    "aspos_includes_correction": Option(bool, True, "ASPos carries the gateway's own correction"),
+    "stop_on_fault": Option(bool, False, "send <Stop>1</Stop> while in FAULT (needs a Stop channel)"),
 }
 
 LIMITS_OPTIONS: dict[str, Option] = {
@@ -44,19 +48,26 @@ LIMITS_OPTIONS: dict[str, Option] = {
                                check=non_negative),
     "axiscorr_deg": Option(float, 5.0, "the RSI context's AXISCORR limit (robot side)", check=positive),
     "axiscorrmon_deg": Option(float, 6.0, "the RSI context's AXISCORRMON MaxAx (robot side)", check=positive),
+    "degraded_fault_cycles": Option(int, 250, "DEGRADED this many cycles in a row latches FAULT",
+                                    check=positive),
 }
 
 CONTROL_OPTIONS: dict[str, Option] = {
     "mode": Option(str, "feedback+kriging", choices=("none", "similarity", "feedback", "feedback+kriging")),
     "model": Option(str, "", "fitted Kriging model file (relative to this file)"),
     "calibration": Option(str, "", "grating calibration file (relative to this file)"),
-    "coarse_step_deg": Option(float, 0.003, "coarse-phase step per cycle", check=positive),
+    "coarse_step_deg": Option(float, 0.003, "coarse-phase step per gains cycle", check=positive),
     "coarse_threshold_deg": Option(float, 0.01, "switch to PD below this error", check=positive),
     "kp": Option(float, 0.05, "PD proportional gain", check=non_negative),
     "kd": Option(float, 0.05, "PD derivative gain", check=non_negative),
     "tolerance_deg": Option(float, 0.0005, "a joint is settled inside this error", check=positive),
     "settle_cycles": Option(int, 25, "cycles inside tolerance before Settled", check=positive),
     "standstill_cycles": Option(int, 10, "constant setpoints for this many cycles = arrived", check=positive),
+    "gains_cycle_ms": Option(float, 12.0, "cycle the step and kp are given for (the paper's 12 ms); "
+                             "scaled to rsi.cycle_ms so the behaviour in time stays", check=positive),
+    "tool_xyz_mm": Option(list, [0.0, 0.0, 0.0], "measurement point in the flange frame (tool0)"),
+    "correction_joints": Option(list, [], "joints the error map corrects; [] = the grating joints "
+                                "(1-3 without gratings), as the paper"),
 }
 
 TRACE_OPTIONS: dict[str, Option] = {
@@ -91,6 +102,10 @@ class RsiConfig:
     correction_tag: str
     timeout_packets: int
     lost_after_cycles: int
+    stop_tag: str
+    settled_tag: str
+    aspos_includes_correction: bool
+    stop_on_fault: bool
 
 
 @dataclass(frozen=True)
@@ -100,6 +115,7 @@ class LimitsConfig:
     joint_margin_deg: float
     axiscorr_deg: float
     axiscorrmon_deg: float
+    degraded_fault_cycles: int
 
 
 @dataclass(frozen=True)
@@ -146,6 +162,9 @@ class ControlConfig:
     tolerance_deg: float
     settle_cycles: int
     standstill_cycles: int
+    gains_cycle_ms: float
+    tool_xyz_mm: tuple[float, ...]
+    correction_joints: tuple[int, ...]
 
 
 @dataclass(frozen=True)
@@ -203,7 +222,17 @@ def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256
         raise ConfigError("rsi", None, "an [rsi] section (robot_ip at least)")
     rsi = RsiConfig(**_section(document, "rsi", RSI_OPTIONS))
     limits = LimitsConfig(**_section(document, "limits", LIMITS_OPTIONS))
-    control = ControlConfig(**_section(document, "control", CONTROL_OPTIONS))
+    control_values = _section(document, "control", CONTROL_OPTIONS)
+    tool = control_values["tool_xyz_mm"]
+    if len(tool) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in tool):
+        raise ConfigError("control.tool_xyz_mm", tool, "three numbers [x, y, z] in mm")
+    control_values["tool_xyz_mm"] = tuple(float(v) for v in tool)
+    joints = control_values["correction_joints"]
+    if not all(isinstance(j, int) and not isinstance(j, bool) and 1 <= j <= 6 for j in joints) \
+            or len(set(joints)) != len(joints):
+        raise ConfigError("control.correction_joints", joints, "distinct joint numbers 1..6")
+    control_values["correction_joints"] = tuple(joints)
+    control = ControlConfig(**control_values)
     trace = TraceConfig(**_section(document, "trace", TRACE_OPTIONS))
     rt_values = _section(document, "rt", RT_OPTIONS)
     cpus = rt_values["cpu_affinity"]

@@ -15,6 +15,7 @@ from typing import Any, Mapping, Sequence
 
 from drivers.registry import open_encoder
 from gateway.sample_board import CounterBoard, SampleBoard
+from gateway.stop_flag import StopFlag
 
 COUNTER_PERIOD_S = 0.2
 
@@ -31,7 +32,8 @@ def host_main(board_name: str, counters_name: str, encoders: Sequence[Mapping[st
         driver.start()
     ready.set()
     try:
-        while not stop.wait(COUNTER_PERIOD_S):
+        while not stop.is_set():
+            time.sleep(COUNTER_PERIOD_S)
             for driver in drivers:
                 counters.publish(driver.joint, driver.counters.snapshot())
     finally:
@@ -71,7 +73,7 @@ def start_host(name: str, board: SampleBoard, counters: CounterBoard, encoders: 
                *, ready_timeout_s: float = 30.0) -> DriverHost:
     """Start a host process for `encoders` (validated option mappings) and wait until it runs."""
     context = mp.get_context("spawn")
-    stop, ready = context.Event(), context.Event()
+    stop, ready = StopFlag(context), context.Event()
     process = context.Process(target=host_main, name=f"hilgw-drivers-{name}",
                               args=(board.name, counters.name, [dict(e) for e in encoders], stop, ready),
                               daemon=True)

@@ -29,6 +29,8 @@ Guarantees and how they are kept:
 
 from __future__ import annotations
 
+from gateway.stop_flag import StopFlag  # noqa: F401  (re-exported: part of this module's API)
+
 import collections
 import json
 import math
@@ -501,30 +503,6 @@ class TraceWriter:
             "flight_dumps": list(self.flight_dumps),
             "closed": self._closed,
         }
-
-
-class StopFlag:
-    """A lock-free stop request shared with a child process (a byte in shared memory).
-
-    Preferred over multiprocessing.Event: waiting on an Event goes through its Condition, and a
-    process SIGKILLed while waiting leaves the Condition expecting a wake-up that never comes,
-    so the next `set()` in the supervisor blocks forever. Reading and writing this byte cannot
-    leave anything held.
-    """
-
-    def __init__(self, context: Any = None) -> None:
-        import multiprocessing
-
-        self._value = (context or multiprocessing).RawValue("B", 0)
-
-    def set(self) -> None:
-        self._value.value = 1
-
-    def clear(self) -> None:
-        self._value.value = 0
-
-    def is_set(self) -> bool:
-        return bool(self._value.value)
 
 
 def run_writer(ring_name: str, schema_json_or_fields: str | TraceSchema | Sequence[Any] | None,

@@ -1,0 +1,68 @@
+"""Build the control core the loop uses from the cell file: angle converters and compensator.
+
+Runs once at start-up, never in the cycle. Loading a model or a calibration can fail; every
+failure is a ConfigError naming the key and the file, so `hilgw run` exits 2 with the reason.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from control.compensation import CompensationPlanner, Compensator
+from control.grating_cal import load_calibrations
+from control.joint_loop import JointLoopConfig
+from control.kinematics import Placement, kr210_r2700_extra
+from control.kriging import Kriging
+from drivers.options import ConfigError
+from gateway.config import CellConfig
+
+_NEEDS_MODEL = ("similarity", "feedback+kriging")
+_NEEDS_GRATINGS = ("feedback", "feedback+kriging")
+
+
+def angle_converters(config: CellConfig) -> dict[int, Callable[[int], float]]:
+    """counts -> joint angle (deg) per grating joint: the calibration file, else the nominal scale."""
+    converters: dict[int, Callable[[int], float]] = {}
+    calibrations = {}
+    if config.control.calibration:
+        path = config.resolve(config.control.calibration)
+        try:
+            calibrations = load_calibrations(path)
+        except (OSError, ValueError, KeyError) as exc:
+            raise ConfigError("control.calibration", str(path), f"a readable grating calibration file ({exc})") from exc
+    for encoder in config.encoders:
+        calibration = calibrations.get(encoder.joint - 1)
+        if calibration is not None:
+            converters[encoder.joint] = lambda counts, cal=calibration: float(cal.counts_to_deg(counts))
+        else:
+            converters[encoder.joint] = encoder.nominal_angle_deg
+    return converters
+
+
+def loop_config(config: CellConfig) -> JointLoopConfig:
+    """The joint loop's gains, carried from `gains_cycle_ms` to the RSI cycle."""
+    c = config.control
+    ratio = config.rsi.cycle_ms / c.gains_cycle_ms
+    return JointLoopConfig(coarse_step_deg=c.coarse_step_deg * ratio, fine_threshold_deg=c.coarse_threshold_deg,
+                           kp=c.kp * ratio, kd=c.kd, tolerance_deg=c.tolerance_deg, settle_cycles=c.settle_cycles)
+
+
+def build_compensator(config: CellConfig) -> Compensator:
+    c = config.control
+    model = None
+    if c.model:
+        path = config.resolve(c.model)
+        try:
+            model = Kriging.load(path)
+        except (OSError, ValueError, KeyError) as exc:
+            raise ConfigError("control.model", str(path), f"a readable Kriging model file ({exc})") from exc
+    elif c.mode in _NEEDS_MODEL:
+        raise ConfigError("control.model", "", f"a fitted Kriging model file: mode {c.mode!r} predicts the error")
+    grating_joints = tuple(e.joint - 1 for e in config.encoders)
+    if c.mode in _NEEDS_GRATINGS and not grating_joints:
+        raise ConfigError("control.mode", c.mode, "gratings in [[encoders]] for a feedback mode")
+    robot = kr210_r2700_extra(Placement(tuple(c.tool_xyz_mm)))  # type: ignore[arg-type]
+    planner = CompensationPlanner(robot, mode=c.mode, error_model=model,
+                                  feedback_joints=grating_joints if c.mode in _NEEDS_GRATINGS else (),
+                                  correction_joints=tuple(j - 1 for j in c.correction_joints) or None)
+    return Compensator(planner, loop_config(config))

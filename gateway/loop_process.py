@@ -1,0 +1,65 @@
+"""The loop process: the RSI socket and nothing else busy (realtime.md: the GIL).
+
+Started by the supervisor with the names of the shared blocks; builds everything, binds the
+socket, applies the [rt] settings, freezes the heap, says ready, and serves until told to
+stop. Messages (state transitions, RT warnings) go to stderr, never per cycle.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+from typing import Any
+
+from gateway.config import load_config
+from gateway.control_setup import angle_converters, build_compensator
+from gateway.loop import CycleLoop
+from gateway.loop_settings import loop_settings, safety_limits
+from gateway.rt import apply_rt
+from gateway.safety import SafetyStage
+from gateway.sample_board import SampleBoard
+from gateway.status_block import StatusBlock
+from gateway.trace_ring import TraceRing
+
+
+def _log(message: str) -> None:
+    sys.stderr.write(f"hilgw loop: {message}\n")
+    sys.stderr.flush()
+
+
+def loop_main(config_path: str, board_name: str, status_name: str, ring_name: str | None, arm: bool,
+              stop: Any, ready: Any, port_override: int | None = None) -> None:
+    """Entry point of the loop process (see module docstring)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the supervisor stops us through `stop`
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    config = load_config(config_path)
+    settings = loop_settings(config)
+    if port_override is not None:
+        from dataclasses import replace
+
+        settings = replace(settings, port=port_override)
+    board = SampleBoard.attach(board_name)
+    status = StatusBlock.attach(status_name)
+    ring = TraceRing.attach(ring_name) if ring_name else None
+    loop = CycleLoop(settings, board, angle_converters(config), build_compensator(config),
+                     SafetyStage(safety_limits(config)), trace=ring,
+                     trace_fields=ring.schema.names if ring is not None else (), status=status, log=_log)
+    sock = loop.bind()
+    if arm:
+        loop.arm()
+    outcome = apply_rt(config.rt)
+    for warning in outcome.warnings:
+        _log(f"real-time: {warning}")
+    if outcome.applied:
+        _log("real-time: " + "; ".join(outcome.applied))
+    loop.publish_status()
+    ready.set()
+    try:
+        loop.serve(sock, stop.is_set)
+    finally:
+        sock.close()
+        loop.publish_status()
+        board.close()
+        status.close()
+        if ring is not None:
+            ring.close()

@@ -1,0 +1,196 @@
+"""`hilgw run`: the supervisor that starts, watches and stops the gateway's processes.
+
+    supervisor (this process)  shared blocks, status line, signals, restarts of driver hosts
+      |- driver host per adapter/bus   samples -> SampleBoard, counters -> CounterBoard
+      |- trace writer                  TraceRing -> CSV segments + sidecars
+      '- loop                          RSI socket; StatusBlock out, commands in
+
+Everything is validated in the supervisor before a process starts, so a bad cell file is a
+clean exit 2 with the key named, not a child crash.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from drivers.options import ConfigError
+from gateway import __version__
+from gateway.config import CellConfig, load_config
+from gateway.control_setup import build_compensator
+from gateway.driver_host import DriverHost, group_by_link, start_host
+from gateway.loop_process import loop_main
+from gateway.loop_settings import loop_settings
+from gateway.sample_board import CounterBoard, SampleBoard
+from gateway.states import GatewayState
+from gateway.status_block import Command, LoopStatus, StatusBlock
+from gateway.stop_flag import StopFlag
+from gateway.trace_ring import TraceRing
+from gateway.trace_schema import cycle_schema
+from gateway.trace_writer import start_writer_process
+
+TRACE_RING_SLOTS = 16384  # 65 s of cycles at 4 ms: the writer can stall that long without a drop
+
+
+@dataclass
+class Gateway:
+    """The running gateway: its shared blocks and child processes."""
+
+    config_path: str
+    arm: bool = False
+    port_override: int | None = None
+    log: Callable[[str], None] = print
+    config: CellConfig | None = None
+    board: SampleBoard | None = None
+    counters: CounterBoard | None = None
+    status: StatusBlock | None = None
+    ring: TraceRing | None = None
+    hosts: list[DriverHost] = field(default_factory=list)
+    writer: Any = None
+    writer_stop: StopFlag | None = None
+    loop_process: Any = None
+    loop_stop: StopFlag | None = None
+    host_restarts: int = 0
+
+    def start(self, ready_timeout_s: float = 60.0) -> None:
+        config = load_config(self.config_path)
+        loop_settings(config)  # validates the Ethernet config and the reply layout
+        build_compensator(config)  # validates model, calibration and mode
+        self.config = config
+        self.board, self.counters, self.status = SampleBoard.create(), CounterBoard.create(), StatusBlock.create()
+        for name, encoders in group_by_link([e.options for e in config.encoders]).items():
+            self.hosts.append(start_host(name, self.board, self.counters, encoders))
+        context = mp.get_context("spawn")
+        if config.trace.enabled:
+            schema = cycle_schema(sorted(e.joint for e in config.encoders), {s.value: s.name for s in GatewayState})
+            self.ring = TraceRing.create(None, schema, TRACE_RING_SLOTS)
+            meta = {"config_sha256": config.sha256, "config_file": str(config.source), "version": __version__,
+                    "robot_ip": config.rsi.robot_ip, "cycle_ms": config.rsi.cycle_ms}
+            self.writer, self.writer_stop = start_writer_process(
+                self.ring, config.trace, meta, directory=config.resolve(config.trace.dir),
+                cycle_ms=config.rsi.cycle_ms, fault_state_code=int(GatewayState.FAULT))
+        self.loop_stop = StopFlag(context)
+        ready = context.Event()
+        self.loop_process = context.Process(
+            target=loop_main, name="hilgw-loop", daemon=True,
+            args=(str(config.source), self.board.name, self.status.name, self.ring.name if self.ring else None,
+                  self.arm, self.loop_stop, ready, self.port_override))
+        self.loop_process.start()
+        deadline = time.monotonic() + ready_timeout_s
+        while not ready.wait(0.05):
+            if not self.loop_process.is_alive() or time.monotonic() > deadline:
+                code = self.loop_process.exitcode
+                self.stop()
+                raise RuntimeError(f"the loop process did not start (exit code {code}); see its messages above")
+
+    # --- operation ---------------------------------------------------------------------
+    def read_status(self) -> LoopStatus | None:
+        return self.status.read() if self.status is not None else None
+
+    def command(self, command: Command) -> None:
+        assert self.status is not None
+        self.status.send_command(command)
+
+    def watch(self) -> str | None:
+        """Restart dead driver hosts; returns a reason when the gateway cannot go on."""
+        if self.loop_process is not None and not self.loop_process.is_alive():
+            return f"loop process exited (code {self.loop_process.exitcode})"
+        for index, host in enumerate(self.hosts):
+            if not host.alive():
+                self.log(f"driver host {host.name} died (code {host.process.exitcode}); restarting it")
+                self.host_restarts += 1
+                assert self.board is not None and self.counters is not None
+                self.hosts[index] = start_host(host.name, self.board, self.counters, host.encoders)
+        if self.writer is not None and not self.writer.is_alive() and self.ring is not None:
+            assert self.config is not None
+            self.log(f"trace writer died (code {self.writer.exitcode}); restarting it")
+            self.writer, self.writer_stop = start_writer_process(
+                self.ring, self.config.trace, {"config_sha256": self.config.sha256, "restarted": True},
+                directory=self.config.resolve(self.config.trace.dir), cycle_ms=self.config.rsi.cycle_ms,
+                fault_state_code=int(GatewayState.FAULT))
+        return None
+
+    def stop(self) -> None:
+        """Stop the loop first (it owns the robot link), then the writer, then the drivers."""
+        if self.loop_process is not None:
+            if self.loop_stop is not None:
+                self.loop_stop.set()
+            self.loop_process.join(5.0)
+            if self.loop_process.is_alive():
+                self.loop_process.kill()
+                self.loop_process.join(1.0)
+        if self.writer is not None:
+            if self.writer_stop is not None:
+                self.writer_stop.set()
+            self.writer.join(10.0)
+            if self.writer.is_alive():
+                self.writer.kill()
+        for host in self.hosts:
+            host.stop()
+        self.hosts.clear()
+        for block in (self.ring, self.board, self.counters, self.status):
+            if block is not None:
+                block.close()
+        self.ring = self.board = self.counters = self.status = None  # type: ignore[assignment]
+
+
+def status_line(status: LoopStatus | None) -> str:
+    if status is None:
+        return "loop: no status yet"
+    c = status.counters
+    state = GatewayState(status.state).name
+    return (f"{state:<8} ipoc {status.last_ipoc} packets {c['packets']} replies {c['replies']} "
+            f"rejected {c['rejected']} holds {c['holds']} clamps {c['clamps']} slow {c['slow_service']} "
+            f"settled {int(status.settled)} delay {status.robot_delay}")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = ("Run the gateway: driver processes, trace writer and the RSI loop, as configured "
+                          "by the cell file. Starts PASSIVE (every packet answered with a hold) unless --arm.")
+    parser.add_argument("--config", required=True, help="cell file (see deploy/examples/cell.toml)")
+    parser.add_argument("--arm", action="store_true", help="apply corrections from the start")
+    parser.add_argument("--port", type=int, default=None, help="override rsi.port (tests, benches)")
+    parser.add_argument("--status-interval-s", type=float, default=1.0, help="status line period (0 = none)")
+    parser.add_argument("--duration-s", type=float, default=0.0, help="stop after this long (0 = on signal)")
+
+
+def run(args: argparse.Namespace) -> int:
+    gateway = Gateway(args.config, arm=args.arm, port_override=args.port,
+                      log=lambda m: print(f"hilgw: {m}", flush=True))
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    try:
+        gateway.start()
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        return 2
+    except RuntimeError as exc:
+        print(f"hilgw run: {exc}", file=sys.stderr)
+        return 1
+    print(f"hilgw: running (RSI on {gateway.config.rsi.listen}:{args.port or gateway.config.rsi.port}, "
+          f"{'ARMED' if args.arm else 'PASSIVE'})", flush=True)
+    deadline = time.monotonic() + args.duration_s if args.duration_s > 0 else float("inf")
+    next_line = time.monotonic()
+    reason = None
+    try:
+        while not stop.is_set() and time.monotonic() < deadline:
+            stop.wait(0.1)
+            reason = gateway.watch()
+            if reason:
+                print(f"hilgw: {reason}", file=sys.stderr, flush=True)
+                break
+            if args.status_interval_s > 0 and time.monotonic() >= next_line:
+                next_line += args.status_interval_s
+                print(status_line(gateway.read_status()), flush=True)
+    finally:
+        final = gateway.read_status()
+        gateway.stop()
+    print("hilgw: stopped; " + status_line(final), flush=True)
+    return 1 if reason else 0
