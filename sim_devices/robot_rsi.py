@@ -23,6 +23,7 @@ import enum
 import math
 import signal
 import socket
+import struct
 import sys
 import threading
 import time
@@ -60,6 +61,18 @@ __all__ = [
 ]
 
 HOME_AXES_DEG = (0.0, -90.0, 90.0, 0.0, 0.0, 0.0)
+# Kernel receive timestamps (CLOCK_REALTIME, struct timespec); Python does not export the
+# constant, 35 on Linux.
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TIMESTAMP_SPACE = socket.CMSG_SPACE(16)
+
+
+def _kernel_arrival_ns(ancillary: list[tuple[int, int, bytes]]) -> int | None:
+    for level, kind, payload in ancillary:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= 16:
+            seconds, nanoseconds = struct.unpack_from("qq", payload)
+            return seconds * 1_000_000_000 + nanoseconds
+    return None
 AXIS_COUNT = 6
 
 
@@ -241,12 +254,13 @@ class RobotRsiStats:
     faulty: int = 0  # cycles whose reply was refused
     stale_replies: int = 0  # replies for an earlier cycle, arriving after it was counted late
     foreign_datagrams: int = 0  # datagrams from an address other than the gateway's
-    send_overruns: int = 0  # wall clock: the emulator itself missed a deadline
+    send_overruns: int = 0  # wall clock: the emulator itself fell a cycle behind
+    max_send_lateness_us: float = 0.0  # wall clock: worst wake-up delay of the emulator
     reject_counts: dict[RejectReason, int] = field(default_factory=dict)
     last_reject: RsiRejected | None = None
     stopped: bool = False
     stop_reason: StopReason | None = None
-    round_trip_ns: array = field(default_factory=lambda: array("q"))
+    round_trip_ns: array = field(default_factory=lambda: array("q"))  # send -> kernel arrival
 
     @property
     def delay_count(self) -> int:
@@ -258,7 +272,8 @@ class RobotRsiStats:
         lines = [
             f"cycles={self.cycles} ok={self.replies_ok} late={self.late} "
             f"faulty={self.faulty} stale={self.stale_replies} "
-            f"foreign={self.foreign_datagrams} overruns={self.send_overruns}",
+            f"foreign={self.foreign_datagrams} overruns={self.send_overruns} "
+            f"max_send_lateness_us={self.max_send_lateness_us:.0f}",
             f"stopped={self.stopped} reason={self.stop_reason.value if self.stop_reason else '-'}",
         ]
         if self.reject_counts:
@@ -357,6 +372,10 @@ class EmulatedRobotController:
         )
         self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._socket.bind((settings.bind_host, 0))
+        try:
+            self._socket.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        except OSError:
+            pass  # no kernel timestamps: lateness falls back to the time of reading
         self._resolved_gateway: tuple[str, int] | None = None
 
         self.stats = RobotRsiStats()
@@ -421,7 +440,11 @@ class EmulatedRobotController:
                 now = time.perf_counter_ns()
                 if now < deadline_ns:
                     time.sleep((deadline_ns - now) / 1e9)
-                elif now - deadline_ns > cycle_ns:
+                    now = time.perf_counter_ns()
+                lateness_us = (now - deadline_ns) / 1000.0
+                if lateness_us > self.stats.max_send_lateness_us:
+                    self.stats.max_send_lateness_us = lateness_us
+                if now - deadline_ns > cycle_ns:
                     # The emulator itself fell behind: count it and re-anchor.
                     self.stats.send_overruns += 1
                     deadline_ns = now
@@ -490,6 +513,7 @@ class EmulatedRobotController:
             eipos_deg_or_mm=(0.0,) * 6,
             delay_count=self.stats.delay_count,
         )
+        sent_wall_ns = time.time_ns()  # same clock as the kernel receive timestamps
         sent_ns = time.perf_counter_ns()
         self._socket.sendto(datagram, self._resolved_gateway)
         self.stats.cycles += 1
@@ -497,7 +521,7 @@ class EmulatedRobotController:
         if self._ipoc > 2**64 - 1:
             self._ipoc = self.settings.ipoc_start  # wraps like a controller restart would
 
-        reply = self._receive(ipoc_text, sent_ns, deadline_ns)
+        reply = self._receive(ipoc_text, sent_ns, sent_wall_ns, deadline_ns)
         if reply is None:
             self._apply_missing()
         else:
@@ -513,24 +537,41 @@ class EmulatedRobotController:
         self._command = np.asarray(setpoint, float) + self._total_correction
         self.plant.step(self._command, self.settings.cycle_s)
 
-    def _receive(self, ipoc_text: str, sent_ns: int, deadline_ns: int | None):
-        """The valid reply to `ipoc_text`, or None after counting the cycle late/faulty."""
-        limit_ns = deadline_ns if deadline_ns is not None else (
-            sent_ns + round(self.settings.reply_timeout_s * 1e9))
+    def _receive(self, ipoc_text: str, sent_ns: int, sent_wall_ns: int,
+                 deadline_ns: int | None):
+        """The valid reply to `ipoc_text`, or None after counting the cycle late/faulty.
+
+        Lateness is judged by when a datagram arrived (kernel receive timestamp when
+        available), not by when this thread got round to reading it, so the emulator's own
+        scheduling delays do not count as late replies.
+        """
+        if deadline_ns is None:
+            limit_ns = sent_ns + round(self.settings.reply_timeout_s * 1e9)
+        else:
+            # A full cycle from the actual send: the emulator waking late must not shorten
+            # the gateway's window (a real controller sends on the tick).
+            limit_ns = max(deadline_ns, sent_ns + round(self.settings.cycle_s * 1e9))
+        limit_wall_ns = sent_wall_ns + (limit_ns - sent_ns)
         while True:
             remaining_s = (limit_ns - time.perf_counter_ns()) / 1e9
-            if remaining_s <= 0:
+            # Past the limit: one non-blocking look for datagrams that arrived in time.
+            self._socket.settimeout(remaining_s if remaining_s > 0 else 0.0)
+            try:
+                data, ancillary, _flags, source = self._socket.recvmsg(65535, _TIMESTAMP_SPACE)
+            except (socket.timeout, BlockingIOError):
+                if remaining_s > 0:
+                    continue
                 self.stats.late += 1
                 return None
-            self._socket.settimeout(remaining_s)
-            try:
-                data, source = self._socket.recvfrom(65535)
-            except (socket.timeout, BlockingIOError):
-                continue
             except OSError:
                 # e.g. ICMP port unreachable surfacing as ECONNREFUSED: nothing arrived.
-                continue
-            received_ns = time.perf_counter_ns()
+                if remaining_s > 0:
+                    continue
+                self.stats.late += 1
+                return None
+            arrival_wall_ns = _kernel_arrival_ns(ancillary)
+            if arrival_wall_ns is None:
+                arrival_wall_ns = sent_wall_ns + (time.perf_counter_ns() - sent_ns)
             if source != self._resolved_gateway:
                 self.stats.foreign_datagrams += 1
                 continue
@@ -540,18 +581,25 @@ class EmulatedRobotController:
                     text_elements=self._text_types,
                 )
             except RsiRejected as rejected:
+                if arrival_wall_ns > limit_wall_ns:
+                    continue  # too late to matter for this cycle; the timeout decides
                 self._count_faulty(rejected)
                 return None
             if reply.ipoc_text != ipoc_text:
                 if self._was_sent_before(reply.ipoc, int(ipoc_text)):
                     self.stats.stale_replies += 1  # answer to a cycle already counted late
                     continue
+                if arrival_wall_ns > limit_wall_ns:
+                    continue
                 self._count_faulty(RsiRejected(
                     RejectReason.IPOC_MISMATCH,
                     f"reply carries IPOC {reply.ipoc_text}, expected {ipoc_text}"))
                 return None
+            if arrival_wall_ns > limit_wall_ns:
+                self.stats.late += 1  # the right reply, but after the deadline
+                return None
             if self.settings.record_round_trips:
-                self.stats.round_trip_ns.append(received_ns - sent_ns)
+                self.stats.round_trip_ns.append(arrival_wall_ns - sent_wall_ns)
             return reply
 
     def _was_sent_before(self, ipoc: int, current: int) -> bool:
