@@ -473,3 +473,23 @@ def test_cli_process_stops_cleanly_on_sigterm() -> None:
     assert "stopped by user" in out, err
     assert "late=0 faulty=0" in out
     assert process.returncode == 0
+
+
+def test_lateness_is_judged_by_arrival_not_by_reading(make_controller) -> None:
+    responder, controller = make_controller(reply_with(ZERO), reply_timeout_s=0.1)
+    controller.run_cycles(1)
+    # Reply arrives 30 ms after the (pretended) send; the controller reads it only after
+    # 230 ms, past its 100 ms window: still on time, its kernel arrival time counts.
+    sent_wall, sent = time.time_ns(), time.perf_counter_ns()
+    time.sleep(0.03)
+    responder.socket.sendto(responder.builder.build(ZERO, "5555"), controller.local_address)
+    time.sleep(0.2)
+    reply = controller._receive("5555", sent, sent_wall, None)
+    assert reply is not None and reply.ipoc == 5555 and controller.stats.late == 0
+    # A reply that really arrives after the window is late, however soon it is read.
+    sent_wall, sent = time.time_ns(), time.perf_counter_ns()
+    time.sleep(0.15)
+    responder.socket.sendto(responder.builder.build(ZERO, "5556"), controller.local_address)
+    time.sleep(0.02)
+    assert controller._receive("5556", sent, sent_wall, None) is None
+    assert controller.stats.late == 1
