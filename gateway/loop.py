@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Protocol, Sequence
 
-from drivers.sample import EncoderSample
+from drivers.sample import EncoderSample, SampleFlags
 from gateway.rsi import CorrectionMode, EmptyRobFrame, RobParser, RsiRejected, SenBuilder, SenLayout
 from gateway.safety import Clamp, SafetyStage
 from gateway.session import IpocEvent, IpocTracker
@@ -31,6 +31,12 @@ _RECV_BUFFER = 65536
 
 class SampleSource(Protocol):
     def read(self, joint: int) -> EncoderSample | None: ...
+    def read_good(self, joint: int) -> EncoderSample | None: ...
+
+
+#: Flags of a newest sample that say only that one poll failed on the link, not that the
+#: position is wrong: the newest good sample may stand in for it while it is fresh.
+_LINK_ONLY = SampleFlags.TIMEOUT | SampleFlags.CRC_ERROR
 
 
 class Controller(Protocol):
@@ -211,8 +217,9 @@ class CycleLoop:
         healthy = self._read_gratings(recv_ns)
         if not healthy:
             hold |= HoldReason.SAMPLE_UNUSABLE
-        state = self.machine.cycle(healthy and not (hold & HoldReason.ROBOT_DATA),
-                                   "grating sample unusable" if not healthy else "robot data unusable")
+        usable = healthy and not (hold & HoldReason.ROBOT_DATA)
+        state = self.machine.cycle(usable, "data usable again" if usable else (
+            "grating sample unusable" if not healthy else "robot data unusable"))
         if state is not GatewayState.ARMED:
             hold |= HoldReason.FAULT if state is GatewayState.FAULT else (
                 HoldReason.NOT_ARMED if state is GatewayState.PASSIVE else HoldReason.NONE)
@@ -326,12 +333,23 @@ class CycleLoop:
         return self._program_deg if aspos is not None and len(aspos) >= 6 else None
 
     def _read_gratings(self, now_ns: int) -> bool:
-        """Newest sample per grating joint; True when every one is usable and fresh."""
+        """A usable, fresh sample per grating joint; True when every joint has one.
+
+        The newest sample is used when it is ok. When only its link failed (a timed-out poll,
+        a CRC error), the newest good sample stands in while it is younger than the stale
+        limit: it is a real measurement of that age. A readhead error (nE, alarm) or no data
+        never has a stand-in.
+        """
         healthy = True
         stale_ns = self.settings.stale_after_ns
         angles = self._angles
+        board = self.samples
         for joint in self.settings.grating_joints:
-            sample = self.samples.read(joint)
+            sample = board.read(joint)
+            if sample is not None and not sample.ok and not (sample.flags & ~_LINK_ONLY):
+                good = board.read_good(joint)
+                if good is not None:
+                    sample = good
             self._samples[joint - 1] = sample
             if sample is None or not sample.ok or now_ns - sample.time_ns > stale_ns:
                 angles[joint - 1] = math.nan

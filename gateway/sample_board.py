@@ -1,6 +1,7 @@
 """Shared-memory slots through which driver processes hand EncoderSamples to the loop.
 
-One slot per joint, one writer per slot, any number of readers, no locks: a seqlock. The
+Two slots per joint, the newest sample and the newest good one, one writer per joint, any
+number of readers, no locks: a seqlock. The
 writer makes the slot's sequence odd, writes the record, then makes it even again; a reader
 copies the record between two reads of the sequence and retries when they differ or are odd.
 A reader therefore never blocks and never sees a torn sample.
@@ -30,8 +31,9 @@ class SampleBoard:
 
     @classmethod
     def create(cls, name: str | None = None) -> SampleBoard:
-        shm = shared_memory.SharedMemory(name=name, create=True, size=_SLOT_SIZE * N_SLOTS)
-        shm.buf[: _SLOT_SIZE * N_SLOTS] = bytes(_SLOT_SIZE * N_SLOTS)
+        size = _SLOT_SIZE * 2 * N_SLOTS
+        shm = shared_memory.SharedMemory(name=name, create=True, size=size)
+        shm.buf[:size] = bytes(size)
         return cls(shm, owner=True)
 
     @classmethod
@@ -43,9 +45,15 @@ class SampleBoard:
         return self._shm.name
 
     def publish(self, sample: EncoderSample) -> None:
-        """Write `sample` into its joint's slot (joint 1..6). One writer per joint."""
-        index = sample.joint - 1
-        offset = index * _SLOT_SIZE
+        """Write `sample` as its joint's newest (joint 1..6), and as its newest good one when ok.
+
+        One writer per joint.
+        """
+        self._write((sample.joint - 1) * _SLOT_SIZE, sample)
+        if sample.ok:
+            self._write((N_SLOTS + sample.joint - 1) * _SLOT_SIZE, sample)
+
+    def _write(self, offset: int, sample: EncoderSample) -> None:
         seq = _SEQ.unpack_from(self._buf, offset)[0]
         _SEQ.pack_into(self._buf, offset, seq + 1 | 1)  # odd: write in progress
         sample.pack_into(self._buf, offset + 8)
@@ -54,7 +62,13 @@ class SampleBoard:
     def read(self, joint: int) -> EncoderSample | None:
         """The joint's newest sample, or None if nothing was ever published (or it is being
         rewritten faster than it can be copied, which a healthy driver never does)."""
-        offset = (joint - 1) * _SLOT_SIZE
+        return self._read((joint - 1) * _SLOT_SIZE)
+
+    def read_good(self, joint: int) -> EncoderSample | None:
+        """The joint's newest sample that was ok when published (None: never one)."""
+        return self._read((N_SLOTS + joint - 1) * _SLOT_SIZE)
+
+    def _read(self, offset: int) -> EncoderSample | None:
         buf = self._buf
         for _ in range(_MAX_RETRIES):
             before = _SEQ.unpack_from(buf, offset)[0]

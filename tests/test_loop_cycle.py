@@ -20,8 +20,13 @@ class Board:
     def __init__(self, now_ns=0):
         self.samples = {j: EncoderSample(1000 * j, 0.0, SampleFlags.NONE, now_ns, 1, j) for j in (1, 2, 3)}
 
+        self.good = dict(self.samples)
+
     def read(self, joint):
         return self.samples.get(joint)
+
+    def read_good(self, joint):
+        return self.good.get(joint)
 
 
 class FakeController:
@@ -100,7 +105,7 @@ def test_armed_arrival_then_corrections_in_either_mode(mode):
 
 
 @pytest.mark.parametrize("mode", [CorrectionMode.ABSOLUTE, CorrectionMode.RELATIVE])
-@pytest.mark.parametrize("fault", ["crc", "stale", "missing", "timeout"])
+@pytest.mark.parametrize("fault", ["crc-old-good", "timeout-old-good", "readhead-error", "stale", "missing"])
 def test_unusable_sample_holds_and_never_reaches_the_controller(mode, fault):
     controller = FakeController()
     loop, board = make_loop(mode=mode, controller=controller)
@@ -110,20 +115,39 @@ def test_unusable_sample_holds_and_never_reaches_the_controller(mode, fault):
     held = list(loop.total_deg)
     steps_before = len(controller.steps)
     now = 1000
-    if fault == "crc":
-        board.samples[2] = board.samples[2].with_flags(SampleFlags.CRC_ERROR)
-    elif fault == "timeout":
-        board.samples[2] = board.samples[2].with_flags(SampleFlags.TIMEOUT)
+    if fault in ("crc-old-good", "timeout-old-good"):
+        # The link failed and the newest good sample is 100 ms old: too old to stand in.
+        flag = SampleFlags.CRC_ERROR if fault.startswith("crc") else SampleFlags.TIMEOUT
+        now = 100_000_000
+        board.samples[2] = EncoderSample(2000, 0.0, flag, now, 9, 2)
+    elif fault == "readhead-error":
+        board.samples[2] = board.samples[2].with_flags(SampleFlags.ERROR)  # good one is fresh: no matter
     elif fault == "missing":
         del board.samples[2]
+        del board.good[2]
     else:
-        now = 10**9  # the sample is a second old
+        now = 10**9  # every sample is a second old
     aspos = [a + held[i] for i, a in enumerate(HOME)]
     sen = reply(loop, 3006, aspos, now_ns=now)
     assert len(controller.steps) == steps_before
     assert loop.state is GatewayState.DEGRADED and loop.hold_reason & HoldReason.SAMPLE_UNUSABLE
     expected = tuple(held) if mode is CorrectionMode.ABSOLUTE else (0.0,) * 6
     assert sen.correction == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("flag", [SampleFlags.CRC_ERROR, SampleFlags.TIMEOUT])
+def test_fresh_good_sample_stands_in_for_a_failed_poll(flag):
+    controller = FakeController()
+    loop, board = make_loop(controller=controller)
+    loop.arm()
+    for k in range(6):
+        reply(loop, 3100 + k, [a + loop.total_deg[i] for i, a in enumerate(HOME)])
+    board.good[2] = EncoderSample(2500, 0.0, SampleFlags.NONE, 5_000_000, 8, 2)  # 5 ms old at t = 10 ms
+    board.samples[2] = EncoderSample(2500, 0.0, flag, 9_000_000, 9, 2)
+    steps = len(controller.steps)
+    reply(loop, 3106, [a + loop.total_deg[i] for i, a in enumerate(HOME)], now_ns=10_000_000)
+    assert len(controller.steps) == steps + 1 and controller.steps[-1][1] == 2.5
+    assert loop.state is GatewayState.ARMED
 
 
 def test_moving_robot_holds_and_replans_on_the_next_arrival():

@@ -49,3 +49,19 @@ def test_concurrent_writer_process_is_never_torn():
         assert reads > 100
     finally:
         board.close()
+
+
+def test_newest_good_sample_is_kept_beside_the_newest():
+    board = SampleBoard.create()
+    try:
+        good = EncoderSample(10, 0.0, SampleFlags.NONE, 100, 1, 1)
+        board.publish(good)
+        bad = EncoderSample(10, 0.0, SampleFlags.TIMEOUT, 200, 2, 1)
+        board.publish(bad)
+        assert board.read(1) == bad and board.read_good(1) == good
+        warned = EncoderSample(11, 0.0, SampleFlags.WARNING, 300, 3, 1)
+        board.publish(warned)
+        assert board.read_good(1) == warned  # nW: degraded signal, position valid
+        assert board.read_good(2) is None
+    finally:
+        board.close()

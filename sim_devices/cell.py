@@ -1,0 +1,184 @@
+"""An emulated cell: the KUKA controller and the gratings on their real device paths.
+
+The controller (sim_devices.robot_rsi) talks RSI over UDP; each grating joint gets a
+readhead that follows the controller's axis plant (plus an output-side offset: what the
+motor side does not see) and an emulated adapter on the path chosen for it: E201 over a pty
+or TCP, CiA 406 or raw BiSS through the CAN hub, or Modbus TCP. `encoders` lists the
+`[[encoders]]` entries that read them, and `cell_toml()` writes a whole cell file for a
+gateway to run against it.
+"""
+
+from __future__ import annotations
+
+import re
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from gateway.ethernet_config import load_ethernet_config
+from gateway.rsi import CorrectionMode
+from sim_devices.biss_can import BissCanEmulator
+from sim_devices.canhub import CanHub
+from sim_devices.cia406 import Cia406Emulator
+from sim_devices.e201 import E201Device, E201Emulator
+from sim_devices.modbus import ModbusEmulator
+from sim_devices.readhead import Readhead, ReadheadParams
+from sim_devices.robot_rsi import EmulatedRobotController, ProgramExecutor, RobotRsiSettings
+
+PATHS = ("e201-pty", "e201-tcp", "cia406", "biss-can", "modbus")
+RADIUS_MM = (450.0, 400.0, 350.0, 150.0, 120.0, 100.0)  # the budget's nominal arc radii
+_BITS = {"e201-pty": 26, "e201-tcp": 26, "cia406": 32, "biss-can": 26, "modbus": 36}
+ZERO_COUNTS = 1 << 24  # reading at joint angle 0: mid-range on every width used here
+DEFAULT_ETHERNET_CONFIG = Path(__file__).resolve().parent.parent / "deploy" / "krl" / "RSI_EthernetConfig.xml"
+
+
+@dataclass
+class CellSpec:
+    gateway_port: int
+    ethernet_config: str | Path = DEFAULT_ETHERNET_CONFIG
+    cycle_ms: int = 4
+    lockstep: bool = False
+    paths: Mapping[int, str] = field(default_factory=lambda: {1: "e201-pty", 2: "cia406", 3: "modbus"})
+    output_offset_deg: Sequence[float] = (0.02, -0.015, 0.01, 0.0, 0.0, 0.0)
+    start_deg: Sequence[float] = (0.0, -90.0, 90.0, 0.0, 0.0, 0.0)
+    program: ProgramExecutor | None = None
+    timeout_count: int = 100
+    noise_counts: float = 0.0
+    mode: CorrectionMode = CorrectionMode.ABSOLUTE
+    angle_source_factory: Callable[[int, EmulatedRobotController], Callable[[], float]] | None = None
+
+
+class EmulatedCell:
+    """Start with `start()`; `controller` is the RSI client; `close()` releases everything."""
+
+    def __init__(self, spec: CellSpec) -> None:
+        for joint, path in spec.paths.items():
+            if path not in PATHS or not 1 <= joint <= 6:
+                raise ValueError(f"paths[{joint}] = {path!r}: expected a joint 1..6 and one of {', '.join(PATHS)}")
+        self.spec = spec
+        self.controller: EmulatedRobotController | None = None
+        self.readheads: dict[int, Readhead] = {}
+        self.encoders: list[dict[str, Any]] = []
+        self._devices: list[Any] = []
+        self._hub: CanHub | None = None
+        self._tmp = tempfile.TemporaryDirectory(prefix="hilgw-cell-")
+
+    def start(self) -> EmulatedCell:
+        try:
+            self._start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _start(self) -> None:
+        spec = self.spec
+        self.ethernet_config_path = self._local_ethernet_config()
+        ethernet = load_ethernet_config(self.ethernet_config_path)
+        settings = RobotRsiSettings(gateway_host="127.0.0.1", gateway_port=spec.gateway_port,
+                                    cycle_s=spec.cycle_ms / 1000.0, lockstep=spec.lockstep,
+                                    timeout_count=spec.timeout_count, correction_mode=spec.mode,
+                                    start_axes_deg=tuple(spec.start_deg))
+        self.controller = EmulatedRobotController(ethernet, settings, program=spec.program)
+        for joint, path in sorted(spec.paths.items()):
+            source = (spec.angle_source_factory(joint, self.controller) if spec.angle_source_factory
+                      else self._output_angle(joint))
+            params = ReadheadParams(radius_mm=RADIUS_MM[joint - 1], position_bits=_BITS[path],
+                                    zero_counts=ZERO_COUNTS, noise_counts=spec.noise_counts, seed=joint)
+            readhead = Readhead(params, source)
+            self.readheads[joint] = readhead
+            self.encoders.append(self._device(joint, path, readhead))
+
+    def _local_ethernet_config(self) -> Path:
+        """The robot's Ethernet config with this machine's gateway address and port in it.
+
+        Both the emulated controller and the gateway read this copy, as both ends of a real
+        cell read the one file.
+        """
+        text = Path(self.spec.ethernet_config).read_text()
+        text = re.sub(r"<IP_NUMBER>[^<]*</IP_NUMBER>", "<IP_NUMBER>127.0.0.1</IP_NUMBER>", text, count=1)
+        text = re.sub(r"<PORT>[^<]*</PORT>", f"<PORT>{self.spec.gateway_port}</PORT>", text, count=1)
+        path = Path(self._tmp.name) / "RSI_EthernetConfig.xml"
+        path.write_text(text)
+        return path
+
+    def _output_angle(self, joint: int) -> Callable[[], float]:
+        controller = self.controller
+        offset = float(self.spec.output_offset_deg[joint - 1])
+        index = joint - 1
+        return lambda: float(controller.plant.actual_deg[index]) + offset  # type: ignore[union-attr]
+
+    def _hub_address(self) -> str:
+        if self._hub is None:
+            self._hub = CanHub().start()
+        return self._hub.address
+
+    def _device(self, joint: int, path: str, readhead: Readhead) -> dict[str, Any]:
+        p = readhead.params
+        entry: dict[str, Any] = {"joint": joint, "radius_mm": p.radius_mm, "resolution_nm": p.resolution_nm,
+                                 "zero_counts": p.zero_counts, "name": f"J{joint} {path}"}
+        if path in ("e201-pty", "e201-tcp"):
+            link = str(Path(self._tmp.name) / f"ttyE201-a{joint}") if path == "e201-pty" else None
+            device = E201Emulator(E201Device(readhead, seed=joint), pty_link=link,
+                                  tcp=("127.0.0.1", 0) if path == "e201-tcp" else None).start()
+            entry.update(type="e201", url=device.address, position_bits=p.position_bits)
+        elif path == "cia406":
+            channel = self._hub_address()
+            node_id = 10 + joint
+            device = Cia406Emulator(readhead, node_id=node_id, interface="slcan", channel=channel).start()
+            entry.update(type="cia406", interface="slcan", channel=channel, node_id=node_id, sync_period_ms=1.0)
+        elif path == "biss-can":
+            channel = self._hub_address()
+            can_id = 0x1A0 + joint
+            device = BissCanEmulator(readhead, can_id=can_id, interface="slcan", channel=channel).start()
+            entry.update(type="biss-can", interface="slcan", channel=channel, can_id=can_id,
+                         position_bits=p.position_bits)
+        else:
+            device = ModbusEmulator(readhead, tcp=("127.0.0.1", 0)).start()
+            entry.update(type="modbus", url=device.url, position_bits=p.position_bits, poll_ms=2.0)
+        self._devices.append(device)
+        return entry
+
+    def cell_toml(self, *, trace_dir: str | Path, mode: str = "feedback", model: str = "", calibration: str = "",
+                  extra: str = "") -> str:
+        """A cell file for a gateway on this machine running against this cell."""
+        spec = self.spec
+        lines = ["[rsi]", f'ethernet_config = "{self.ethernet_config_path}"', 'listen = "127.0.0.1"',
+                 f"port = {spec.gateway_port}", 'robot_ip = "127.0.0.1"', f'mode = "{spec.mode.value}"',
+                 f"cycle_ms = {spec.cycle_ms}", f"timeout_packets = {spec.timeout_count}", "",
+                 "[control]", f'mode = "{mode}"', f'model = "{model}"', f'calibration = "{calibration}"', "",
+                 "[trace]", f'dir = "{Path(trace_dir).resolve()}"', "", "[rt]", "gc_freeze = true", ""]
+        for entry in self.encoders:
+            lines.append("[[encoders]]")
+            for key, value in entry.items():
+                lines.append(f"{key} = {_toml_value(value)}")
+            lines.append("")
+        return "\n".join(lines) + extra
+
+    def close(self) -> None:
+        if self.controller is not None:
+            self.controller.close()
+        for device in self._devices:
+            device.close()
+        self._devices.clear()
+        if self._hub is not None:
+            self._hub.close()
+            self._hub = None
+        self._tmp.cleanup()
+
+    def __enter__(self) -> EmulatedCell:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        return repr(value.item() if hasattr(value, "item") else value)
+    return '"' + str(value).replace("\\", "\\\\").replace('"', '\\"') + '"'
