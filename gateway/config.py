@@ -15,7 +15,7 @@ from typing import Any, Mapping
 from drivers.options import ConfigError, Option, in_range, non_negative, parse_options, positive
 from drivers.registry import validate_encoder
 
-SECTIONS = ("rsi", "limits", "encoders", "control", "trace", "rt")
+SECTIONS = ("rsi", "limits", "encoders", "control", "trace", "rt", "status", "metrics")
 
 
 def _ipv4_or_host(value: str) -> str | None:
@@ -76,6 +76,23 @@ RT_OPTIONS: dict[str, Option] = {
     "mlockall": Option(bool, False, "lock the loop's memory"),
     "gc_freeze": Option(bool, True, "collect and freeze the heap after start-up"),
     "timer_slack_ns": Option(int, 1, "PR_SET_TIMERSLACK for the loop", check=non_negative),
+}
+
+STATUS_OPTIONS: dict[str, Option] = {
+    "enabled": Option(bool, False, "run the Modbus TCP status server for the cell PLC"),
+    "listen": Option(str, "127.0.0.1", "address to bind on: the management NIC's, never the robot NIC's",
+                     check=_ipv4_or_host),
+    "port": Option(int, 502, "Modbus TCP port", check=in_range(1, 65535)),
+    "device_id": Option(int, 1, "Modbus device (unit) id the server answers", check=in_range(1, 247)),
+    "allow_commands": Option(bool, False, "let the PLC arm/disarm/reset through coils (else writes are refused)"),
+    "poll_ms": Option(float, 50.0, "how often the status block is copied into the registers",
+                      check=in_range(5.0, 1000.0)),
+}
+
+METRICS_OPTIONS: dict[str, Option] = {
+    "enabled": Option(bool, False, "run the Prometheus exporter"),
+    "listen": Option(str, "127.0.0.1", "address to bind on: the management NIC's", check=_ipv4_or_host),
+    "port": Option(int, 9810, "HTTP port of /metrics", check=in_range(1, 65535)),
 }
 
 
@@ -168,6 +185,27 @@ class RtConfig:
 
 
 @dataclass(frozen=True)
+class StatusConfig:
+    """[status]: the Modbus TCP status server for the cell PLC (gateway/plc_status.py)."""
+
+    enabled: bool = False
+    listen: str = "127.0.0.1"
+    port: int = 502
+    device_id: int = 1
+    allow_commands: bool = False
+    poll_ms: float = 50.0
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """[metrics]: the Prometheus exporter (gateway/metrics.py)."""
+
+    enabled: bool = False
+    listen: str = "127.0.0.1"
+    port: int = 9810
+
+
+@dataclass(frozen=True)
 class CellConfig:
     rsi: RsiConfig
     limits: LimitsConfig
@@ -178,6 +216,8 @@ class CellConfig:
     source: Path | None = None
     sha256: str = ""
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False)
+    status: StatusConfig = field(default_factory=StatusConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
 
     def resolve(self, relative: str) -> Path:
         """A path from the file, taken relative to the file's own directory."""
@@ -227,7 +267,12 @@ def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256
         encoders.append(EncoderConfig(joint=joint, type=values["type"], options=values))
 
     _check_limits(limits)
-    return CellConfig(rsi, limits, tuple(encoders), control, trace, rt, source, sha256, dict(document))
+    status = StatusConfig(**_section(document, "status", STATUS_OPTIONS))
+    metrics = MetricsConfig(**_section(document, "metrics", METRICS_OPTIONS))
+    if status.enabled and metrics.enabled and status.port == metrics.port and status.listen == metrics.listen:
+        raise ConfigError("metrics.port", metrics.port, f"a port other than status.port ({status.port})")
+    return CellConfig(rsi, limits, tuple(encoders), control, trace, rt, source, sha256, dict(document),
+                      status=status, metrics=metrics)
 
 
 def _check_limits(limits: LimitsConfig) -> None:

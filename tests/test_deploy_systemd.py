@@ -47,8 +47,8 @@ def test_main_unit_has_the_required_settings():
     assert service["WatchdogSec"] == ["2s"]
     assert service["LimitMEMLOCK"] == ["infinity"]
     assert int(service["LimitRTPRIO"][0]) >= 80  # the example cell asks for priority 80
-    assert set(service["AmbientCapabilities"][0].split()) == {"CAP_SYS_NICE", "CAP_IPC_LOCK"}
-    assert set(service["CapabilityBoundingSet"][0].split()) == {"CAP_SYS_NICE", "CAP_IPC_LOCK"}
+    assert set(service["AmbientCapabilities"][0].split()) == {"CAP_SYS_NICE", "CAP_IPC_LOCK", "CAP_NET_BIND_SERVICE"}
+    assert set(service["CapabilityBoundingSet"][0].split()) == {"CAP_SYS_NICE", "CAP_IPC_LOCK", "CAP_NET_BIND_SERVICE"}
     assert service["RestrictRealtime"] == ["no"]
     assert service["ProtectSystem"] == ["strict"]
     assert service["ReadWritePaths"] == ["/var/lib/hil-gateway"]
