@@ -1,0 +1,247 @@
+#!/bin/sh
+# Install (or uninstall) hil-gateway on an industrial PC, or relocated into a directory for tests.
+# Run with --help for the options. Safe to run again: every step checks what is already there.
+set -eu
+
+PROG=$(basename "$0")
+REPO=$(cd "$(dirname "$0")/.." && pwd)
+
+usage() {
+    cat <<EOF
+usage: $PROG [options]            install or update
+       $PROG --uninstall [--purge] [options]
+
+Installs hil-gateway from this source tree ($REPO):
+  PREFIX/venv                    a virtualenv with the pinned requirements.lock and the package
+  PREFIX/bin/hilgw               -> PREFIX/venv/bin/hilgw
+  PREFIX/share/deploy            robot-side files, example cell file, README (register maps)
+  ROOT/etc/hil-gateway/          cell.toml (never overwritten), RSI_EthernetConfig.xml,
+                                 calibration/, models/
+  ROOT/var/lib/hil-gateway/      traces/ (the only directory the service writes)
+  ROOT/etc/systemd/system/       hil-gateway.service, hil-gateway-can0.service,
+                                 hil-gateway-vcan0.service
+  ROOT/etc/udev/rules.d/         99-hil-gateway.rules
+  ROOT/etc/nftables.d/           hil-gateway.nft (not loaded: edit its variables first)
+and, for a system install only, the system user 'hilgw' (groups dialout), then reloads
+systemd and udev. Nothing is enabled or started: that is a commissioning step.
+
+options:
+  --prefix DIR     install directory (default /opt/hil-gateway). Given without --root, the
+                   system files go under DIR too and no user is created (test installs).
+  --root DIR       put every system path under DIR (e.g. a staging tree); implies --no-system
+  --no-system      do not create the user, chown, or reload systemd/udev
+  --python PY      interpreter for the venv (default: python3; needs >= 3.11)
+  --user NAME      service user name (default hilgw)
+  --no-compile     do not byte-compile the venv (3x faster; for throwaway test installs:
+                   the service's read-only prefix then compiles on every start)
+  --uninstall      remove the prefix, units, udev rules and nftables snippet; keeps
+                   /etc/hil-gateway and /var/lib/hil-gateway (traces) unless --purge
+  --purge          with --uninstall: also remove config, traces and the system user
+  -h, --help       this text
+
+examples:
+  sudo deploy/install.sh                       the real thing, into /opt/hil-gateway
+  deploy/install.sh --prefix /tmp/hgw          a self-contained test install
+  sudo deploy/install.sh --uninstall
+EOF
+}
+
+PREFIX=/opt/hil-gateway
+PREFIX_GIVEN=0
+ROOT=""
+SYSTEM=1
+PYTHON=python3
+SERVICE_USER=hilgw
+ACTION=install
+PURGE=0
+COMPILE=--compile
+
+die() { echo "$PROG: $*" >&2; exit 2; }
+say() { echo "$PROG: $*"; }
+
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --prefix) [ $# -ge 2 ] || die "--prefix needs a directory"; PREFIX=$2; PREFIX_GIVEN=1; shift 2 ;;
+        --prefix=*) PREFIX=${1#*=}; PREFIX_GIVEN=1; shift ;;
+        --root) [ $# -ge 2 ] || die "--root needs a directory"; ROOT=$2; shift 2 ;;
+        --root=*) ROOT=${1#*=}; shift ;;
+        --no-system) SYSTEM=0; shift ;;
+        --python) [ $# -ge 2 ] || die "--python needs an interpreter"; PYTHON=$2; shift 2 ;;
+        --user) [ $# -ge 2 ] || die "--user needs a name"; SERVICE_USER=$2; shift 2 ;;
+        --no-compile) COMPILE=--no-compile; shift ;;
+        --uninstall) ACTION=uninstall; shift ;;
+        --purge) PURGE=1; shift ;;
+        -h|--help) usage; exit 0 ;;
+        *) die "unknown option '$1' (see --help)" ;;
+    esac
+done
+
+case "$PREFIX" in /*) ;; *) PREFIX=$(pwd)/$PREFIX ;; esac
+PREFIX=${PREFIX%/}
+if [ -n "$ROOT" ]; then
+    case "$ROOT" in /*) ;; *) ROOT=$(pwd)/$ROOT ;; esac
+    ROOT=${ROOT%/}
+    SYSTEM=0
+    # Under a staging root the prefix lives inside it too, unless given explicitly.
+    [ "$PREFIX_GIVEN" = 1 ] || PREFIX=$ROOT/opt/hil-gateway
+elif [ "$PREFIX_GIVEN" = 1 ] && [ "$PREFIX" != /opt/hil-gateway ]; then
+    ROOT=$PREFIX
+    SYSTEM=0
+fi
+if [ "$SYSTEM" = 1 ] && [ "$(id -u)" != 0 ]; then
+    say "not root: skipping the system user, ownership and systemd/udev reloads"
+    SYSTEM=0
+fi
+[ "$PURGE" = 0 ] || [ "$ACTION" = uninstall ] || die "--purge only goes with --uninstall"
+
+ETC_DIR=$ROOT/etc/hil-gateway
+STATE_DIR=$ROOT/var/lib/hil-gateway
+UNIT_DIR=$ROOT/etc/systemd/system
+UDEV_DIR=$ROOT/etc/udev/rules.d
+NFT_DIR=$ROOT/etc/nftables.d
+UNITS="hil-gateway.service hil-gateway-can0.service hil-gateway-vcan0.service"
+
+# ---- uninstall -----------------------------------------------------------------------------
+if [ "$ACTION" = uninstall ]; then
+    if [ "$SYSTEM" = 1 ] && command -v systemctl >/dev/null 2>&1; then
+        for unit in $UNITS; do
+            systemctl disable --now "$unit" >/dev/null 2>&1 || true
+        done
+    fi
+    for unit in $UNITS; do rm -f "$UNIT_DIR/$unit"; done
+    rm -f "$UDEV_DIR/99-hil-gateway.rules" "$NFT_DIR/hil-gateway.nft"
+    if [ "$PURGE" = 1 ]; then
+        rm -rf "$ETC_DIR" "$STATE_DIR"
+        say "removed $ETC_DIR and $STATE_DIR (--purge)"
+    else
+        [ -d "$ETC_DIR" ] && say "kept $ETC_DIR (config) and $STATE_DIR (traces); --purge removes them"
+    fi
+    # Remove only what this script creates in the prefix, then the prefix if it is empty.
+    rm -rf "$PREFIX/venv" "$PREFIX/share/deploy" "$PREFIX/bin/hilgw" "$PREFIX/.install-stamp"
+    if [ -n "$ROOT" ]; then
+        for dir in "$UNIT_DIR" "$UDEV_DIR" "$NFT_DIR" "$ROOT/etc/systemd" "$ROOT/etc/udev" \
+                   "$ROOT/var/lib" "$ROOT/var" "$ROOT/etc"; do
+            rmdir "$dir" 2>/dev/null || true
+        done
+    fi
+    for dir in "$PREFIX/share" "$PREFIX/bin" "$PREFIX"; do
+        rmdir "$dir" 2>/dev/null || true
+    done
+    if [ "$SYSTEM" = 1 ]; then
+        command -v systemctl >/dev/null 2>&1 && systemctl daemon-reload || true
+        command -v udevadm >/dev/null 2>&1 && udevadm control --reload || true
+        if [ "$PURGE" = 1 ] && id "$SERVICE_USER" >/dev/null 2>&1; then
+            userdel "$SERVICE_USER" && say "removed user $SERVICE_USER"
+        fi
+    fi
+    say "uninstalled from $PREFIX"
+    exit 0
+fi
+
+# ---- install -------------------------------------------------------------------------------
+[ -f "$REPO/requirements.lock" ] && [ -f "$REPO/pyproject.toml" ] || die "$REPO is not a hil-gateway source tree"
+"$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null \
+    || die "$PYTHON is missing or older than Python 3.11 (use --python)"
+
+say "installing into $PREFIX${ROOT:+ (system files under $ROOT)}"
+mkdir -p "$PREFIX/bin" "$PREFIX/share"
+
+# 1. The venv: created once; packages re-installed only when the lock or the source changed.
+if [ ! -x "$PREFIX/venv/bin/python" ]; then
+    "$PYTHON" -m venv "$PREFIX/venv"
+fi
+VPY=$PREFIX/venv/bin/python
+PIP="$VPY -m pip --disable-pip-version-check --no-input --quiet"
+INSTALL="install $COMPILE"
+SOURCE_HASH=$( (cd "$REPO" && cat requirements.lock pyproject.toml &&
+                find gateway drivers control sim_devices -name '*.py' -o -name '*.toml' -o -name '*.xml' -o -name '*.eds' \
+                    2>/dev/null | LC_ALL=C sort | xargs cat) | sha256sum | cut -d' ' -f1)
+if [ "$(cat "$PREFIX/.install-stamp" 2>/dev/null || true)" = "$SOURCE_HASH" ] && [ -x "$PREFIX/venv/bin/hilgw" ]; then
+    say "venv up to date (lock and source unchanged)"
+else
+    $PIP $INSTALL -r "$REPO/requirements.lock"
+    # Build from a copy so the source tree gets no build/ or egg-info litter.
+    STAGE=$(mktemp -d)
+    trap 'rm -rf "$STAGE"' EXIT
+    (cd "$REPO" && tar -cf - --exclude='__pycache__' pyproject.toml README.md \
+        $(for d in gateway drivers control sim_devices; do [ -d "$d" ] && echo "$d"; done)) | (cd "$STAGE" && tar -xf -)
+    $PIP $INSTALL --no-deps --no-build-isolation --force-reinstall "$STAGE"
+    echo "$SOURCE_HASH" > "$PREFIX/.install-stamp"
+fi
+ln -sfn "$PREFIX/venv/bin/hilgw" "$PREFIX/bin/hilgw"
+
+# 2. Reference files (robot-side files, examples, docs) beside the venv.
+rm -rf "$PREFIX/share/deploy"
+mkdir -p "$PREFIX/share/deploy"
+(cd "$REPO/deploy" && tar -cf - --exclude='__pycache__' .) | (cd "$PREFIX/share/deploy" && tar -xf -)
+
+# 3. The system user (system installs only).
+if [ "$SYSTEM" = 1 ]; then
+    if id "$SERVICE_USER" >/dev/null 2>&1; then
+        say "user $SERVICE_USER exists"
+    else
+        useradd --system --home-dir /var/lib/hil-gateway --no-create-home --shell /usr/sbin/nologin \
+                --comment "hil-gateway service" "$SERVICE_USER"
+        say "created system user $SERVICE_USER"
+    fi
+    getent group dialout >/dev/null 2>&1 && usermod -a -G dialout "$SERVICE_USER"
+else
+    say "skipping the system user ($SERVICE_USER): relocated or unprivileged install"
+fi
+
+# 4. Config and state directories. The cell file is the commissioning engineer's: never
+#    overwritten (a newer example goes beside it as cell.toml.example).
+mkdir -p "$ETC_DIR/calibration" "$ETC_DIR/models" "$STATE_DIR/traces"
+install -m 0644 "$REPO/deploy/examples/cell.toml" "$ETC_DIR/cell.toml.example"
+if [ -f "$REPO/deploy/krl/RSI_EthernetConfig.xml" ] && [ ! -f "$ETC_DIR/RSI_EthernetConfig.xml" ]; then
+    install -m 0644 "$REPO/deploy/krl/RSI_EthernetConfig.xml" "$ETC_DIR/RSI_EthernetConfig.xml"
+fi
+if [ -f "$ETC_DIR/cell.toml" ]; then
+    say "kept existing $ETC_DIR/cell.toml"
+else
+    # The example points at the robot-side XML in the source tree and at /var/lib for traces;
+    # in the installed layout both live elsewhere.
+    sed -e 's|^ethernet_config = .*|ethernet_config = "RSI_EthernetConfig.xml"|' \
+        -e "s|^dir = \"/var/lib/hil-gateway/traces\"|dir = \"$STATE_DIR/traces\"|" \
+        "$REPO/deploy/examples/cell.toml" > "$ETC_DIR/cell.toml"
+    chmod 0640 "$ETC_DIR/cell.toml"
+    say "wrote $ETC_DIR/cell.toml from the example: edit it for the cell"
+fi
+
+# 5. systemd units, udev rules, nftables snippet, with this install's paths.
+mkdir -p "$UNIT_DIR" "$UDEV_DIR" "$NFT_DIR"
+for unit in $UNITS; do
+    sed -e "s|/opt/hil-gateway|$PREFIX|g" \
+        -e "s|/etc/hil-gateway|$ETC_DIR|g" \
+        -e "s|/var/lib/hil-gateway|$STATE_DIR|g" \
+        -e "s|^User=hilgw|User=$SERVICE_USER|; s|^Group=hilgw|Group=$SERVICE_USER|" \
+        "$REPO/deploy/systemd/$unit" > "$UNIT_DIR/$unit.tmp"
+    chmod 0644 "$UNIT_DIR/$unit.tmp"
+    mv "$UNIT_DIR/$unit.tmp" "$UNIT_DIR/$unit"
+done
+sed -e "s|GROUP=\"hilgw\"|GROUP=\"$SERVICE_USER\"|g" "$REPO/deploy/udev/99-hil-gateway.rules" > "$UDEV_DIR/99-hil-gateway.rules"
+chmod 0644 "$UDEV_DIR/99-hil-gateway.rules"
+if [ -f "$NFT_DIR/hil-gateway.nft" ] && ! cmp -s "$REPO/deploy/nftables/hil-gateway.nft" "$NFT_DIR/hil-gateway.nft"; then
+    # Edited for the cell already: keep it, put the new version beside it.
+    install -m 0644 "$REPO/deploy/nftables/hil-gateway.nft" "$NFT_DIR/hil-gateway.nft.new"
+    say "kept the edited $NFT_DIR/hil-gateway.nft (new version: hil-gateway.nft.new)"
+else
+    install -m 0644 "$REPO/deploy/nftables/hil-gateway.nft" "$NFT_DIR/hil-gateway.nft"
+fi
+
+# 6. Ownership and reloads (system installs only).
+if [ "$SYSTEM" = 1 ]; then
+    chown -R root:"$SERVICE_USER" "$ETC_DIR"
+    chmod 0750 "$ETC_DIR"
+    chown -R "$SERVICE_USER":"$SERVICE_USER" "$STATE_DIR"
+    chmod 0750 "$STATE_DIR"
+    if command -v systemctl >/dev/null 2>&1 && [ -d /run/systemd/system ]; then
+        systemctl daemon-reload
+    fi
+    command -v udevadm >/dev/null 2>&1 && udevadm control --reload || true
+fi
+
+say "done. Next: edit $ETC_DIR/cell.toml, then run $PREFIX/bin/hilgw check --config $ETC_DIR/cell.toml"
+if [ "$SYSTEM" = 1 ]; then
+    say "enable when commissioned: systemctl enable --now hil-gateway.service"
+fi

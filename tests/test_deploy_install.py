@@ -1,0 +1,106 @@
+"""deploy/install.sh: a relocated install into a temporary prefix, re-run, and uninstall."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+INSTALL = REPO / "deploy" / "install.sh"
+
+
+def _run(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run(["sh", str(INSTALL), *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_help_and_bad_options_are_fast():
+    result = _run("--help", timeout=30)
+    assert result.returncode == 0 and "--uninstall" in result.stdout and "--prefix" in result.stdout
+    result = _run("--frobnicate", timeout=30)
+    assert result.returncode == 2 and "--frobnicate" in result.stderr
+
+
+def test_too_old_or_missing_python_is_refused(tmp_path):
+    result = _run("--prefix", str(tmp_path / "p"), "--python", str(tmp_path / "no-such-python"), timeout=30)
+    assert result.returncode == 2 and "no-such-python" in result.stderr
+    assert not (tmp_path / "p" / "venv").exists()
+
+
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory):
+    prefix = tmp_path_factory.mktemp("install") / "hil-gateway"
+    result = _run("--prefix", str(prefix), "--no-compile")
+    assert result.returncode == 0, result.stdout + result.stderr
+    return prefix, result
+
+
+@pytest.mark.slow
+def test_installed_hilgw_runs(installed):
+    prefix, first = installed
+    assert "skipping the system user" in first.stdout
+    result = subprocess.run([str(prefix / "bin" / "hilgw"), "--help"], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and result.stdout.startswith("usage: hilgw")
+    # The installed package is a real copy, not the source tree.
+    where = subprocess.run([str(prefix / "venv" / "bin" / "python"), "-c", "import gateway; print(gateway.__file__)"],
+                           capture_output=True, text=True, timeout=60, cwd=prefix)
+    assert where.stdout.strip().startswith(str(prefix / "venv"))
+
+
+@pytest.mark.slow
+def test_installed_layout_and_config(installed):
+    prefix, _ = installed
+    etc = prefix / "etc" / "hil-gateway"
+    for directory in (etc / "calibration", etc / "models", prefix / "var" / "lib" / "hil-gateway" / "traces"):
+        assert directory.is_dir(), directory
+    for path in ("etc/systemd/system/hil-gateway.service", "etc/systemd/system/hil-gateway-can0.service",
+                 "etc/udev/rules.d/99-hil-gateway.rules", "etc/nftables.d/hil-gateway.nft",
+                 "share/deploy/krl/RSI_EthernetConfig.xml"):
+        assert (prefix / path).is_file(), path
+    unit = (prefix / "etc/systemd/system/hil-gateway.service").read_text()
+    assert f"ExecStart={prefix}/venv/bin/hilgw run --config {etc}/cell.toml" in unit
+    assert "/opt/hil-gateway" not in unit
+    # The installed cell file validates where it lies (Ethernet config next to it).
+    result = subprocess.run([str(prefix / "bin" / "hilgw"), "config", "check", str(etc / "cell.toml")],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert f'dir = "{prefix}/var/lib/hil-gateway/traces"' in (etc / "cell.toml").read_text()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+def test_installed_unit_verifies_with_its_real_exec_start(installed):
+    prefix, _ = installed
+    unit = prefix / "etc/systemd/system/hil-gateway.service"
+    result = subprocess.run(["systemd-analyze", "verify", "--man=no", str(unit)], capture_output=True,
+                            text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert [line for line in result.stderr.splitlines() if "hil-gateway.service" in line] == []
+
+
+@pytest.mark.slow
+def test_rerun_is_idempotent_and_keeps_the_cell_file(installed):
+    prefix, _ = installed
+    cell = prefix / "etc" / "hil-gateway" / "cell.toml"
+    cell.write_text(cell.read_text() + "\n# edited for the cell\n")
+    result = _run("--prefix", str(prefix), "--no-compile", timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "venv up to date" in result.stdout and "kept existing" in result.stdout
+    assert cell.read_text().endswith("# edited for the cell\n")
+
+
+@pytest.mark.slow
+def test_uninstall_keeps_config_unless_purged(installed):
+    prefix, _ = installed
+    result = _run("--uninstall", "--prefix", str(prefix), timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert not (prefix / "venv").exists() and not (prefix / "bin").exists()
+    assert not (prefix / "etc/systemd/system/hil-gateway.service").exists()
+    assert not (prefix / "etc/udev/rules.d/99-hil-gateway.rules").exists()
+    assert (prefix / "etc/hil-gateway/cell.toml").is_file()
+    assert (prefix / "var/lib/hil-gateway/traces").is_dir()
+    result = _run("--uninstall", "--purge", "--prefix", str(prefix), timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert not prefix.exists()
