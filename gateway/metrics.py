@@ -34,6 +34,7 @@ from prometheus_client.registry import Collector
 from gateway.config import MetricsConfig
 from gateway.states import GatewayState
 from gateway.status_block import COUNTER_NAMES, SERVICE_BUCKETS_US, LoopStatus, StatusBlock
+from gateway.status_reader import attach_status_block
 
 #: RSI datagram outcomes: hilgw_rsi_packets_total{result=...} <- status block counter.
 PACKET_RESULTS = {"replied": "replies", "rejected": "rejected", "wrong_source": "wrong_source",
@@ -165,7 +166,7 @@ def make_registry(block: StatusBlock, joints: Iterable[int] = range(1, 7)) -> Co
 def serve(block_name: str, config: MetricsConfig, joints: Iterable[int] = range(1, 7),
           stop: threading.Event | None = None) -> None:
     """Serve /metrics on config.listen:config.port until `stop` is set (or SIGTERM/SIGINT)."""
-    block = StatusBlock.attach(block_name)
+    block = attach_status_block(block_name)
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):

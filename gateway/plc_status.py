@@ -30,6 +30,7 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 from gateway.config import StatusConfig
 from gateway.states import GatewayState
 from gateway.status_block import COUNTER_NAMES, Command, LoopStatus, StatusBlock
+from gateway.status_reader import attach_status_block
 
 MAP_VERSION = 1
 
@@ -252,7 +253,7 @@ class PlcStatusServer:
 
 async def serve(block_name: str, config: StatusConfig, ready: "asyncio.Event | None" = None) -> None:
     """Run the server until cancelled or SIGTERM/SIGINT."""
-    block = StatusBlock.attach(block_name)
+    block = attach_status_block(block_name)
     server = PlcStatusServer(block, config)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
