@@ -127,6 +127,9 @@ if [ "$ACTION" = uninstall ]; then
     for dir in "$PREFIX/share" "$PREFIX/bin" "$PREFIX"; do
         rmdir "$dir" 2>/dev/null || true
     done
+    if [ -n "$ROOT" ]; then
+        rmdir "$ROOT/opt" "$ROOT" 2>/dev/null || true
+    fi
     if [ "$SYSTEM" = 1 ]; then
         command -v systemctl >/dev/null 2>&1 && systemctl daemon-reload || true
         command -v udevadm >/dev/null 2>&1 && udevadm control --reload || true
