@@ -132,3 +132,42 @@ def test_missing_status_block_is_reported(tmp_path):
         result = subprocess.run([sys.executable, "-m", module, "--config", str(cell), "--status-block",
                                  "hilgw-no-such-block"], capture_output=True, text=True, timeout=30)
         assert result.returncode == 1 and "no status block named 'hilgw-no-such-block'" in result.stderr
+
+
+def test_side_processes_from_the_cell_file(tmp_path):
+    from gateway.config import load_config
+    from gateway.side_processes import restart_dead, side_processes
+
+    block = StatusBlock.create()
+    _publish(block, 9, GatewayState.LOST)
+    status_port, metrics_port = _free_port(), _free_port()
+    helpers = side_processes(load_config(_cell(tmp_path, status_port, metrics_port)), block.name)
+    assert [h.name for h in helpers] == ["plc-status", "metrics"]
+    try:
+        for helper in helpers:
+            helper.start()
+        _wait_for_port(status_port, _Alive(helpers[0]))
+        _wait_for_port(metrics_port, _Alive(helpers[1]))
+        with urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5) as response:
+            assert 'hilgw_state{hilgw_state="LOST"} 1.0' in response.read().decode()
+        helpers[1].process.kill()
+        helpers[1].process.join(5)
+        assert restart_dead(helpers) == ["metrics"] and helpers[1].restarts == 1
+        _wait_for_port(metrics_port, _Alive(helpers[1]))
+    finally:
+        codes = [helper.stop() for helper in helpers]
+        block.close()
+    assert codes == [0, 0]  # SIGTERM is an orderly stop for both
+
+
+class _Alive:
+    """Adapts a SideProcess to the poll() interface _wait_for_port expects."""
+
+    def __init__(self, helper):
+        self.helper = helper
+
+    def poll(self):
+        return None if self.helper.alive() else self.helper.process.exitcode
+
+    def communicate(self):
+        return "", f"{self.helper.name} exited with {self.helper.process.exitcode}"
