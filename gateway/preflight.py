@@ -493,6 +493,39 @@ def check_trace_space(config: CellConfig, disk_usage: Callable[[str], tuple[int,
     return CheckResult(name, Level.PASS, shown)
 
 
+# ---- the installed service ------------------------------------------------------------------
+
+def _unit_values(text: str) -> dict[str, str]:
+    values = {}
+    for line in text.splitlines():
+        line = line.strip()
+        if line and line[0] not in "#;[" and "=" in line:
+            key, _, value = line.partition("=")
+            values[key.strip()] = value.strip()
+    return values
+
+
+def check_service_unit(unit_path: Path, rt: RtConfig) -> CheckResult:
+    """The installed unit grants what [rt] asks for (LimitRTPRIO, LimitMEMLOCK)."""
+    name = "service unit limits"
+    text = _read(unit_path)
+    if text is None:
+        return CheckResult(name, Level.WARN, f"{unit_path} not installed", "sudo deploy/install.sh")
+    values = _unit_values(text)
+    problems = []
+    rtprio = values.get("LimitRTPRIO", "0")
+    enough = rtprio == "infinity" or (rtprio.isdigit() and int(rtprio) >= rt.sched_fifo_priority)
+    if rt.sched_fifo_priority and not enough:
+        problems.append(f"LimitRTPRIO={rtprio} < [rt] sched_fifo_priority {rt.sched_fifo_priority}")
+    if rt.mlockall and values.get("LimitMEMLOCK") != "infinity":
+        problems.append(f"LimitMEMLOCK={values.get('LimitMEMLOCK', '(default)')} but [rt] mlockall = true")
+    if problems:
+        return CheckResult(name, Level.WARN, "; ".join(problems),
+                           f"systemctl edit {unit_path.name}: raise the limit (or lower the [rt] setting)")
+    return CheckResult(name, Level.PASS, f"{unit_path}: LimitRTPRIO={rtprio}, "
+                                         f"LimitMEMLOCK={values.get('LimitMEMLOCK', '(default)')}")
+
+
 # ---- running them -------------------------------------------------------------------------
 
 @dataclass
@@ -506,6 +539,7 @@ class Environment:
     runner: CommandRunner = run_command
     disk_usage: Callable[[str], tuple[int, int, int]] = shutil.disk_usage
     probe_sockets: bool = True
+    unit_path: Path = Path("/etc/systemd/system/hil-gateway.service")
 
 
 def run_checks(config: CellConfig | None, env: Environment | None = None) -> list[CheckResult]:
@@ -528,6 +562,7 @@ def run_checks(config: CellConfig | None, env: Environment | None = None) -> lis
         results += check_devices(config, env.paths, env.probe_sockets)
         results.append(check_ethernet_config(config))
         results.append(check_trace_space(config, env.disk_usage))
+        results.append(check_service_unit(env.unit_path, config.rt))
     return results
 
 

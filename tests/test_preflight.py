@@ -231,6 +231,18 @@ def test_trace_space_in_hours(cell):
     assert preflight.check_trace_space(cell, lambda path: (0, 0, 100_000_000)).level is Level.FAIL
 
 
+def test_service_unit_limits(tmp_path, cell):
+    unit = REPO / "deploy" / "systemd" / "hil-gateway.service"
+    result = preflight.check_service_unit(unit, cell.rt)
+    assert result.level is Level.PASS and "LimitRTPRIO=90, LimitMEMLOCK=infinity" in result.detail
+    low = tmp_path / "hil-gateway.service"
+    low.write_text("[Service]\nLimitRTPRIO=50\n")
+    result = preflight.check_service_unit(low, cell.rt)
+    assert result.level is Level.WARN
+    assert result.detail == "LimitRTPRIO=50 < [rt] sched_fifo_priority 80; LimitMEMLOCK=(default) but [rt] mlockall = true"
+    assert preflight.check_service_unit(tmp_path / "absent.service", cell.rt).level is Level.WARN
+
+
 def test_worst_and_table():
     results = [preflight.CheckResult("a", Level.PASS, "ok"), preflight.CheckResult("b", Level.WARN, "meh", "do x")]
     assert preflight.worst(results) is Level.WARN and preflight.worst([]) is Level.PASS
