@@ -64,6 +64,20 @@ class Notifier:
             self._sock = None
 
 
+def watchdog_poll_interval_s(environ: dict[str, str] | None = None) -> float | None:
+    """How often to call WatchdogFeeder.poll(): half of WatchdogSec, None without a watchdog.
+
+    systemd passes WatchdogSec as $WATCHDOG_USEC (and $WATCHDOG_PID = the process it means).
+    Polling at half the period lets one missed heartbeat pass without a restart.
+    """
+    environ = os.environ if environ is None else environ
+    usec = environ.get("WATCHDOG_USEC", "")
+    pid = environ.get("WATCHDOG_PID", "")
+    if not usec.isdigit() or int(usec) == 0 or (pid and pid != str(os.getpid())):
+        return None
+    return int(usec) / 2e6
+
+
 class _HeartbeatSource(Protocol):
     def read(self): ...  # returns an object with `.heartbeat`, or None before the first write
 

@@ -5,7 +5,7 @@ import socket
 
 import pytest
 
-from gateway.sdnotify import Notifier, WatchdogFeeder
+from gateway.sdnotify import Notifier, WatchdogFeeder, watchdog_poll_interval_s
 from gateway.status_block import COUNTER_NAMES, N_BUCKETS, StatusBlock
 
 
@@ -109,3 +109,10 @@ def test_watchdog_fed_only_when_heartbeat_advances(tmp_path, block):
         reader.close()
         notifier.close()
         receiver.close()
+
+
+def test_watchdog_poll_interval_from_systemd_environment():
+    assert watchdog_poll_interval_s({"WATCHDOG_USEC": "2000000"}) == 1.0
+    assert watchdog_poll_interval_s({"WATCHDOG_USEC": "2000000", "WATCHDOG_PID": str(os.getpid())}) == 1.0
+    assert watchdog_poll_interval_s({"WATCHDOG_USEC": "2000000", "WATCHDOG_PID": "1"}) is None  # not for us
+    assert watchdog_poll_interval_s({}) is None and watchdog_poll_interval_s({"WATCHDOG_USEC": "0"}) is None
