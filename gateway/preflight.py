@@ -591,6 +591,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="cell file (e.g. /etc/hil-gateway/cell.toml); without it only the PC")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--no-probe", action="store_true", help="do not connect to socket:// device URLs")
+    parser.add_argument("--unit", default="/etc/systemd/system/hil-gateway.service",
+                        help="the installed service unit to check (default: %(default)s)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -606,7 +608,9 @@ def run(args: argparse.Namespace) -> int:
             results.append(CheckResult("cell file", Level.PASS, f"{args.config} (sha256 {config.sha256[:12]})"))
         except ConfigError as exc:
             results.append(CheckResult("cell file", Level.FAIL, str(exc), "hilgw config check FILE explains it"))
-    results += run_checks(config, Environment(probe_sockets=not getattr(args, "no_probe", False)))
+    env = Environment(probe_sockets=not getattr(args, "no_probe", False),
+                      unit_path=Path(getattr(args, "unit", None) or "/etc/systemd/system/hil-gateway.service"))
+    results += run_checks(config, env)
     if args.json:
         print(json.dumps([{"check": r.name, "result": r.level.name.lower(), "found": r.detail, "fix": r.fix}
                           for r in results], indent=2))

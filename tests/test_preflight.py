@@ -272,14 +272,15 @@ dir = "{tmp_path / 'traces'}"
 segment_mb = 1.0
 """)
     try:
-        status = preflight.main(["--config", str(cell_file)])
+        status = preflight.main(["--config", str(cell_file),
+                                 "--unit", str(REPO / "deploy" / "systemd" / "hil-gateway.service")])
     finally:
         listener.close()
     out = capsys.readouterr().out
     assert status in (0, 1), out
     assert "FAIL" not in out.split("\n", 1)[1]  # the header says nothing; no row failed
     for name in ("kernel preemption", "RT throttling", "RLIMIT_RTPRIO", "robot NIC", "J1 e201 device",
-                 "RSI Ethernet config", "trace disk space"):
+                 "RSI Ethernet config", "trace disk space", "service unit limits"):
         assert name in out
     rows = [line for line in out.splitlines() if line.startswith("WARN")]
     fixes = [line for line in out.splitlines() if line.strip().startswith("fix:")]
