@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 from drivers.registry import open_encoder
+from gateway.procutil import die_with_parent
 from gateway.sample_board import CounterBoard, SampleBoard
 from gateway.stop_flag import StopFlag
 
@@ -24,6 +25,8 @@ def host_main(board_name: str, counters_name: str, encoders: Sequence[Mapping[st
               stop: Any, ready: Any) -> None:
     """Entry point of the host process: build, start, publish until `stop` is set."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the supervisor decides when hosts stop
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    die_with_parent(signal.SIGTERM)
     board = SampleBoard.attach(board_name)
     counters = CounterBoard.attach(counters_name)
     drivers = [open_encoder(options, sink=board.publish, where=f"encoders(joint {options['joint']})")

@@ -15,6 +15,7 @@ from gateway.config import load_config
 from gateway.control_setup import angle_converters, build_compensator
 from gateway.loop import CycleLoop
 from gateway.loop_settings import loop_settings, safety_limits
+from gateway.procutil import die_with_parent
 from gateway.rt import apply_rt
 from gateway.safety import SafetyStage
 from gateway.sample_board import SampleBoard
@@ -32,6 +33,7 @@ def loop_main(config_path: str, board_name: str, status_name: str, ring_name: st
     """Entry point of the loop process (see module docstring)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the supervisor stops us through `stop`
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    die_with_parent(signal.SIGTERM)
     config = load_config(config_path)
     settings = loop_settings(config)
     if port_override is not None:

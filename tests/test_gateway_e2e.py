@@ -1,0 +1,189 @@
+"""The whole gateway (supervisor, driver hosts, trace writer, loop process) against the
+emulated cell: real UDP, real device paths, real processes."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from gateway.rsi import RobBuilder, RobLayout, RsiDataType, parse_sen
+from gateway.states import GatewayState
+from gateway.status_block import Command
+from gateway.supervisor import Gateway
+from gateway.trace_read import read_trace, trace_info
+from sim_devices.cell import CellSpec, EmulatedCell
+from sim_devices.program import PointProgram
+
+HOME = (0.0, -90.0, 90.0, 0.0, 0.0, 0.0)
+POINTS = [(5.0, -80.0, 85.0, 0.0, 10.0, 0.0), (-3.0, -95.0, 100.0, 0.0, 20.0, 0.0)]
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_full_session_armed_with_three_gratings_on_three_paths(tmp_path):
+    """E201 over a pty, CiA 406 through the CAN hub, Modbus over TCP; lockstep RSI."""
+    program = PointProgram(POINTS, HOME, settle_timeout_s=6.0)
+    offsets = (0.02, -0.015, 0.01, 0.0, 0.0, 0.0)
+    spec = CellSpec(gateway_port=free_udp_port(), cycle_ms=12, lockstep=True, program=program,
+                    paths={1: "e201-pty", 2: "cia406", 3: "modbus"}, output_offset_deg=offsets)
+    with EmulatedCell(spec) as cell:
+        (tmp_path / "cell.toml").write_text(cell.cell_toml(trace_dir=tmp_path / "traces", mode="feedback"))
+        gateway = Gateway(str(tmp_path / "cell.toml"), arm=True, log=lambda m: None)
+        gateway.start()
+        try:
+            stats = cell.controller.run_cycles(1200)
+            status = gateway.read_status()
+        finally:
+            gateway.stop()
+    assert stats.cycles == 1200 and stats.late == 0 and stats.faulty == 0 and not stats.stopped
+    assert all(not r.timed_out for r in program.results) and len(program.results) == 2
+    # The gratings see the joints `offsets` away from the motor side; the loop corrects that.
+    correction = cell.controller.total_correction_deg
+    for joint in range(3):
+        assert correction[joint] == pytest.approx(-offsets[joint], abs=0.0006)
+    assert status.state == GatewayState.ARMED and status.counters["replies"] == 1200
+    info = trace_info(tmp_path / "traces")
+    assert info["records"] == 1200 and info["dropped"] == 0 and info["missing_records"] == 0
+    trace = read_trace(tmp_path / "traces")
+    settled = trace["flags"] & 1
+    assert settled.any()
+    assert abs(trace["j1.error_deg"][settled == 1]).max() <= 0.0005
+
+
+class RawRobot:
+    """A hand-driven RSI client for protocol abuse: every datagram is ours to shape."""
+
+    def __init__(self, port: int, bind_ip: str = "127.0.0.1"):
+        self.builder = RobBuilder(RobLayout())
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((bind_ip, 0))
+        self.sock.settimeout(0.3)
+        self.target = ("127.0.0.1", port)
+
+    def datagram(self, ipoc: int) -> bytes:
+        return self.builder.build(ipoc, rist_mm_deg=[1765, 0, 1784, 0, 90, 0], aipos_deg=HOME, aspos_deg=HOME)
+
+    def exchange(self, data: bytes):
+        self.sock.sendto(data, self.target)
+        try:
+            return self.sock.recv(4096)
+        except socket.timeout:
+            return None
+
+    def close(self):
+        self.sock.close()
+
+
+@pytest.fixture
+def bare_gateway(tmp_path):
+    """A gateway without gratings (mode none): only the RSI endpoint matters here."""
+    port = free_udp_port()
+    (tmp_path / "cell.toml").write_text(
+        f'[rsi]\nrobot_ip = "127.0.0.1"\nlisten = "127.0.0.1"\nport = {port}\n\n'
+        f'[control]\nmode = "none"\n\n[trace]\ndir = "{tmp_path / "traces"}"\n')
+    gateway = Gateway(str(tmp_path / "cell.toml"), log=lambda m: None)
+    gateway.start()
+    yield gateway, port
+    gateway.stop()
+
+
+def wait_status(gateway, predicate, timeout_s=3.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        status = gateway.read_status()
+        if status is not None and predicate(status):
+            return status
+        time.sleep(0.02)
+    return gateway.read_status()
+
+
+def test_protocol_abuse_over_udp_never_gets_a_wrong_reply(bare_gateway):
+    gateway, port = bare_gateway
+    robot = RawRobot(port)
+    spoofer = RawRobot(port, bind_ip="127.0.0.2")
+    try:
+        def check(reply, ipoc):
+            sen = parse_sen(reply, "ImFree", expected_ipoc_text=str(ipoc),
+                            text_elements={"Stop": RsiDataType.BOOL, "Settled": RsiDataType.BOOL})
+            assert sen.correction == (0.0,) * 6  # PASSIVE: every answer is a hold
+        for ipoc in range(1000, 1010):
+            check(robot.exchange(robot.datagram(ipoc)), ipoc)
+        assert robot.exchange(robot.datagram(1009)) is None  # duplicate
+        assert robot.exchange(robot.datagram(1005)) is None  # reordered, older
+        check(robot.exchange(robot.datagram(1060)), 1060)  # a burst of 50 lost: answered, counted
+        assert spoofer.exchange(spoofer.datagram(1061)) is None  # another sender
+        for hostile in (b"<?xml version='1.0'?><!DOCTYPE r [<!ENTITY x 'y'>]><Rob><IPOC>1</IPOC></Rob>",
+                        b"<Rob Type='KUKA'><IPOC>1_0</IPOC></Rob>", b"\xff" * 5000,
+                        robot.datagram(1062).replace(b'A1="0.000000"', b'A1="nan"', 1),
+                        robot.datagram(1062).replace(b"<IPOC>", b"<IPOC>-", 1)):
+            assert robot.exchange(hostile) is None
+        check(robot.exchange(robot.datagram(5)), 5)  # controller restart: a new session
+        status = wait_status(gateway, lambda s: s.counters["sessions"] == 2)
+        c = status.counters
+        assert (c["duplicates"], c["reordered"], c["wrong_source"], c["rejected"]) == (1, 1, 1, 5)
+        assert c["gaps"] == 1 and c["lost_cycles"] == 50 and c["sessions"] == 2
+        assert c["replies"] == 12
+    finally:
+        robot.close()
+        spoofer.close()
+
+
+def test_silence_is_lost_and_packets_bring_it_back(bare_gateway):
+    gateway, port = bare_gateway
+    robot = RawRobot(port)
+    try:
+        assert robot.exchange(robot.datagram(1)) is not None
+        assert wait_status(gateway, lambda s: s.state == GatewayState.LOST).state == GatewayState.LOST
+        assert robot.exchange(robot.datagram(2)) is not None
+        assert wait_status(gateway, lambda s: s.state == GatewayState.PASSIVE).state == GatewayState.PASSIVE
+        gateway.command(Command.ARM)
+        assert robot.exchange(robot.datagram(3)) is not None
+        assert wait_status(gateway, lambda s: s.armed).armed
+    finally:
+        robot.close()
+
+
+def _run_gateway_process(tmp_path, cell):
+    (tmp_path / "cell.toml").write_text(cell.cell_toml(trace_dir=tmp_path / "traces", mode="feedback"))
+    process = subprocess.Popen([sys.executable, "-m", "gateway", "run", "--config", str(tmp_path / "cell.toml"),
+                                "--arm", "--status-interval-s", "0"], stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    seen = []
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # the loop's own messages share the pipe
+        line = process.stdout.readline()
+        seen.append(line)
+        if "hilgw: running" in line or not line:
+            break
+    assert "hilgw: running" in seen[-1], "".join(seen)
+    return process
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL])
+def test_term_stops_cleanly_and_kill_leaves_a_readable_trace(tmp_path, signum):
+    spec = CellSpec(gateway_port=free_udp_port(), cycle_ms=4, lockstep=False, program=None,
+                    paths={1: "e201-tcp"})
+    with EmulatedCell(spec) as cell:
+        process = _run_gateway_process(tmp_path, cell)
+        runner = threading.Thread(target=cell.controller.run_cycles, args=(400,), daemon=True)
+        runner.start()
+        time.sleep(1.0)
+        process.send_signal(signum)
+        out, _ = process.communicate(timeout=20)
+        runner.join(10)
+    if signum == signal.SIGTERM:
+        assert process.returncode == 0, out
+        assert "stopped" in out
+    trace = read_trace(tmp_path / "traces")
+    assert len(trace["seq"]) > 50  # at 4 ms, 1 s of cycles minus at most a flush interval
+    assert (trace["seq"] == range(1, len(trace["seq"]) + 1)).all()
