@@ -139,6 +139,9 @@ TRACE_COMMANDS: list[tuple[str, str, str]] = [
 #: (command, module with add_arguments/run, help)
 COMMANDS: list[tuple[str, str, str]] = [
     ("run", "gateway.supervisor", "run the gateway (drivers, trace writer, RSI loop) from a cell file"),
+    ("check", "gateway.preflight", "pre-flight: kernel, RT limits, NIC, devices, config vs robot files"),
+    ("plc-status", "gateway.plc_status", "Modbus TCP status server for the cell PLC (reads a running loop)"),
+    ("metrics", "gateway.metrics", "Prometheus exporter for a running loop"),
 ]
 
 

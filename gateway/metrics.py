@@ -33,7 +33,7 @@ from prometheus_client.registry import Collector
 
 from gateway.config import MetricsConfig
 from gateway.states import GatewayState
-from gateway.status_block import COUNTER_NAMES, SERVICE_BUCKETS_US, LoopStatus, StatusBlock
+from gateway.status_block import SERVICE_BUCKETS_US, LoopStatus, StatusBlock
 from gateway.status_reader import attach_status_block
 
 #: RSI datagram outcomes: hilgw_rsi_packets_total{result=...} <- status block counter.

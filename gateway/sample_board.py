@@ -12,6 +12,8 @@ from __future__ import annotations
 import struct
 from multiprocessing import shared_memory
 
+from gateway.shm import attach_untracked
+
 from drivers.sample import EncoderSample
 
 N_SLOTS = 6
@@ -38,7 +40,7 @@ class SampleBoard:
 
     @classmethod
     def attach(cls, name: str) -> SampleBoard:
-        return cls(shared_memory.SharedMemory(name=name), owner=False)
+        return cls(attach_untracked(name), owner=False)
 
     @property
     def name(self) -> str:
@@ -117,7 +119,7 @@ class CounterBoard:
 
     @classmethod
     def attach(cls, name: str) -> CounterBoard:
-        return cls(shared_memory.SharedMemory(name=name), owner=False)
+        return cls(attach_untracked(name), owner=False)
 
     @property
     def name(self) -> str:

@@ -13,6 +13,8 @@ import struct
 from dataclasses import dataclass
 from multiprocessing import shared_memory
 
+from gateway.shm import attach_untracked
+
 #: Upper bounds (us) of the service-time histogram buckets; the last bucket is open-ended.
 SERVICE_BUCKETS_US = (50, 100, 200, 300, 500, 750, 1000, 1500, 2000, 3000, 4000, 6000, 8000, 12000)
 N_BUCKETS = len(SERVICE_BUCKETS_US) + 1
@@ -101,7 +103,7 @@ class StatusBlock:
 
     @classmethod
     def attach(cls, name: str) -> StatusBlock:
-        return cls(shared_memory.SharedMemory(name=name), owner=False)
+        return cls(attach_untracked(name), owner=False)
 
     @property
     def name(self) -> str:

@@ -28,6 +28,8 @@ from gateway.driver_host import DriverHost, group_by_link, start_host
 from gateway.loop_process import loop_main
 from gateway.loop_settings import loop_settings
 from gateway.sample_board import CounterBoard, SampleBoard
+from gateway.sdnotify import Notifier, WatchdogFeeder, watchdog_poll_interval_s
+from gateway.side_processes import SideProcess, restart_dead, side_processes
 from gateway.states import GatewayState
 from gateway.status_block import Command, LoopStatus, StatusBlock
 from gateway.stop_flag import StopFlag
@@ -57,6 +59,7 @@ class Gateway:
     loop_process: Any = None
     loop_stop: StopFlag | None = None
     host_restarts: int = 0
+    helpers: list[SideProcess] = field(default_factory=list)
 
     def start(self, ready_timeout_s: float = 60.0) -> None:
         config = load_config(self.config_path)
@@ -88,6 +91,9 @@ class Gateway:
                 code = self.loop_process.exitcode
                 self.stop()
                 raise RuntimeError(f"the loop process did not start (exit code {code}); see its messages above")
+        self.helpers = side_processes(config, self.status.name)
+        for helper in self.helpers:
+            helper.start()
 
     # --- operation ---------------------------------------------------------------------
     def read_status(self) -> LoopStatus | None:
@@ -107,6 +113,8 @@ class Gateway:
                 self.host_restarts += 1
                 assert self.board is not None and self.counters is not None
                 self.hosts[index] = start_host(host.name, self.board, self.counters, host.encoders)
+        for name in restart_dead(self.helpers):
+            self.log(f"{name} died; restarted it")
         if self.writer is not None and not self.writer.is_alive() and self.ring is not None:
             assert self.config is not None
             self.log(f"trace writer died (code {self.writer.exitcode}); restarting it")
@@ -118,6 +126,9 @@ class Gateway:
 
     def stop(self) -> None:
         """Stop the loop first (it owns the robot link), then the writer, then the drivers."""
+        for helper in self.helpers:
+            helper.stop()
+        self.helpers.clear()
         if self.loop_process is not None:
             if self.loop_stop is not None:
                 self.loop_stop.set()
@@ -176,6 +187,13 @@ def run(args: argparse.Namespace) -> int:
         return 1
     print(f"hilgw: running (RSI on {gateway.config.rsi.listen}:{args.port or gateway.config.rsi.port}, "
           f"{'ARMED' if args.arm else 'PASSIVE'})", flush=True)
+    # systemd: READY once sockets are bound and drivers configured; the watchdog is fed only
+    # while the loop's heartbeat advances, so a hung loop gets the service restarted.
+    notifier = Notifier()
+    notifier.ready(f"RSI on port {args.port or gateway.config.rsi.port}")
+    feeder = WatchdogFeeder(gateway.status, notifier)
+    watchdog_s = watchdog_poll_interval_s()
+    next_feed = time.monotonic()
     deadline = time.monotonic() + args.duration_s if args.duration_s > 0 else float("inf")
     next_line = time.monotonic()
     reason = None
@@ -186,11 +204,19 @@ def run(args: argparse.Namespace) -> int:
             if reason:
                 print(f"hilgw: {reason}", file=sys.stderr, flush=True)
                 break
-            if args.status_interval_s > 0 and time.monotonic() >= next_line:
+            now = time.monotonic()
+            if watchdog_s is not None and now >= next_feed:
+                next_feed = now + watchdog_s
+                feeder.poll()
+            if args.status_interval_s > 0 and now >= next_line:
                 next_line += args.status_interval_s
-                print(status_line(gateway.read_status()), flush=True)
+                line = status_line(gateway.read_status())
+                notifier.status(line)
+                print(line, flush=True)
     finally:
+        notifier.stopping()
         final = gateway.read_status()
         gateway.stop()
+        notifier.close()
     print("hilgw: stopped; " + status_line(final), flush=True)
     return 1 if reason else 0

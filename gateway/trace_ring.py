@@ -28,9 +28,10 @@ after the slot). Only two torn reads that happen to agree could slip through.
 from __future__ import annotations
 
 import struct
-import sys
 import time
-from multiprocessing import resource_tracker, shared_memory
+from multiprocessing import shared_memory
+
+from gateway.shm import attach_untracked
 from typing import Any
 
 from gateway.trace_schema import TraceSchema, as_schema
@@ -54,27 +55,6 @@ class RingError(RuntimeError):
 
 def _round_up(value: int, multiple: int) -> int:
     return (value + multiple - 1) // multiple * multiple
-
-
-def _open_untracked(name: str) -> shared_memory.SharedMemory:
-    """Attach without registering with the resource tracker.
-
-    Before Python 3.13 every attach registers the segment, and the attaching process's tracker
-    unlinks it when that process exits, destroying a ring this process does not own (bpo-39959).
-    """
-    if sys.version_info >= (3, 13):
-        return shared_memory.SharedMemory(name, track=False)  # type: ignore[call-arg]
-    original = resource_tracker.register
-
-    def register(resource_name: str, rtype: str) -> None:
-        if rtype != "shared_memory":
-            original(resource_name, rtype)
-
-    resource_tracker.register = register
-    try:
-        return shared_memory.SharedMemory(name)
-    finally:
-        resource_tracker.register = original
 
 
 class TraceRing:
@@ -152,7 +132,7 @@ class TraceRing:
     def attach(cls, name: str) -> "TraceRing":
         """Attach to an existing ring by name (the schema is read from the segment)."""
         try:
-            shm = _open_untracked(name)
+            shm = attach_untracked(name)
         except FileNotFoundError:
             raise RingError(f"no trace ring named {name!r} (shared memory not found)") from None
         try:

@@ -8,7 +8,6 @@ import struct
 import time
 from pathlib import Path
 
-import pytest
 from pymodbus.client import AsyncModbusTcpClient
 
 from gateway import plc_status
