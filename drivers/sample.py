@@ -29,7 +29,8 @@ UNUSABLE = (
     SampleFlags.ERROR | SampleFlags.CRC_ERROR | SampleFlags.TIMEOUT | SampleFlags.STALE | SampleFlags.NO_DATA
 )
 
-_RECORD = struct.Struct("<qdIIqQ")
+#: The packed record: raw_counts, position_mm, flags, joint, time_ns, seq (little-endian).
+SAMPLE_RECORD = struct.Struct("<qdIIqQ")
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,7 +53,7 @@ class EncoderSample:
     seq: int
     joint: int = 0
 
-    RECORD_SIZE = _RECORD.size
+    RECORD_SIZE = SAMPLE_RECORD.size
 
     @property
     def ok(self) -> bool:
@@ -65,13 +66,13 @@ class EncoderSample:
         return replace(self, flags=self.flags | extra)
 
     def pack_into(self, buffer: bytearray | memoryview, offset: int = 0) -> None:
-        _RECORD.pack_into(
+        SAMPLE_RECORD.pack_into(
             buffer, offset, self.raw_counts, self.position_mm, int(self.flags), self.joint, self.time_ns, self.seq
         )
 
     @classmethod
     def unpack_from(cls, buffer: bytes | bytearray | memoryview, offset: int = 0) -> EncoderSample:
-        raw, position_mm, flags, joint, time_ns, seq = _RECORD.unpack_from(buffer, offset)
+        raw, position_mm, flags, joint, time_ns, seq = SAMPLE_RECORD.unpack_from(buffer, offset)
         return cls(raw, position_mm, SampleFlags(flags), time_ns, seq, joint)
 
     @classmethod

@@ -10,7 +10,7 @@ import hashlib
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from drivers.options import ConfigError, Option, in_range, non_negative, parse_options, positive
 from drivers.registry import validate_encoder
@@ -151,6 +151,21 @@ class EncoderConfig:
         from drivers.biss import counts_per_deg
 
         return counts_per_deg(self.options["radius_mm"], self.options["resolution_nm"])
+
+    def angle_converter(self) -> Callable[[int], float]:
+        """A fast counts -> deg function with the nominal scale and the zero (for the loop)."""
+        per_deg = self.counts_per_deg
+        zero = self.options["zero_counts"]
+        bits = self.options.get("position_bits")
+        if not bits:
+            return lambda raw: (raw - zero) / per_deg
+        modulus, half = 1 << bits, 1 << (bits - 1)
+
+        def convert(raw: int) -> float:
+            delta = (raw - zero) % modulus
+            return (delta - modulus if delta >= half else delta) / per_deg
+
+        return convert
 
     def nominal_angle_deg(self, raw_counts: int, position_bits: int | None = None) -> float:
         """Joint angle from a raw count with the nominal scale and the configured zero.

@@ -35,7 +35,7 @@ def angle_converters(config: CellConfig) -> dict[int, Callable[[int], float]]:
         if calibration is not None:
             converters[encoder.joint] = lambda counts, cal=calibration: float(cal.counts_to_deg(counts))
         else:
-            converters[encoder.joint] = encoder.nominal_angle_deg
+            converters[encoder.joint] = encoder.angle_converter()
     return converters
 
 

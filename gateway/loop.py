@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Protocol, Sequence
 
-from drivers.sample import EncoderSample, SampleFlags
+from drivers.sample import UNUSABLE, SampleFlags
 from gateway.rsi import CorrectionMode, EmptyRobFrame, RobParser, RsiRejected, SenBuilder, SenLayout
 from gateway.safety import Clamp, SafetyStage
 from gateway.session import IpocEvent, IpocTracker
@@ -30,13 +30,27 @@ _RECV_BUFFER = 65536
 
 
 class SampleSource(Protocol):
-    def read(self, joint: int) -> EncoderSample | None: ...
-    def read_good(self, joint: int) -> EncoderSample | None: ...
+    """Where the loop finds samples: tuples (raw_counts, position_mm, flags, joint, time_ns, seq)."""
+
+    def read_fields(self, joint: int) -> tuple | None: ...
+    def read_good_fields(self, joint: int) -> tuple | None: ...
 
 
 #: Flags of a newest sample that say only that one poll failed on the link, not that the
 #: position is wrong: the newest good sample may stand in for it while it is fresh.
-_LINK_ONLY = SampleFlags.TIMEOUT | SampleFlags.CRC_ERROR
+_LINK_ONLY = int(SampleFlags.TIMEOUT | SampleFlags.CRC_ERROR)
+_UNUSABLE = int(UNUSABLE)
+_NO_SAMPLE_FLAGS = 0xFFFF  # traced when a joint has no sample at all
+_RAW, _FLAGS, _TIME = 0, 2, 4  # fields of a sample record
+# HoldReason as plain ints: enum arithmetic costs microseconds per operation in the cycle.
+_H_NONE = int(HoldReason.NONE)
+_H_NOT_ARMED = int(HoldReason.NOT_ARMED)
+_H_SAMPLE_UNUSABLE = int(HoldReason.SAMPLE_UNUSABLE)
+_H_ROBOT_DATA = int(HoldReason.ROBOT_DATA)
+_H_CONTROLLER = int(HoldReason.CONTROLLER)
+_H_FAULT = int(HoldReason.FAULT)
+_H_NEW_SESSION = int(HoldReason.NEW_SESSION)
+_H_MOVING = int(HoldReason.MOVING)
 
 
 class Controller(Protocol):
@@ -147,9 +161,10 @@ class CycleLoop:
         self.hold_reason = HoldReason.NOT_ARMED
         self.clamp_flags = 0
         self.last_frame = None
-        self._samples: list[EncoderSample | None] = [None] * 6
-        self._trace_index = {name: i for i, name in enumerate(trace_fields)}
+        self._samples: list[tuple | None] = [None] * 6
+        self._errors = [math.nan] * 6
         self._trace_record: list[object] = [0] * len(trace_fields)
+        self._trace_slots = _TraceSlots(trace_fields, settings.grating_joints)
         self._trace_seq = 0
 
     # --- commands ----------------------------------------------------------------------
@@ -197,11 +212,11 @@ class CycleLoop:
         if event is IpocEvent.REORDERED:
             c[_C_REORDER] += 1
             return None
-        hold = HoldReason.NONE
+        hold = _H_NONE
         if event is IpocEvent.NEW_SESSION:
             c[_C_SESSIONS] += 1
             self._new_session()
-            hold |= HoldReason.NEW_SESSION
+            hold |= _H_NEW_SESSION
         elif event is IpocEvent.GAP:
             c[_C_GAPS] += 1
             c[_C_LOST] += _missing
@@ -216,15 +231,15 @@ class CycleLoop:
         hold |= self._update_program_pose(frame.aspos_deg)
         healthy = self._read_gratings(recv_ns)
         if not healthy:
-            hold |= HoldReason.SAMPLE_UNUSABLE
-        usable = healthy and not (hold & HoldReason.ROBOT_DATA)
+            hold |= _H_SAMPLE_UNUSABLE
+        usable = healthy and not (hold & _H_ROBOT_DATA)
         state = self.machine.cycle(usable, "data usable again" if usable else (
             "grating sample unusable" if not healthy else "robot data unusable"))
         if state is not GatewayState.ARMED:
-            hold |= HoldReason.FAULT if state is GatewayState.FAULT else (
-                HoldReason.NOT_ARMED if state is GatewayState.PASSIVE else HoldReason.NONE)
+            hold |= _H_FAULT if state is GatewayState.FAULT else (
+                _H_NOT_ARMED if state is GatewayState.PASSIVE else _H_NONE)
         if not self.arrived:
-            hold |= HoldReason.MOVING
+            hold |= _H_MOVING
         desired = self._desired
         total = self.total_deg
         increments = self._increments
@@ -242,8 +257,8 @@ class CycleLoop:
             except Exception as exc:  # a controller bug must become a hold, never a crash
                 c[_C_INTERNAL] += 1
                 self.machine.fault(f"controller failed: {exc!r}")
-                hold |= HoldReason.CONTROLLER
-        elif hold & ~HoldReason.NOT_ARMED and state is not GatewayState.PASSIVE:
+                hold |= _H_CONTROLLER
+        elif hold & ~_H_NOT_ARMED & 0xFFFF and state is not GatewayState.PASSIVE:
             c[_C_HOLDS] += 1
         allowed = self._allowed
         clamps = self.safety.apply(desired, total, self._setpoint_for_limits(frame.aspos_deg), allowed)
@@ -288,14 +303,14 @@ class CycleLoop:
         if self.controller is not None:
             self.controller.reset()
 
-    def _update_program_pose(self, aspos: Sequence[float] | None) -> HoldReason:
+    def _update_program_pose(self, aspos: Sequence[float] | None) -> int:
         """Track the program's own setpoint and detect arrival (standstill for N cycles)."""
         program = self._program_deg
         previous = self._previous_program_deg
         if aspos is None or len(aspos) < 6:
             self._still_cycles = 0
             self._leave_pose()
-            return HoldReason.ROBOT_DATA
+            return _H_ROBOT_DATA
         includes = self.settings.aspos_includes_correction
         moved = False
         # Our own corrections move ASPos too; a late reply makes the robot apply one step
@@ -309,7 +324,7 @@ class CycleLoop:
         if moved:
             self._still_cycles = 0
             self._leave_pose()
-            return HoldReason.MOVING
+            return _H_MOVING
         self._still_cycles += 1
         if not self.arrived and self._still_cycles >= self.settings.standstill_cycles:
             self.arrived = True
@@ -320,8 +335,8 @@ class CycleLoop:
                     self.arrived = False
                     self.counters.values[_C_INTERNAL] += 1
                     self._messages.append(f"no compensation plan at {program}: {exc}")
-                    return HoldReason.CONTROLLER
-        return HoldReason.NONE
+                    return _H_CONTROLLER
+        return _H_NONE
 
     def _leave_pose(self) -> None:
         if self.arrived:
@@ -345,17 +360,17 @@ class CycleLoop:
         angles = self._angles
         board = self.samples
         for joint in self.settings.grating_joints:
-            sample = board.read(joint)
-            if sample is not None and not sample.ok and not (sample.flags & ~_LINK_ONLY):
-                good = board.read_good(joint)
+            sample = board.read_fields(joint)
+            if sample is not None and sample[_FLAGS] & _UNUSABLE and not sample[_FLAGS] & ~_LINK_ONLY:
+                good = board.read_good_fields(joint)
                 if good is not None:
                     sample = good
             self._samples[joint - 1] = sample
-            if sample is None or not sample.ok or now_ns - sample.time_ns > stale_ns:
+            if sample is None or sample[_FLAGS] & _UNUSABLE or now_ns - sample[_TIME] > stale_ns:
                 angles[joint - 1] = math.nan
                 healthy = False
             else:
-                angles[joint - 1] = self.to_angle_deg[joint](sample.raw_counts)
+                angles[joint - 1] = self.to_angle_deg[joint](sample[_RAW])
         return healthy
 
     # --- after the reply ---------------------------------------------------------------
@@ -364,6 +379,7 @@ class CycleLoop:
         c = self.counters.values
         service_ns = send_ns - recv_ns
         self.heartbeat += 1
+        self._update_errors()
         self.histogram[bucket_index(service_ns)] += 1
         if service_ns > SLOW_SERVICE_NS:
             c[_C_SLOW] += 1
@@ -384,73 +400,67 @@ class CycleLoop:
             elif command is Command.RESET:
                 self.reset_fault()
 
+    def _update_errors(self) -> None:
+        """Per-joint loop error of this cycle (NaN when no pose is being compensated)."""
+        errors = self._errors
+        state = getattr(getattr(self.controller, "loop", None), "state", None)
+        last = getattr(state, "last_error_deg", None) if self.arrived else None
+        for j in range(6):
+            errors[j] = last[j] if last and j < len(last) and state.active[j] else math.nan
+
     def publish_status(self) -> None:
         if self.status is None:
             return
-        joints = []
         now = self.clock_ns()
-        for joint in range(1, 7):
-            sample = self._samples[joint - 1]
-            error = self._joint_error_deg(joint)
-            age = now - sample.time_ns if sample is not None else -1
-            flags = int(sample.flags) if sample is not None else 0xFFFF
-            joints.append((error, self.total_deg[joint - 1], age, flags))
+        joints = []
+        for j in range(6):
+            sample = self._samples[j]
+            if sample is None:
+                joints.append((self._errors[j], self.total_deg[j], -1, _NO_SAMPLE_FLAGS))
+            else:
+                joints.append((self._errors[j], self.total_deg[j], now - sample[_TIME], sample[_FLAGS]))
         self.status.write(self.heartbeat, self.last_ipoc, int(self.machine.state), self.machine.armed, self.settled,
                           int(self.hold_reason), self.robot_delay, self.counters.values, joints, self.histogram)
 
-    def _joint_error_deg(self, joint: int) -> float:
-        loop = getattr(self.controller, "loop", None)
-        if loop is None or not self.arrived:
-            return math.nan
-        try:
-            return float(loop.errors_deg[joint - 1])
-        except (AttributeError, IndexError, TypeError):
-            return math.nan
-
     def _fill_trace(self, recv_ns: int, send_ns: int, service_ns: int) -> list[object]:
         record = self._trace_record
-        index = self._trace_index
+        slots = self._trace_slots
         frame = self.last_frame
-
-        def put(name: str, value: object) -> None:
-            position = index.get(name)
-            if position is not None:
-                record[position] = value
-
         self._trace_seq += 1
-        put("seq", self._trace_seq)
-        put("ipoc", self.last_ipoc)
-        put("recv_ns", recv_ns)
-        put("send_ns", send_ns)
-        put("service_ns", service_ns)
-        put("state", int(self.machine.state))
-        put("hold_reason", int(self.hold_reason))
-        put("flags", int(self.settled) | int(self.arrived) << 1)
-        put("robot_delay", self.robot_delay)
+        for position, value in ((slots.seq, self._trace_seq), (slots.ipoc, self.last_ipoc),
+                                (slots.recv_ns, recv_ns), (slots.send_ns, send_ns), (slots.service_ns, service_ns),
+                                (slots.state, int(self.machine.state)), (slots.hold_reason, int(self.hold_reason)),
+                                (slots.flags, int(self.settled) | int(self.arrived) << 1),
+                                (slots.robot_delay, self.robot_delay)):
+            if position >= 0:
+                record[position] = value
+        aipos = frame.aipos_deg if frame is not None else None
+        aspos = frame.aspos_deg if frame is not None else None
         for axis in range(6):
-            name = f"a{axis + 1}_deg"
-            put(f"aipos.{name}", _finite_or_nan(frame.aipos_deg, axis) if frame is not None else math.nan)
-            put(f"aspos.{name}", _finite_or_nan(frame.aspos_deg, axis) if frame is not None else math.nan)
-            put(f"corr.{name}", self.total_deg[axis])
-        for joint in self.settings.grating_joints:
-            sample = self._samples[joint - 1]
-            prefix = f"j{joint}."
-            put(prefix + "raw_counts", sample.raw_counts if sample is not None else 0)
-            put(prefix + "angle_deg", self._angles[joint - 1])
-            put(prefix + "sample_age_ns", recv_ns - sample.time_ns if sample is not None else -1)
-            put(prefix + "sample_flags", int(sample.flags) if sample is not None else 0xFFFF)
-            plan = getattr(self.controller, "plan", None) if self.arrived else None
-            target = float(plan.target_deg[joint - 1]) if plan is not None else math.nan
-            put(prefix + "target_deg", target)
-            put(prefix + "error_deg", self._joint_error_deg(joint))
-            put(prefix + "increment_deg", self._increments[joint - 1])
-            put(prefix + "clamp_flags", (self.clamp_flags >> (4 * (joint - 1))) & 0xF)
+            if slots.aipos[axis] >= 0:
+                record[slots.aipos[axis]] = _finite_or_nan(aipos, axis)
+            if slots.aspos[axis] >= 0:
+                record[slots.aspos[axis]] = _finite_or_nan(aspos, axis)
+            if slots.corr[axis] >= 0:
+                record[slots.corr[axis]] = self.total_deg[axis]
+        plan = getattr(self.controller, "plan", None) if self.arrived else None
+        for joint, (raw, angle, age, flags, target, error, increment, clamp) in slots.joints:
+            j = joint - 1
+            sample = self._samples[j]
+            record[raw] = sample[_RAW] if sample is not None else 0
+            record[angle] = self._angles[j]
+            record[age] = recv_ns - sample[_TIME] if sample is not None else -1
+            record[flags] = sample[_FLAGS] if sample is not None else _NO_SAMPLE_FLAGS
+            record[target] = float(plan.target_deg[j]) if plan is not None else math.nan
+            record[error] = self._errors[j]
+            record[increment] = self._increments[j]
+            record[clamp] = (self.clamp_flags >> (4 * j)) & 0xF
         c = self.counters.values
-        put("packets", c[_C_PACKETS])
-        put("duplicates", c[_C_DUP])
-        put("gaps", c[_C_GAPS])
-        put("rejected", c[_C_REJECTED])
-        put("late", c[_C_SLOW])
+        for position, value in ((slots.packets, c[_C_PACKETS]), (slots.duplicates, c[_C_DUP]),
+                                (slots.gaps, c[_C_GAPS]), (slots.rejected, c[_C_REJECTED]),
+                                (slots.late, c[_C_SLOW])):
+            if position >= 0:
+                record[position] = value
         return record
 
     # --- sockets -----------------------------------------------------------------------
@@ -526,6 +536,24 @@ class CycleLoop:
                 self.disarm()
             elif command is Command.RESET:
                 self.reset_fault()
+
+
+class _TraceSlots:
+    """Positions of the trace schema's fields in the record list, looked up once (-1: absent)."""
+
+    def __init__(self, names: Sequence[str], grating_joints: Sequence[int]) -> None:
+        index = {name: i for i, name in enumerate(names)}
+        get = lambda name: index.get(name, -1)  # noqa: E731
+        for name in ("seq", "ipoc", "recv_ns", "send_ns", "service_ns", "state", "hold_reason", "flags",
+                     "robot_delay", "packets", "duplicates", "gaps", "rejected", "late"):
+            setattr(self, name, get(name))
+        self.aipos = [get(f"aipos.a{a}_deg") for a in range(1, 7)]
+        self.aspos = [get(f"aspos.a{a}_deg") for a in range(1, 7)]
+        self.corr = [get(f"corr.a{a}_deg") for a in range(1, 7)]
+        fields = ("raw_counts", "angle_deg", "sample_age_ns", "sample_flags", "target_deg", "error_deg",
+                  "increment_deg", "clamp_flags")
+        self.joints = [(j, tuple(get(f"j{j}.{f}") for f in fields)) for j in grating_joints
+                       if all(get(f"j{j}.{f}") >= 0 for f in fields)]
 
 
 def _finite_or_nan(values: Sequence[float] | None, axis: int) -> float:

@@ -14,7 +14,7 @@ from multiprocessing import shared_memory
 
 from gateway.shm import attach_untracked
 
-from drivers.sample import EncoderSample
+from drivers.sample import SAMPLE_RECORD, EncoderSample
 
 N_SLOTS = 6
 _SEQ = struct.Struct("<Q")
@@ -69,6 +69,27 @@ class SampleBoard:
     def read_good(self, joint: int) -> EncoderSample | None:
         """The joint's newest sample that was ok when published (None: never one)."""
         return self._read((N_SLOTS + joint - 1) * _SLOT_SIZE)
+
+    def read_fields(self, joint: int) -> tuple | None:
+        """The newest sample as its raw record fields (raw_counts, position_mm, flags, joint,
+        time_ns, seq): what the loop reads every cycle, without building objects."""
+        return self._read_fields((joint - 1) * _SLOT_SIZE)
+
+    def read_good_fields(self, joint: int) -> tuple | None:
+        return self._read_fields((N_SLOTS + joint - 1) * _SLOT_SIZE)
+
+    def _read_fields(self, offset: int) -> tuple | None:
+        buf = self._buf
+        for _ in range(_MAX_RETRIES):
+            before = _SEQ.unpack_from(buf, offset)[0]
+            if before & 1:
+                continue
+            if before == 0:
+                return None
+            fields = SAMPLE_RECORD.unpack_from(buf, offset + 8)
+            if _SEQ.unpack_from(buf, offset)[0] == before:
+                return fields
+        return None
 
     def _read(self, offset: int) -> EncoderSample | None:
         buf = self._buf

@@ -22,11 +22,17 @@ class Board:
 
         self.good = dict(self.samples)
 
-    def read(self, joint):
-        return self.samples.get(joint)
+    @staticmethod
+    def _fields(sample):
+        if sample is None:
+            return None
+        return (sample.raw_counts, sample.position_mm, int(sample.flags), sample.joint, sample.time_ns, sample.seq)
 
-    def read_good(self, joint):
-        return self.good.get(joint)
+    def read_fields(self, joint):
+        return self._fields(self.samples.get(joint))
+
+    def read_good_fields(self, joint):
+        return self._fields(self.good.get(joint))
 
 
 class FakeController:
