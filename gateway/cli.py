@@ -63,9 +63,13 @@ def _stream(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from gateway.demo import run_demo
+    if args.gratings_only:
+        from gateway.demo import run_demo
 
-    return run_demo(seconds=args.seconds, with_faults=not args.no_faults)
+        return run_demo(seconds=args.seconds, with_faults=not args.no_faults)
+    from gateway.sim.cell_demo import run_cell_demo
+
+    return run_cell_demo(args.out)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -75,10 +79,14 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     demo = commands.add_parser("demo", help="run the main job on emulated hardware",
-                               description="Emulated E201 adapters in their own processes, streamed through "
-                                           "the real drivers with a live status line and timed faults.")
-    demo.add_argument("--seconds", type=float, default=12.0, help="how long to stream")
-    demo.add_argument("--no-faults", action="store_true", help="no fault injection")
+                               description="The gateway, armed, compensating an emulated cell: RSI controller "
+                                           "with a point program, gratings on E201/pty, CiA 406/CAN hub and "
+                                           "Modbus TCP. --gratings-only: emulated E201 adapters streamed "
+                                           "through the real drivers with timed faults.")
+    demo.add_argument("--out", default=None, help="directory for the cell file and the trace (default: a temp dir)")
+    demo.add_argument("--gratings-only", action="store_true", help="only stream emulated gratings")
+    demo.add_argument("--seconds", type=float, default=12.0, help="--gratings-only: how long to stream")
+    demo.add_argument("--no-faults", action="store_true", help="--gratings-only: no fault injection")
     demo.set_defaults(handler=_demo)
 
     config = commands.add_parser("config", help="work with cell files")

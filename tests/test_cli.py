@@ -90,7 +90,7 @@ def test_stream_command_against_an_emulator(emulator_process, tmp_path):
 
 @pytest.mark.slow
 def test_demo_runs_end_to_end():
-    result = run("demo", "--seconds", "10", timeout=90, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    result = run("demo", "--gratings-only", "--seconds", "10", timeout=90, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     assert result.returncode == 0, result.stderr
     out = result.stdout
     assert "fault script t=3s: crc_error_rate=0.3" in out
