@@ -41,6 +41,7 @@ class CellSpec:
     ethernet_config: str | Path = DEFAULT_ETHERNET_CONFIG
     cycle_ms: int = 4
     lockstep: bool = False
+    lockstep_min_period_s: float = 0.002  # keeps wall-clock-sampled gratings near virtual time
     paths: Mapping[int, str] = field(default_factory=lambda: {1: "e201-pty", 2: "cia406", 3: "modbus"})
     output_offset_deg: Sequence[float] = (0.02, -0.015, 0.01, 0.0, 0.0, 0.0)
     start_deg: Sequence[float] = (0.0, -90.0, 90.0, 0.0, 0.0, 0.0)
@@ -80,6 +81,7 @@ class EmulatedCell:
         ethernet = load_ethernet_config(self.ethernet_config_path)
         settings = RobotRsiSettings(gateway_host="127.0.0.1", gateway_port=spec.gateway_port,
                                     cycle_s=spec.cycle_ms / 1000.0, lockstep=spec.lockstep,
+                                    lockstep_min_period_s=spec.lockstep_min_period_s,
                                     timeout_count=spec.timeout_count, correction_mode=spec.mode,
                                     start_axes_deg=tuple(spec.start_deg))
         self.controller = EmulatedRobotController(ethernet, settings, program=spec.program)

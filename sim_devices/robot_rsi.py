@@ -225,6 +225,9 @@ class RobotRsiSettings:
     cycle_s: float = 0.004
     lockstep: bool = False
     reply_timeout_s: float = 0.5  # lockstep: wait this long before counting a reply late
+    # lockstep: at least this much wall time per cycle, so devices sampled on the wall clock
+    # (gratings at ~1 kHz) stay within a cycle or two of the virtual time. 0 = as fast as replies.
+    lockstep_min_period_s: float = 0.0
     ipoc_start: int = 1000
     ipoc_step: int = 1
     timeout_count: int = 100  # the ETHERNET object's Timeout
@@ -436,6 +439,11 @@ class EmulatedRobotController:
             if self._stop_event.is_set():
                 self._finish(StopReason.USER)
                 break
+            if lockstep and self.settings.lockstep_min_period_s > 0:
+                now = time.perf_counter_ns()
+                if now < deadline_ns:
+                    time.sleep((deadline_ns - now) / 1e9)
+                deadline_ns = max(now, deadline_ns) + round(self.settings.lockstep_min_period_s * 1e9)
             if not lockstep:
                 now = time.perf_counter_ns()
                 if now < deadline_ns:
