@@ -23,7 +23,7 @@ examples:
   hilgw demo                                  emulated adapters streaming through the real drivers
   hilgw config check deploy/examples/cell.toml
   hilgw stream --config cell.toml --seconds 10
-  hilgw emulate e201 --listen tcp://127.0.0.1:5201 --sine-amplitude-deg 3
+  hilgw emulate e201 --listen tcp://127.0.0.1:5201 --amplitude-deg 3
 
 every command has its own --help.
 """

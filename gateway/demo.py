@@ -42,7 +42,7 @@ DEMO_JOINTS = (
 def _spawn(joint: DemoJoint, workdir: Path, with_faults: bool) -> subprocess.Popen[str]:
     command = [sys.executable, "-m", "gateway", "emulate", "e201",
                "--radius-mm", str(joint.radius_mm), "--angle-deg", str(joint.center_deg),
-               "--sine-amplitude-deg", str(joint.amplitude_deg), "--sine-period-s", str(joint.period_s),
+               "--amplitude-deg", str(joint.amplitude_deg), "--period-s", str(joint.period_s),
                "--noise-counts", "2", "--seed", str(joint.joint)]
     if joint.link == "tcp":
         command += ["--listen", "tcp://127.0.0.1:0"]

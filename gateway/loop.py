@@ -387,18 +387,8 @@ class CycleLoop:
             if not self.trace.push(*self._fill_trace(recv_ns, send_ns, service_ns)):
                 c[_C_TRACE_DROP] += 1
         self.publish_status()
-        if self._messages:
-            for message in self._messages:
-                self.log(message)
-            self._messages.clear()
-        if self.status is not None:
-            command = self.status.take_command()
-            if command is Command.ARM:
-                self.arm()
-            elif command is Command.DISARM:
-                self.disarm()
-            elif command is Command.RESET:
-                self.reset_fault()
+        self._flush_messages()
+        self._poll_command()
 
     def _update_errors(self) -> None:
         """Per-joint loop error of this cycle (NaN when no pose is being compensated)."""

@@ -10,11 +10,10 @@ A reader therefore never blocks and never sees a torn sample.
 from __future__ import annotations
 
 import struct
-from multiprocessing import shared_memory
 
-from gateway.shm import attach_untracked
+from gateway.shm import SharedBlock
 
-from drivers.sample import SAMPLE_RECORD, EncoderSample
+from drivers.sample import SAMPLE_RECORD, EncoderSample, SampleFlags
 
 N_SLOTS = 6
 _SEQ = struct.Struct("<Q")
@@ -22,29 +21,10 @@ _SLOT_SIZE = 8 + EncoderSample.RECORD_SIZE  # sequence word + record (48 bytes, 
 _MAX_RETRIES = 50
 
 
-class SampleBoard:
+class SampleBoard(SharedBlock):
     """Slots for joints 1..6 in one shared-memory block. Create once; attach from other processes."""
 
-    def __init__(self, shm: shared_memory.SharedMemory, owner: bool) -> None:
-        self._shm = shm
-        self._owner = owner
-        self._buf = shm.buf
-        self._local_seq = [0] * N_SLOTS  # writer side: this process's last sequence per slot
-
-    @classmethod
-    def create(cls, name: str | None = None) -> SampleBoard:
-        size = _SLOT_SIZE * 2 * N_SLOTS
-        shm = shared_memory.SharedMemory(name=name, create=True, size=size)
-        shm.buf[:size] = bytes(size)
-        return cls(shm, owner=True)
-
-    @classmethod
-    def attach(cls, name: str) -> SampleBoard:
-        return cls(attach_untracked(name), owner=False)
-
-    @property
-    def name(self) -> str:
-        return self._shm.name
+    SIZE = _SLOT_SIZE * 2 * N_SLOTS
 
     def publish(self, sample: EncoderSample) -> None:
         """Write `sample` as its joint's newest (joint 1..6), and as its newest good one when ok.
@@ -92,26 +72,12 @@ class SampleBoard:
         return None
 
     def _read(self, offset: int) -> EncoderSample | None:
-        buf = self._buf
-        for _ in range(_MAX_RETRIES):
-            before = _SEQ.unpack_from(buf, offset)[0]
-            if before & 1:
-                continue
-            if before == 0:
-                return None
-            sample = EncoderSample.unpack_from(buf, offset + 8)
-            if _SEQ.unpack_from(buf, offset)[0] == before:
-                return sample
-        return None
+        fields = self._read_fields(offset)
+        if fields is None:
+            return None
+        raw, position_mm, flags, joint, time_ns, seq = fields
+        return EncoderSample(raw, position_mm, SampleFlags(flags), time_ns, seq, joint)
 
-    def close(self) -> None:
-        self._buf = None  # type: ignore[assignment]
-        self._shm.close()
-        if self._owner:
-            try:
-                self._shm.unlink()
-            except FileNotFoundError:
-                pass
 
 
 _COUNTER_FIELDS = ("frames", "crc_errors", "malformed", "timeouts", "error_bits", "warning_bits",
@@ -119,44 +85,18 @@ _COUNTER_FIELDS = ("frames", "crc_errors", "malformed", "timeouts", "error_bits"
 _COUNTERS = struct.Struct(f"<{len(_COUNTER_FIELDS)}Q")
 
 
-class CounterBoard:
+class CounterBoard(SharedBlock):
     """Each joint's DriverCounters, published by its driver host for status and traces.
 
     Counters only grow and are read for display, so a plain copy is enough (no seqlock).
     """
 
     FIELDS = _COUNTER_FIELDS
-
-    def __init__(self, shm: shared_memory.SharedMemory, owner: bool) -> None:
-        self._shm = shm
-        self._owner = owner
-
-    @classmethod
-    def create(cls) -> CounterBoard:
-        size = _COUNTERS.size * N_SLOTS
-        shm = shared_memory.SharedMemory(create=True, size=size)
-        shm.buf[:size] = bytes(size)
-        return cls(shm, owner=True)
-
-    @classmethod
-    def attach(cls, name: str) -> CounterBoard:
-        return cls(attach_untracked(name), owner=False)
-
-    @property
-    def name(self) -> str:
-        return self._shm.name
+    SIZE = _COUNTERS.size * N_SLOTS
 
     def publish(self, joint: int, counters: dict[str, int]) -> None:
-        _COUNTERS.pack_into(self._shm.buf, (joint - 1) * _COUNTERS.size, *(counters[f] for f in _COUNTER_FIELDS))
+        _COUNTERS.pack_into(self._buf, (joint - 1) * _COUNTERS.size, *(counters[f] for f in _COUNTER_FIELDS))
 
     def read(self, joint: int) -> dict[str, int]:
-        values = _COUNTERS.unpack_from(self._shm.buf, (joint - 1) * _COUNTERS.size)
+        values = _COUNTERS.unpack_from(self._buf, (joint - 1) * _COUNTERS.size)
         return dict(zip(_COUNTER_FIELDS, values))
-
-    def close(self) -> None:
-        self._shm.close()
-        if self._owner:
-            try:
-                self._shm.unlink()
-            except FileNotFoundError:
-                pass

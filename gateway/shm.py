@@ -29,3 +29,40 @@ def attach_untracked(name: str) -> shared_memory.SharedMemory:
         return shared_memory.SharedMemory(name)
     finally:
         resource_tracker.register = original
+
+
+class SharedBlock:
+    """A fixed-size shared-memory block: created zeroed by its owner, attached by others.
+
+    Subclasses set SIZE (bytes) and define what lives in `self._buf`. Only the owner unlinks.
+    """
+
+    SIZE = 0
+
+    def __init__(self, shm: shared_memory.SharedMemory, owner: bool) -> None:
+        self._shm = shm
+        self._owner = owner
+        self._buf = shm.buf
+
+    @classmethod
+    def create(cls, name: str | None = None):  # noqa: ANN206 - returns the subclass
+        shm = shared_memory.SharedMemory(name=name, create=True, size=cls.SIZE)
+        shm.buf[: cls.SIZE] = bytes(cls.SIZE)
+        return cls(shm, owner=True)
+
+    @classmethod
+    def attach(cls, name: str):  # noqa: ANN206
+        return cls(attach_untracked(name), owner=False)
+
+    @property
+    def name(self) -> str:
+        return self._shm.name
+
+    def close(self) -> None:
+        self._buf = None  # type: ignore[assignment]  # drop the export before closing
+        self._shm.close()
+        if self._owner:
+            try:
+                self._shm.unlink()
+            except FileNotFoundError:
+                pass

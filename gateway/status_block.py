@@ -13,7 +13,7 @@ import struct
 from dataclasses import dataclass
 from multiprocessing import shared_memory
 
-from gateway.shm import attach_untracked
+from gateway.shm import SharedBlock
 
 #: Upper bounds (us) of the service-time histogram buckets; the last bucket is open-ended.
 SERVICE_BUCKETS_US = (50, 100, 200, 300, 500, 750, 1000, 1500, 2000, 3000, 4000, 6000, 8000, 12000)
@@ -86,35 +86,22 @@ def bucket_index(service_ns: int) -> int:
     return N_BUCKETS - 1
 
 
-class StatusBlock:
+class StatusBlock(SharedBlock):
     """The shared block. `create()` in the supervisor; `attach(name)` everywhere else."""
 
+    SIZE = SIZE
+
     def __init__(self, shm: shared_memory.SharedMemory, owner: bool) -> None:
-        self._shm = shm
-        self._owner = owner
+        super().__init__(shm, owner)
         self._seq = 0
         self._last_command_seq = 0
-
-    @classmethod
-    def create(cls) -> StatusBlock:
-        shm = shared_memory.SharedMemory(create=True, size=SIZE)
-        shm.buf[:SIZE] = bytes(SIZE)
-        return cls(shm, owner=True)
-
-    @classmethod
-    def attach(cls, name: str) -> StatusBlock:
-        return cls(attach_untracked(name), owner=False)
-
-    @property
-    def name(self) -> str:
-        return self._shm.name
 
     # --- loop side ---------------------------------------------------------------------
     def write(self, heartbeat: int, last_ipoc: int, state: int, armed: bool, settled: bool, hold_reason: int,
               robot_delay: int, counters: list[int], joint_values: list[tuple[float, float, int, int]],
               histogram: list[int]) -> None:
         """Publish the status (single writer: the loop)."""
-        buf = self._shm.buf
+        buf = self._buf
         self._seq += 1
         _HEADER.pack_into(buf, 0, self._seq * 2 - 1, heartbeat, last_ipoc, state, armed, settled, 0,
                           hold_reason, robot_delay, 0)
@@ -126,7 +113,7 @@ class StatusBlock:
 
     def take_command(self) -> Command:
         """The newest command not taken yet (loop side), or NONE."""
-        seq, code = _COMMAND.unpack_from(self._shm.buf, _COMMAND_OFFSET)
+        seq, code = _COMMAND.unpack_from(self._buf, _COMMAND_OFFSET)
         if seq == self._last_command_seq:
             return Command.NONE
         self._last_command_seq = seq
@@ -137,7 +124,7 @@ class StatusBlock:
 
     # --- reader side -------------------------------------------------------------------
     def read(self) -> LoopStatus | None:
-        buf = self._shm.buf
+        buf = self._buf
         for _ in range(100):
             header = _HEADER.unpack_from(buf, 0)
             if header[0] & 1 or header[0] == 0:
@@ -155,17 +142,9 @@ class StatusBlock:
 
     def send_command(self, command: Command) -> None:
         """Post a command (supervisor / status server side; one poster at a time)."""
-        buf = self._shm.buf
+        buf = self._buf
         seq, _ = _COMMAND.unpack_from(buf, _COMMAND_OFFSET)
         # The code goes in before the sequence that announces it, so a reader that sees the
         # new sequence also sees its code.
         struct.pack_into("<I", buf, _COMMAND_OFFSET + 8, int(command))
         struct.pack_into("<Q", buf, _COMMAND_OFFSET, seq + 1)
-
-    def close(self) -> None:
-        self._shm.close()
-        if self._owner:
-            try:
-                self._shm.unlink()
-            except FileNotFoundError:
-                pass

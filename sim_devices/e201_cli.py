@@ -9,13 +9,13 @@ import threading
 
 from sim_devices.e201 import E201Device, E201Emulator, E201Faults
 from sim_devices.fault_script import parse_fault_script, run_fault_script
-from sim_devices.readhead import Readhead, ReadheadParams, SineMotion
+from sim_devices.cli_options import add_readhead_arguments, readhead_from_args
 
 EPILOG = """\
 examples:
   hilgw emulate e201 --listen tcp://127.0.0.1:5201 --angle-deg 10
       then open it with a driver url of socket://127.0.0.1:5201
-  hilgw emulate e201 --pty-link /tmp/ttyE201 --sine-amplitude-deg 5 --sine-period-s 20
+  hilgw emulate e201 --pty-link /tmp/ttyE201 --amplitude-deg 5 --period-s 20
       a pty behind a stable name; the link moves to the new pty after an unplug
   hilgw emulate e201 --listen tcp://127.0.0.1:5201 \\
         --fault-script "5 crc_error_rate=0.5; 8 clear; 10 unplug; 12 replug"
@@ -23,33 +23,6 @@ examples:
 fault actions: crc_error_rate=P no_reply_rate=P garbage_rate=P slow_reply_ms=MS echo=1 crlf=1
                silent=1 error=1 (nE) warning=1 (nW) frozen=1 clear unplug replug
 """
-
-
-def add_readhead_arguments(parser: argparse.ArgumentParser) -> None:
-    """Readhead and joint-motion options shared by every encoder emulator."""
-    group = parser.add_argument_group("readhead and joint motion")
-    group.add_argument("--angle-deg", type=float, default=0.0, help="joint angle (centre of any motion)")
-    group.add_argument("--sine-amplitude-deg", type=float, default=0.0, help="sinusoidal joint motion amplitude")
-    group.add_argument("--sine-period-s", type=float, default=10.0, help="period of that motion")
-    group.add_argument("--radius-mm", type=float, default=400.0, help="arc radius of the scale")
-    group.add_argument("--resolution-nm", type=float, default=50.0, help="length of one count")
-    group.add_argument("--position-bits", type=int, default=26, help="BiSS position width (wraps at 2^N)")
-    group.add_argument("--zero-counts", type=int, default=1 << 24, help="reading at joint angle 0")
-    group.add_argument("--eccentricity-um", type=float, default=0.0, help="arc centre offset from the axis")
-    group.add_argument("--ovality-um", type=float, default=0.0, help="twice-per-turn shape error")
-    group.add_argument("--scale-factor-ppm", type=float, default=0.0, help="scale length error")
-    group.add_argument("--noise-counts", type=float, default=0.0, help="1-sigma reading noise")
-    group.add_argument("--seed", type=int, default=0, help="random seed (noise, fault draws)")
-
-
-def readhead_from_args(args: argparse.Namespace) -> Readhead:
-    params = ReadheadParams(
-        radius_mm=args.radius_mm, resolution_nm=args.resolution_nm, position_bits=args.position_bits,
-        zero_counts=args.zero_counts, eccentricity_um=args.eccentricity_um, ovality_um=args.ovality_um,
-        scale_factor_ppm=args.scale_factor_ppm, noise_counts=args.noise_counts, seed=args.seed,
-    )
-    motion = SineMotion(args.angle_deg, args.sine_amplitude_deg, args.sine_period_s)
-    return Readhead(params, motion)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
