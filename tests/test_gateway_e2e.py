@@ -165,7 +165,9 @@ def _run_gateway_process(tmp_path, cell):
         seen.append(line)
         if "hilgw: running" in line or not line:
             break
-    assert "hilgw: running" in seen[-1], "".join(seen)
+    if "hilgw: running" not in seen[-1]:
+        process.kill()
+        pytest.fail("gateway did not start:\n" + "".join(seen))
     return process
 
 
@@ -175,12 +177,17 @@ def test_term_stops_cleanly_and_kill_leaves_a_readable_trace(tmp_path, signum):
                     paths={1: "e201-tcp"})
     with EmulatedCell(spec) as cell:
         process = _run_gateway_process(tmp_path, cell)
-        runner = threading.Thread(target=cell.controller.run_cycles, args=(400,), daemon=True)
-        runner.start()
-        time.sleep(1.0)
-        process.send_signal(signum)
-        out, _ = process.communicate(timeout=20)
-        runner.join(10)
+        try:
+            runner = threading.Thread(target=cell.controller.run_cycles, args=(400,), daemon=True)
+            runner.start()
+            time.sleep(1.0)
+            process.send_signal(signum)
+            out, _ = process.communicate(timeout=20)
+            runner.join(10)
+        finally:
+            if process.poll() is None:  # never leave a gateway running behind a failed test
+                process.kill()
+                process.wait(5)
     if signum == signal.SIGTERM:
         assert process.returncode == 0, out
         assert "stopped" in out
