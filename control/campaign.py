@@ -74,6 +74,19 @@ class PosePlan:
     def __len__(self) -> int:
         return len(self.names)
 
+    def reordered(self, order: ArrayLike, name_prefix: str | None = None) -> "PosePlan":
+        """The same poses visited in another order (a permutation of row indices); with
+        name_prefix the points are renamed in the new visiting order."""
+        idx = np.asarray(order, dtype=int).reshape(-1)
+        if sorted(idx.tolist()) != list(range(len(self))):
+            raise CampaignInputError(f"order must be a permutation of 0..{len(self) - 1}")
+        names = tuple(self.names[i] for i in idx)
+        if name_prefix is not None:
+            width = max(3, len(str(len(self))))
+            names = tuple(f"{name_prefix}{k + 1:0{width}d}" for k in range(len(self)))
+        return PosePlan(names, self.positions_mm[idx], self.abc_deg[idx], self.q_deg[idx], tuple(self.kinds[i] for i in idx),
+                        self.rejected, dict(self.rejected_reasons))
+
 
 def box_coverage_points(box_center_mm: ArrayLike, box_size_mm: ArrayLike, n_points: int) -> tuple[NDArray[np.float64], list[str]]:
     """Up to n_points on the box's boundary: the 8 corners first, then points spread along
@@ -746,16 +759,34 @@ def geometric_calibration(
     )
 
 
+def calibrated_description(nominal: RobotDescription, parameter_names: Sequence[str], parameter_values: ArrayLike) -> RobotDescription:
+    """The nominal description with named calibration parameters applied (others zero);
+    e.g. from a calibration summary file."""
+    n = len(nominal.joints)
+    pool = parameter_pool(n)
+    names = list(parameter_names)
+    values = _vector(parameter_values, len(names), "parameter_values")
+    unknown = [c for c in names if c not in pool]
+    if unknown:
+        raise CampaignInputError(f"unknown calibration parameters {unknown} (known: {pool})")
+    full = np.zeros(len(pool))
+    for name, value in zip(names, values):
+        full[pool.index(name)] = value
+    return perturbed_description(nominal, errors_from_parameters(n, full))
+
+
 class CalibratedErrorModel:
     """Error model (measured - nominal, mm) of a geometric calibration, optionally plus a
     Kriging model of its residuals: predict(q) = FK_cal(q) - FK_nom(q) [+ kriging(q)].
 
-    With residual inputs (approach columns) pass `inputs` to predict; its first n columns
-    are the joint angles."""
+    calibrated: a CalibrationResult or the calibrated RobotDescription. With residual
+    inputs (approach columns) pass those rows to predict; the first n columns must be the
+    joint angles."""
 
-    def __init__(self, robot_nominal: Robot, calibration: CalibrationResult, residual_model: Kriging | None = None) -> None:
+    def __init__(self, robot_nominal: Robot, calibrated: "CalibrationResult | RobotDescription", residual_model: Kriging | None = None) -> None:
+        description = calibrated.description if isinstance(calibrated, CalibrationResult) else calibrated
         self.nominal = JointTableModel(robot_nominal.description)
-        self.calibrated = JointTableModel(calibration.description)
+        self.calibrated = JointTableModel(description)
         self.n_joints = robot_nominal.n_joints
         self.residual_model = residual_model
         self._zeros = np.zeros(7 * self.n_joints + 3)
@@ -819,6 +850,7 @@ __all__ = [
     "ValidationResult",
     "approach_directions",
     "box_coverage_points",
+    "calibrated_description",
     "calibration_residuals",
     "error_stats",
     "errors_from_parameters",
