@@ -389,14 +389,15 @@ class KrigingSettings:
 
     approach_joints: 0-based joints whose approach direction (+1/-1) becomes an extra
     Kriging input column (see kriging_inputs); empty = joint angles only, as in the paper.
-    shared_theta: one theta for x, y, z (DACE) or one per output.
+    shared_theta: one theta for x, y, z (DACE, the paper's toolbox; default) or one per
+    output (about 3x the fit time, no better on KR210-like data in bench_campaign).
     """
 
     trend: Literal["constant", "linear", "quadratic"] = "linear"
     theta_bounds: tuple[float, float] = (1e-3, 1e2)
     n_starts: int = 30
     n_screen: int = 100
-    shared_theta: bool = False
+    shared_theta: bool = True
     seed: int = 0
     approach_joints: tuple[int, ...] = ()
 

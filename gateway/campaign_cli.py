@@ -91,7 +91,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     fit.add_argument("--budget", help="budget TOML for [kriging] (default: shipped copy or the built-in settings)")
     fit.add_argument("--out", help="output directory (default: the plan's directory)")
     fit.add_argument("--n-starts", type=int, help="optimiser starts for theta (default [kriging] n_starts)")
-    fit.add_argument("--shared-theta", action="store_true", help="one theta for x, y, z (DACE) instead of one per axis")
+    fit.add_argument("--theta-per-axis", action="store_true", help="one theta per axis x, y, z instead of one shared (DACE)")
     fit.add_argument("--approach-joints", type=_joint_list, default=(),
                      help="joints (1-based, e.g. 4,5,6) whose approach direction is an extra Kriging input")
     fit.add_argument("--calibration", action="store_true", help="also LM geometric calibration and Kriging on its residuals")
@@ -214,7 +214,7 @@ def _fit(args: argparse.Namespace) -> int:
     base_mm = registration.apply(samples.measured_mm) if registration is not None else samples.measured_mm
     errors = measurement_errors(robot, samples.q_deg, base_mm)
     settings_file = load_campaign_settings(args.budget)
-    overrides: dict[str, Any] = {"approach_joints": tuple(j - 1 for j in args.approach_joints), "shared_theta": args.shared_theta}
+    overrides: dict[str, Any] = {"approach_joints": tuple(j - 1 for j in args.approach_joints), "shared_theta": not args.theta_per_axis}
     if args.n_starts is not None:
         overrides["n_starts"] = args.n_starts
     settings = replace(settings_file.kriging, **overrides)

@@ -31,7 +31,37 @@ from gateway.campaign_files import (
 from gateway.campaign_plots import plot_joint_convergence, pose_windows
 from gateway.campaign_report import markdown_table, write_report
 
-BUDGET = Path("/work/shared/data/kr210_budget.toml")
+#: The campaign's sections of the shipped budget (shared/data/kr210_budget.toml); the other
+#: sections belong to the twin and are not read by campaigns.
+BUDGET_TEXT = """
+[meta]
+name = "shipped"
+seed = 3
+[protocol]
+box_center_mm = [1900.0, 0.0, 1000.0]
+box_size_mm = [500.0, 1000.0, 800.0]
+nominal_abc_deg = [0.0, 70.0, 0.0]
+abc_halfrange_deg = 15.0
+n_samples = 200
+n_validation = 100
+[kriging]
+trend = "linear"
+theta_bounds = [1e-3, 1e2]
+n_starts = 30
+[tool]
+smr_mm = [100.0, 50.0, 300.0]
+smr_sigma_mm = 0.15
+[registration]
+method = "bestfit"
+n_points = 30
+"""
+
+
+@pytest.fixture()
+def budget(tmp_path: Path) -> Path:
+    path = tmp_path / "budget.toml"
+    path.write_text(BUDGET_TEXT)
+    return path
 
 
 def _cli(*argv: str) -> int:
@@ -128,8 +158,8 @@ def test_tracker_csv_bad_input(tmp_path: Path, small_plan) -> None:
         read_tracker_csv(tmp_path / "e.csv")
 
 
-def test_budget_settings(tmp_path: Path) -> None:
-    settings = load_campaign_settings(BUDGET)
+def test_budget_settings(tmp_path: Path, budget: Path) -> None:
+    settings = load_campaign_settings(budget)
     assert settings.protocol["box_size_mm"] == [500.0, 1000.0, 800.0] and settings.protocol["n_samples"] == 200
     assert settings.kriging.n_starts == 30 and settings.kriging.theta_bounds == (1e-3, 1e2) and settings.kriging.trend == "linear"
     assert settings.smr_mm == (100.0, 50.0, 300.0) and settings.registration_points == 30
@@ -201,9 +231,9 @@ def test_plots_and_report_non_blank(tmp_path: Path) -> None:
     assert markdown_table({}).count("\n") == 2
 
 
-def test_cli_plan_fit_validate_report(tmp_path: Path, capsys) -> None:
+def test_cli_plan_fit_validate_report(tmp_path: Path, budget: Path, capsys) -> None:
     out = tmp_path / "camp"
-    assert _cli("plan", "--budget", str(BUDGET), "--samples", "80", "--validation", "30", "--registration", "12",
+    assert _cli("plan", "--budget", str(budget), "--samples", "80", "--validation", "30", "--registration", "12",
                 "--coverage", "edges", "--seed", "4", "--out", str(out)) == 0
     plan = read_plan_csv(out / "plan.csv")
     assert [plan.sets.count(s) for s in ("registration", "samples", "validation")] == [12, 80, 30]
@@ -215,7 +245,7 @@ def test_cli_plan_fit_validate_report(tmp_path: Path, capsys) -> None:
         rows = np.concatenate([plan.select(s) for s in sets])
         write_tracker_csv(out / file_name, [plan.names[i] for i in rows], cell.measure(plan.q_deg[rows]))
     assert _cli("fit", "--plan", str(out / "plan.csv"), "--measured", str(out / "samples.csv"), "--n-starts", "3",
-                "--shared-theta", "--calibration") == 0
+                "--calibration") == 0
     fit = json.loads((out / "fit.json").read_text())
     assert fit["registration"]["n_points"] == 12 and fit["calibration"]["n_parameters"] == 27
     assert (out / "kriging.npz").is_file() and (out / "kriging_residual.npz").is_file()
