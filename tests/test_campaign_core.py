@@ -137,6 +137,15 @@ def test_end_to_end_registration_kriging_far_below_uncompensated(nominal: Robot,
     assert 0.05 < none["mean_mm"] < 0.5
     assert fitted["mean_mm"] < 0.5 * none["mean_mm"] and fitted["max_mm"] < none["max_mm"]
     assert 0.012 < fitted["mean_mm"] < 0.05  # noise floor: about 0.025 mm norm of 4 noise sources
+    # a real frame construction is off by its residual ([registration] 0.25 mm, 0.008 deg):
+    # the uncompensated error grows to the paper's size, the Kriging trend absorbs it
+    off = RigidTransform(rpy_to_matrix([0.008, -0.008, 0.008]), np.array([0.25, -0.25, 0.25]))
+    to_base = RigidTransform.from_matrix(off.matrix @ reg.transform.matrix)
+    e_s2 = measurement_errors(nominal, samples.q_deg, to_base.apply(cell.measure(samples.q_deg, rng=rng)))
+    e_v2 = measurement_errors(nominal, validation.q_deg, to_base.apply(cell.measure(validation.q_deg, rng=rng)))
+    none2 = validate(None, validation.q_deg, e_v2).stats
+    fitted2 = validate(fit_error_model(samples.q_deg, e_s2, FAST), validation.q_deg, e_v2).stats
+    assert 0.35 < none2["mean_mm"] < 1.0 and fitted2["mean_mm"] < 0.15 * none2["mean_mm"] and fitted2["max_mm"] < 0.3 * none2["max_mm"]
     # noise-free: the smooth geometric error is interpolated almost exactly
     exact = SyntheticCell.draw(nominal.description, seed=7, non_geometric=False, noise=False)
     e_s0 = exact.true_positions_mm(samples.q_deg) - nominal.fk_batch(samples.q_deg)[0]

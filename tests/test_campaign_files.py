@@ -258,6 +258,14 @@ def test_cli_plan_fit_validate_report(tmp_path: Path, budget: Path, capsys) -> N
     assert results["kriging"]["stats"]["mean_mm"] < 0.3 * results["none"]["stats"]["mean_mm"]
     assert results["calibration"]["stats"]["max_mm"] < 1e-3  # noise-free geometry: LM is exact
     assert results["kriging"]["names"] == [plan.names[i] for i in plan.select("validation")]
+    # a validation file without registration points uses the fit's frame: same numbers here
+    rows = plan.select("validation")
+    write_tracker_csv(out / "validation_only.csv", [plan.names[i] for i in rows], cell.measure(plan.q_deg[rows]))
+    assert _cli("validate", "--plan", str(out / "plan.csv"), "--measured", str(out / "validation_only.csv"), "--fit", str(out / "fit.json"),
+                "--condition", "kriging_fit_frame") == 0
+    again = json.loads((out / "validation_kriging_fit_frame.json").read_text())
+    assert again["registration"]["method"] == "from fit"
+    assert again["stats"]["mean_mm"] == pytest.approx(results["kriging"]["stats"]["mean_mm"], abs=1e-6)
     assert _cli("report", *(f"--result={out / f'validation_{p}.json'}" for p in results), "--out", str(out / "report")) == 0
     printed = capsys.readouterr().out
     assert "| no compensation (`none`) | 30 |" in printed and (out / "report" / "errors_per_point.png").is_file()
