@@ -27,37 +27,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+# Heavy modules (numpy, scipy, Pinocchio, matplotlib) are imported by the actions, not here:
+# `hilgw` builds every subcommand's parser at start-up and must stay quick.
 
-from control.campaign import (
-    CalibratedErrorModel,
-    CampaignInputError,
-    RigidTransform,
-    approach_directions,
-    calibrated_description,
-    error_stats,
-    fit_error_model,
-    geometric_calibration,
-    kriging_inputs,
-    measurement_errors,
-    plan_poses,
-    register_frames,
-    validate,
-)
-from control.kinematics import KR210_HOME_DEG, Robot, kr210_r2700_extra_description, x_normal_tool
-from control.kriging import Kriging
-from gateway.campaign_files import (
-    CampaignFileError,
-    PlanTable,
-    load_campaign_settings,
-    measured_set,
-    plan_table,
-    read_plan_csv,
-    read_tracker_csv,
-    write_krl_points,
-    write_plan_csv,
-    match_points,
-)
+_HOME_DEG = (0.0, -90.0, 90.0, 0.0, 0.0, 0.0)  # KUKA HOME (control.kinematics.KR210_HOME_DEG)
 
 FIT_FORMAT = "hilgw-campaign-fit"
 VALIDATION_FORMAT = "hilgw-campaign-validation"
@@ -79,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="edges: the samples include the box's corners and edge points")
     plan.add_argument("--edge-fraction", type=float, default=0.2, help="share of samples on the box boundary with --coverage edges")
     plan.add_argument("--smr-mm", type=_floats3, help="measurement point in tool0, mm: X,Y,Z (default [tool] smr_mm)")
-    plan.add_argument("--q-start-deg", type=_floats6, default=KR210_HOME_DEG, help="pose the program starts from (default HOME)")
+    plan.add_argument("--q-start-deg", type=_floats6, default=_HOME_DEG, help="pose the program starts from (default HOME)")
     plan.add_argument("--out", default="campaign", help="output directory (default ./campaign)")
     plan.set_defaults(campaign_handler=_plan)
 
@@ -133,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the chosen campaign action; errors on bad input exit with status 2."""
     try:
         return int(args.campaign_handler(args) or 0)
-    except (CampaignInputError, ValueError) as exc:
+    except ValueError as exc:  # CampaignInputError and CampaignFileError are ValueErrors
         print(f"hilgw campaign {args.campaign_command}: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:
@@ -147,6 +120,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _plan(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from control.campaign import CampaignInputError, plan_poses
+    from gateway.campaign_files import load_campaign_settings, plan_table, write_krl_points, write_plan_csv
+
     settings = load_campaign_settings(args.budget)
     protocol = settings.protocol
     smr = args.smr_mm or settings.smr_mm
@@ -200,6 +178,12 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def _fit(args: argparse.Namespace) -> int:
+
+    import numpy as np
+
+    from control.campaign import CampaignInputError, error_stats, fit_error_model, geometric_calibration, kriging_inputs, measurement_errors
+    from gateway.campaign_files import load_campaign_settings, match_points, measured_set, read_plan_csv, read_tracker_csv
+
     started = time.perf_counter()
     plan = read_plan_csv(args.plan)
     measured = read_tracker_csv(args.measured, duplicates=args.duplicates)
@@ -272,6 +256,11 @@ def _fit(args: argparse.Namespace) -> int:
 
 
 def _validate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from control.campaign import CampaignInputError, RigidTransform, error_stats, kriging_inputs, measurement_errors, validate
+    from gateway.campaign_files import CampaignFileError, match_points, measured_set, read_plan_csv, read_tracker_csv
+
     fit_path = Path(args.fit)
     try:
         fit = json.loads(fit_path.read_text(encoding="utf-8"))
@@ -333,6 +322,10 @@ def _validate(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from control.campaign import CampaignInputError
+    from gateway.campaign_files import CampaignFileError
     from gateway.campaign_report import write_report
 
     errors: dict[str, np.ndarray] = {}
@@ -376,23 +369,29 @@ def _report(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------
 
 
-def nominal_robot(tool_xyz_mm) -> Robot:
-    """The nominal KR210 R2700 extra with the measurement frame (x = flange normal) at tool_xyz_mm."""
+def nominal_robot(tool_xyz_mm):
+    """The nominal KR210 R2700 extra (control.kinematics.Robot) with the measurement frame
+    (x = flange normal) at tool_xyz_mm."""
+    from control.kinematics import Robot, kr210_r2700_extra_description, x_normal_tool
+
     return Robot(kr210_r2700_extra_description(x_normal_tool(tuple(float(v) for v in tool_xyz_mm))))
 
 
 class _Applied:
     """A stored transform with the Registration.apply interface."""
 
-    def __init__(self, transform: RigidTransform) -> None:
+    def __init__(self, transform) -> None:
         self.transform = transform
 
     def apply(self, points):
         return self.transform.apply(points)
 
 
-def _register(plan: PlanTable, measured, rows, robot: Robot, frame: str, fallback):
+def _register(plan, measured, rows, robot, frame: str, fallback):
     """Registration from the measured registration points (else the fallback set)."""
+    from control.campaign import register_frames
+    from gateway.campaign_files import measured_set
+
     if frame == "base":
         return None, {"method": "none (base frame)", "n_points": 0, "rms_mm": 0.0, "max_mm": 0.0, "mean_mm": 0.0}
     reg_set = measured_set(plan, measured, "registration", rows)
@@ -412,15 +411,20 @@ def _register(plan: PlanTable, measured, rows, robot: Robot, frame: str, fallbac
     return registration, info
 
 
-def _approach(plan: PlanTable, set_name: str, plan_rows: np.ndarray) -> np.ndarray:
+def _approach(plan, set_name: str, plan_rows):
     """Approach directions of the measured rows: the robot visited the whole set in order."""
+    from control.campaign import approach_directions
+
     set_rows = plan.select(set_name)
     directions = approach_directions(plan.q_deg[set_rows], plan.q_start_deg)
     position = {int(r): k for k, r in enumerate(set_rows)}
     return directions[[position[int(r)] for r in plan_rows]]
 
 
-def _model(predict: str, fit: dict, directory: Path, robot: Robot):
+def _model(predict: str, fit: dict, directory: Path, robot):
+    from control.campaign import CalibratedErrorModel, CampaignInputError, calibrated_description
+    from control.kriging import Kriging
+
     if predict == "none":
         return None
     if predict == "kriging":
