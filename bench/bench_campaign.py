@@ -20,7 +20,9 @@ parameters), calibration_kriging (LM + Kriging on its residuals), kriging (joint
 the paper's error similarity), kriging_edges (samples include the box corners/edges),
 kriging_approach (approach direction of all six joints as extra inputs). Kriging settings:
 [kriging] of the budget (linear trend, theta in [1e-3, 1e2], 30 starts), one shared theta.
-Writes bench/results/campaign.json and prints the table (mean over seeds, worst max).
+Writes bench/results/campaign.json and prints the table (mean over seeds, average and worst
+max). Fit times are given as wall clock and as this process's CPU time (the machine is shared:
+wall clock grows with the load, CPU time much less).
 """
 
 from __future__ import annotations
@@ -85,39 +87,56 @@ def run_seed(nominal: Robot, seed: int, non_geometric: bool, settings: KrigingSe
     e_e = measurement_errors(nominal, q_e, base_e)
     e_v = measurement_errors(nominal, q_v, base_v)
 
-    out: dict = {"registration_rms_mm": registration.rms_mm, "fit_s": {}}
+    out: dict = {"registration_rms_mm": registration.rms_mm, "fit_s": {}, "fit_cpu_s": {}}
+    clock = _Clock(out)
     errors: dict[str, np.ndarray] = {"none": validate(None, q_v, e_v).residual_norm_mm}
 
-    t0 = time.perf_counter()
-    kriging = fit_error_model(q_s, e_s, settings)
-    out["fit_s"]["kriging"] = time.perf_counter() - t0
+    with clock("kriging"):
+        kriging = fit_error_model(q_s, e_s, settings)
     errors["kriging"] = validate(kriging, q_v, e_v).residual_norm_mm
 
-    t0 = time.perf_counter()
-    kriging_edges = fit_error_model(q_e, e_e, settings)
-    out["fit_s"]["kriging_edges"] = time.perf_counter() - t0
+    with clock("kriging_edges"):
+        kriging_edges = fit_error_model(q_e, e_e, settings)
     errors["kriging_edges"] = validate(kriging_edges, q_v, e_v).residual_norm_mm
 
     approach_settings = KrigingSettings(**{**settings.__dict__, "approach_joints": (0, 1, 2, 3, 4, 5)})
-    t0 = time.perf_counter()
-    kriging_approach = fit_error_model(q_s, e_s, approach_settings, approach=a_s)
-    out["fit_s"]["kriging_approach"] = time.perf_counter() - t0
+    with clock("kriging_approach"):
+        kriging_approach = fit_error_model(q_s, e_s, approach_settings, approach=a_s)
     errors["kriging_approach"] = validate(kriging_approach, q_v, e_v, inputs=kriging_inputs(q_v, a_v, approach_settings.approach_joints)).residual_norm_mm
 
-    t0 = time.perf_counter()
-    calibration = geometric_calibration(nominal, q_s, base_s)
-    out["fit_s"]["calibration"] = time.perf_counter() - t0
+    with clock("calibration"):
+        calibration = geometric_calibration(nominal, q_s, base_s)
     out["calibration_parameters"] = len(calibration.parameter_names)
     out["calibration_sample_residual_mean_mm"] = calibration.stats["mean_mm"]
     errors["calibration"] = validate(CalibratedErrorModel(nominal, calibration), q_v, e_v).residual_norm_mm
 
-    t0 = time.perf_counter()
-    residual_model = fit_error_model(q_s, calibration.residual_mm, settings)
-    out["fit_s"]["calibration_kriging"] = out["fit_s"]["calibration"] + time.perf_counter() - t0
+    with clock("calibration_kriging", add="calibration"):
+        residual_model = fit_error_model(q_s, calibration.residual_mm, settings)
     errors["calibration_kriging"] = validate(CalibratedErrorModel(nominal, calibration, residual_model), q_v, e_v).residual_norm_mm
 
     out["conditions"] = {key: {k: v for k, v in error_stats(errors[key]).items() if k != "n"} for key in CONDITIONS}
     return out
+
+
+class _Clock:
+    """Context manager factory: wall-clock and process CPU seconds of a block into out."""
+
+    def __init__(self, out: dict) -> None:
+        self.out = out
+
+    def __call__(self, key: str, add: str | None = None) -> "_Clock":
+        self.key, self.add = key, add
+        return self
+
+    def __enter__(self) -> None:
+        self.t0, self.c0 = time.perf_counter(), time.process_time()
+
+    def __exit__(self, *exc) -> None:
+        wall, cpu = time.perf_counter() - self.t0, time.process_time() - self.c0
+        if self.add:  # LM + residual Kriging: include the LM fit
+            wall += self.out["fit_s"][self.add]
+            cpu += self.out["fit_cpu_s"][self.add]
+        self.out["fit_s"][self.key], self.out["fit_cpu_s"][self.key] = wall, cpu
 
 
 def summarise(per_seed: dict[int, dict]) -> dict:
@@ -131,9 +150,10 @@ def summarise(per_seed: dict[int, dict]) -> dict:
             "p95_mm": float(np.mean([r["p95_mm"] for r in rows])),
             "mean_mm_range": [float(np.min([r["mean_mm"] for r in rows])), float(np.max([r["mean_mm"] for r in rows]))],
         }
-        fits = [r["fit_s"].get(key) for r in per_seed.values() if key in r["fit_s"]]
+        fits = [r["fit_s"][key] for r in per_seed.values() if key in r["fit_s"]]
         if fits:
             summary[key]["fit_s_avg"] = float(np.mean(fits))
+            summary[key]["fit_cpu_s_avg"] = float(np.mean([r["fit_cpu_s"][key] for r in per_seed.values()]))
     return summary
 
 
@@ -167,9 +187,9 @@ def main() -> int:
     path = write_result("campaign", result)
     for scenario, data in result["scenarios"].items():
         print(f"\n{scenario} (seeds {seeds}; mm over {N_VALIDATION} validation points)")
-        print(f"{'condition':>22} {'mean':>7} {'max avg':>8} {'max worst':>9} {'p95':>7} {'fit s':>7}")
+        print(f"{'condition':>22} {'mean':>7} {'max avg':>8} {'max worst':>9} {'p95':>7} {'fit s':>7} {'cpu s':>7}")
         for key, s in data["summary"].items():
-            fit = f"{s['fit_s_avg']:7.2f}" if "fit_s_avg" in s else f"{'-':>7}"
+            fit = f"{s['fit_s_avg']:7.2f} {s['fit_cpu_s_avg']:7.2f}" if "fit_s_avg" in s else f"{'-':>7} {'-':>7}"
             print(f"{key:>22} {s['mean_mm']:7.3f} {s['max_mm_avg']:8.3f} {s['max_mm_worst']:9.3f} {s['p95_mm']:7.3f} {fit}")
     print(f"\nwrote {path} ({result['runtime_s']:.0f} s)")
     return 0

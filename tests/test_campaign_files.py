@@ -276,6 +276,22 @@ def test_cli_plan_fit_validate_report(tmp_path: Path, budget: Path, capsys) -> N
     assert _cli("validate", "--plan", str(out / "plan.csv"), "--measured", str(out / "validation.csv"), "--fit", str(out / "plan.csv")) == 2
 
 
+def test_cli_base_frame_measurements(tmp_path: Path) -> None:
+    out = tmp_path / "b"
+    assert _cli("plan", "--samples", "40", "--validation", "10", "--registration", "0", "--seed", "9", "--out", str(out)) == 0
+    plan = read_plan_csv(out / "plan.csv")
+    cell = SyntheticCell.draw(campaign_cli.nominal_robot(plan.tool_xyz_mm).description, seed=6, non_geometric=False, noise=False)
+    for set_name in ("samples", "validation"):
+        rows = plan.select(set_name)
+        write_tracker_csv(out / f"{set_name}.csv", [plan.names[i] for i in rows], cell.true_positions_mm(plan.q_deg[rows]))
+    assert _cli("fit", "--plan", str(out / "plan.csv"), "--measured", str(out / "samples.csv"), "--frame", "base", "--n-starts", "3") == 0
+    assert json.loads((out / "fit.json").read_text())["registration"]["method"] == "none (base frame)"
+    assert _cli("validate", "--plan", str(out / "plan.csv"), "--measured", str(out / "validation.csv"), "--fit", str(out / "fit.json")) == 0
+    doc = json.loads((out / "validation_kriging.json").read_text())
+    # base-frame geometry error (no registration absorbs it) is large; Kriging removes most
+    assert doc["uncompensated"]["stats"]["mean_mm"] > 0.3 and doc["stats"]["mean_mm"] < 0.2 * doc["uncompensated"]["stats"]["mean_mm"]
+
+
 def test_cli_fit_refuses_too_few_points(tmp_path: Path, capsys) -> None:
     out = tmp_path / "c"
     assert _cli("plan", "--samples", "6", "--validation", "2", "--registration", "0", "--out", str(out)) == 0
