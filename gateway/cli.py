@@ -150,6 +150,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("check", "gateway.preflight", "pre-flight: kernel, RT limits, NIC, devices, config vs robot files"),
     ("plc-status", "gateway.plc_status", "Modbus TCP status server for the cell PLC (reads a running loop)"),
     ("metrics", "gateway.metrics", "Prometheus exporter for a running loop"),
+    ("campaign", "gateway.campaign_cli", "measurement campaigns: plan, fit, validate, report"),
 ]
 
 
