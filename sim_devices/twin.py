@@ -1,0 +1,663 @@
+"""The digital twin's "true" KR210 R2700 extra, drawn from an error budget (error-budget.md).
+
+One `KR210Twin(budget, seed)` is one real robot: its geometry, zero offsets, SMR, tracker
+placement, gratings and transmission phases are drawn once from the budget's seeded streams.
+It answers, without any per-cycle dynamics (that is `sim_devices.twin_plant`):
+
+- `output_deg(q_motor, approach)`   output-side (reducer) angles for motor-side angles:
+      q_out = q_m + zero_offset + transmission(q_m) + hysteresis + twist + noise
+- `smr_base_mm(q_out)`              true SMR position (FK of the perturbed geometry at q_out,
+                                    plus the twist outside the reducer, plus cart noise)
+- `tracker_from_base` / `to_tracker_mm(p)`   the laser tracker's frame
+- `readhead_params(joint)`          the true grating of a joint as `ReadheadParams`
+- `settle(q_command, feedback_joints=...)`   quasi-static steady state: open-loop joints at
+      their output angle, grating joints wherever the loop holds the *reading* at its target
+      (within gratings.control_residual_deg)
+- `QuasiStaticSession`              the same with approach directions from the point order
+
+Model (per joint i, deg; tau_i the gravity torque the joint holds, Nm):
+    transmission = sum_h amp_h sin(cycles_h q_m[rad] + phase_h)          (random phases)
+    w            = floor + (1 - floor) exp(-|tau| / tau_ref)
+    hysteresis   = -(lost / 2) (w s + (1 - w) sign(tau))                  (s: last approach)
+    twist        = -reducer_fraction tau / K   (- the same at the mastering pose when
+                                                load-corrected mastering is on)
+tau comes from Pinocchio gravity of the nominal model carrying the link masses (kr210.md),
+the wrist mass and the payload, with the A2 balancer carrying a2_balancer_fraction of the
+unloaded arm's A2 torque evaluated at the elbow angle a2_balancer_q3_deg.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+
+from control.grating_cal import GratingCalibration, calibrate_grating
+from control.kinematics import (
+    GeometryErrors,
+    Placement,
+    Robot,
+    RobotDescription,
+    draw_geometry_errors,
+    kr210_r2700_extra_description,
+    perturbed_description,
+    x_normal_tool,
+)
+from control.rotations import rpy_to_matrix
+from sim_devices.budget import N_JOINTS, ErrorBudget, load_budget
+from sim_devices.readhead import Readhead, ReadheadParams
+
+_GRAVITY_M_S2 = 9.81
+_DEG = 180.0 / math.pi
+
+
+# --------------------------------------------------------------------------------------
+# Switches and link masses
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ErrorSources:
+    """Which error sources the twin applies (all on by default). Every source is drawn in
+    any case from its own stream, so switching one off never changes the others."""
+
+    geometry: bool = True  # joint origin translations and axis rotations
+    zero_offsets: bool = True
+    smr: bool = True  # SMR calibration error
+    base: bool = True  # tracker-to-base transform error
+    registration: bool = True  # residual of the registration frame construction
+    compliance: bool = True  # gravity twist
+    backlash: bool = True  # direction-dependent lost motion
+    transmission: bool = True
+    joint_noise: bool = True
+    cart_noise: bool = True
+    grating_errors: bool = True  # radius, eccentricity, ovality (temperature stays on)
+    tracker_noise: bool = True
+
+    @staticmethod
+    def none() -> "ErrorSources":
+        """A perfect robot (nominal geometry, no errors, no noise)."""
+        return ErrorSources(**{f.name: False for f in fields(ErrorSources)})
+
+    @staticmethod
+    def only(*names: str) -> "ErrorSources":
+        """Only the named sources on, e.g. ErrorSources.only("zero_offsets")."""
+        known = {f.name for f in fields(ErrorSources)}
+        unknown = sorted(set(names) - known)
+        if unknown:
+            raise ValueError(f"unknown error source(s) {unknown}; known: {sorted(known)}")
+        return replace(ErrorSources.none(), **{name: True for name in names})
+
+
+@dataclass(frozen=True)
+class LinkMass:
+    """A link's mass and centre of mass in its joint frame (mm, at q = 0)."""
+
+    mass_kg: float
+    com_mm: tuple[float, float, float]
+
+
+#: Masses from kr210.md (kroshu description); the centres of mass are this twin's estimate
+#: (link frames have x along the arm at q = 0): upper arm at mid-length, the A3 housing with
+#: the wrist motors near the elbow, link 4's mass at the wrist centre (budget: "kroshu
+#: link-4 mass already sits at the wrist"). They give A2 about -3.2..-1.1 kNm and A3 about
+#: -0.95..-0.75 kNm over the paper's box without payload (kr210.md: -3.1..-0.9 / -1.0..-0.7).
+KR210_LINK_MASSES: tuple[LinkMass, ...] = (
+    LinkMass(377.29, (100.0, 0.0, 200.0)),
+    LinkMass(231.49, (575.0, 0.0, 0.0)),
+    LinkMass(173.31, (200.0, 0.0, -41.0)),
+    LinkMass(57.53, (1200.0, 0.0, 0.0)),
+    LinkMass(0.0, (0.0, 0.0, 0.0)),
+    LinkMass(0.0, (0.0, 0.0, 0.0)),
+)
+
+
+# --------------------------------------------------------------------------------------
+# Gravity
+# --------------------------------------------------------------------------------------
+
+
+class GravityModel:
+    """Joint gravity torques (Nm) of the nominal arm with payload, A2 balancer subtracted."""
+
+    def __init__(self, budget: ErrorBudget, links: Sequence[LinkMass] = KR210_LINK_MASSES) -> None:
+        if len(links) != N_JOINTS:
+            raise ValueError(f"links must give {N_JOINTS} LinkMass entries, got {len(links)}")
+        c = budget.compliance
+        description = kr210_r2700_extra_description()
+        self._arm = _massive_model(description, links, c.wrist_mass_kg, 0.0, c.payload_com_mm)
+        self._loaded = _massive_model(description, links, c.wrist_mass_kg, c.payload_kg, c.payload_com_mm)
+        self._arm_data = self._arm.model.createData()
+        self._loaded_data = self._loaded.model.createData()
+        self.balancer_fraction = c.a2_balancer_fraction
+        self.balancer_q3_deg = c.a2_balancer_q3_deg
+
+    def arm_torque_Nm(self, q_deg: ArrayLike) -> NDArray[np.float64]:
+        """Gravity torques of the arm alone (no payload, no balancer)."""
+        return pin.computeGeneralizedGravity(self._arm.model, self._arm_data, np.radians(_q6(q_deg))).copy()
+
+    def balancer_torque_Nm(self, q2_deg: float) -> float:
+        """What the A2 balancer carries at this A2 angle (a spring on link 2: q2 only)."""
+        q = np.zeros(N_JOINTS)
+        q[1], q[2] = q2_deg, self.balancer_q3_deg
+        return self.balancer_fraction * float(self.arm_torque_Nm(q)[1])
+
+    def torque_Nm(self, q_deg: ArrayLike) -> NDArray[np.float64]:
+        """Torques the joints hold: arm + payload gravity minus the A2 balancer."""
+        q = _q6(q_deg)
+        tau = pin.computeGeneralizedGravity(self._loaded.model, self._loaded_data, np.radians(q)).copy()
+        tau[1] -= self.balancer_torque_Nm(float(q[1]))
+        return tau
+
+
+def _massive_model(
+    description: RobotDescription,
+    links: Sequence[LinkMass],
+    wrist_mass_kg: float,
+    payload_kg: float,
+    payload_com_mm: Sequence[float],
+) -> Robot:
+    """A Robot whose Pinocchio model carries point masses (kinematics has none)."""
+    robot = Robot(description)
+    model = robot.model
+    for joint_id, link in enumerate(links, start=1):
+        if link.mass_kg > 0:
+            model.appendBodyToJoint(joint_id, _point_mass(link.mass_kg, link.com_mm), pin.SE3.Identity())
+    if wrist_mass_kg > 0:  # at the wrist centre: the A5 origin, carried by link 4
+        wrist = description.joints[4].origin_xyz_mm
+        model.appendBodyToJoint(4, _point_mass(wrist_mass_kg, wrist), pin.SE3.Identity())
+    if payload_kg > 0:
+        flange = description.flange.matrix()
+        com_in_link6 = flange[:3, :3] @ np.asarray(payload_com_mm, float) + flange[:3, 3]
+        model.appendBodyToJoint(6, _point_mass(payload_kg, com_in_link6), pin.SE3.Identity())
+    return robot
+
+
+def _point_mass(mass_kg: float, com_mm: Sequence[float]) -> pin.Inertia:
+    # A small sphere-like inertia keeps the model well-formed; gravity needs only m and c.
+    return pin.Inertia(mass_kg, np.asarray(com_mm, float) / 1000.0, np.eye(3) * mass_kg * 1e-3)
+
+
+# --------------------------------------------------------------------------------------
+# The draw
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GratingTruth:
+    """The real grating of one joint: true radius, arc-centre offset, ovality."""
+
+    radius_mm: float
+    eccentricity_um: float
+    eccentricity_phase_deg: float
+    ovality_um: float
+    ovality_phase_deg: float
+
+
+@dataclass(frozen=True)
+class TwinDraw:
+    """Everything random about one twin (fixed for its life)."""
+
+    geometry: GeometryErrors  # origin errors (zero offsets kept apart, below)
+    zero_offset_deg: NDArray[np.float64]
+    smr_true_mm: NDArray[np.float64]  # SMR in the flange frame
+    tracker_from_base: NDArray[np.float64]  # 4x4, mm: p_tracker = T p_base
+    registration_residual: NDArray[np.float64]  # 4x4 error of the constructed base frame
+    transmission_phase_rad: NDArray[np.float64]  # 6 x harmonics
+    gratings: tuple[GratingTruth, ...]
+
+
+def draw_twin(budget: ErrorBudget, sources: ErrorSources = ErrorSources(), seed: int | None = None,
+              tracker_mount: NDArray[np.float64] | None = None) -> TwinDraw:
+    """Draw one true robot. `tracker_mount`: nominal 4x4 tracker_from_base (identity)."""
+    g = budget.geometry
+    geo = draw_geometry_errors(budget.rng("geometry", seed), g.trans_sigma_mm, g.rot_sigma_deg, g.zero_sigma_deg,
+                               tool_sigma_mm=budget.tool.smr_sigma_mm)
+    zero = geo.zero_offset_deg if sources.zero_offsets else np.zeros(N_JOINTS)
+    smr_error = geo.tool_translation_mm if sources.smr else np.zeros(3)
+    if sources.geometry:
+        geometry = GeometryErrors(geo.origin_translation_mm, geo.origin_rotation_deg, np.zeros(N_JOINTS))
+    else:
+        geometry = GeometryErrors.zeros(N_JOINTS)
+
+    r = budget.registration
+    base_rng = budget.rng("base", seed)
+    base_t, base_r = base_rng.normal(size=3) * r.base_trans_sigma_mm, base_rng.normal(size=3) * r.base_rot_sigma_deg
+    base = _transform(base_t, base_r) if sources.base else np.eye(4)
+    mount = np.eye(4) if tracker_mount is None else np.asarray(tracker_mount, float)
+    if mount.shape != (4, 4):
+        raise ValueError(f"tracker_mount must be a 4x4 transform, got shape {mount.shape}")
+
+    reg_rng = budget.rng("registration", seed)
+    reg_t, reg_r = reg_rng.normal(size=3) * r.residual_trans_mm, reg_rng.normal(size=3) * r.residual_rot_deg
+    # An error of the constructed base frame itself: its rotation pivots about the base origin.
+    residual = _transform(reg_t, reg_r)
+
+    harmonics = max(len(row) for row in budget.transmission.amp_deg)
+    phases = budget.rng("transmission", seed).uniform(0.0, 2.0 * math.pi, size=(N_JOINTS, harmonics))
+
+    gr = budget.gratings
+    grating_rng = budget.rng("gratings", seed)
+    truths = []
+    for i in range(N_JOINTS):
+        radius_err = grating_rng.normal() * gr.radius_sigma_mm
+        ecc_xy = grating_rng.normal(size=2) * gr.eccentricity_um[i]  # arc centre vs axis, per axis
+        ova_xy = grating_rng.normal(size=2) * gr.ovality_um[i]
+        if not sources.grating_errors:
+            radius_err, ecc_xy, ova_xy = 0.0, np.zeros(2), np.zeros(2)
+        truths.append(GratingTruth(
+            radius_mm=gr.radius_mm[i] + radius_err,
+            eccentricity_um=float(np.hypot(*ecc_xy)),
+            eccentricity_phase_deg=math.degrees(math.atan2(ecc_xy[1], ecc_xy[0])),
+            ovality_um=float(np.hypot(*ova_xy)),
+            ovality_phase_deg=math.degrees(math.atan2(ova_xy[1], ova_xy[0])),
+        ))
+    return TwinDraw(
+        geometry=geometry,
+        zero_offset_deg=np.asarray(zero, float),
+        smr_true_mm=np.asarray(budget.tool.smr_mm, float) + smr_error,
+        tracker_from_base=mount @ base,
+        registration_residual=residual if sources.registration else np.eye(4),
+        transmission_phase_rad=phases,
+        gratings=tuple(truths),
+    )
+
+
+def _transform(translation_mm: ArrayLike, rpy_deg: ArrayLike) -> NDArray[np.float64]:
+    t = np.eye(4)
+    t[:3, :3] = rpy_to_matrix(rpy_deg)
+    t[:3, 3] = np.asarray(translation_mm, float)
+    return t
+
+
+# --------------------------------------------------------------------------------------
+# The twin
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JointErrorTerms:
+    """The parts of q_out - q_m per joint (deg), for inspection and tests."""
+
+    zero_offset_deg: NDArray[np.float64]
+    transmission_deg: NDArray[np.float64]
+    hysteresis_deg: NDArray[np.float64]
+    twist_deg: NDArray[np.float64]  # inside the reducer (a grating sees it)
+    twist_outside_deg: NDArray[np.float64]  # outside the reducer (only the pose sees it)
+    torque_Nm: NDArray[np.float64]
+
+    @property
+    def total_deg(self) -> NDArray[np.float64]:
+        """q_out - q_m without noise."""
+        return self.zero_offset_deg + self.transmission_deg + self.hysteresis_deg + self.twist_deg
+
+
+@dataclass(frozen=True)
+class SettledPose:
+    """A quasi-static steady state."""
+
+    q_command_deg: NDArray[np.float64]
+    q_motor_deg: NDArray[np.float64]  # what AIPos would report
+    q_out_deg: NDArray[np.float64]  # output side: what the readheads see
+    smr_base_mm: NDArray[np.float64]  # true SMR position, robot base frame (cart noise in)
+    approach: NDArray[np.float64]  # direction state s used per joint (-1..+1)
+    feedback_joints: tuple[int, ...]  # 1-based
+
+
+class KR210Twin:
+    """One true KR210 R2700 extra drawn from `budget` (seed: meta.seed unless given)."""
+
+    def __init__(
+        self,
+        budget: ErrorBudget | None = None,
+        seed: int | None = None,
+        sources: ErrorSources = ErrorSources(),
+        tracker_mount: NDArray[np.float64] | None = None,
+        links: Sequence[LinkMass] = KR210_LINK_MASSES,
+    ) -> None:
+        self.budget = load_budget() if budget is None else budget
+        self.seed = self.budget.seed if seed is None else seed
+        self.budget = self.budget.with_seed(self.seed)
+        self.sources = sources
+        b = self.budget
+        self.draw = draw_twin(b, sources, tracker_mount=tracker_mount)
+        #: The robot as the controller and the compensation know it (nominal geometry, the
+        #: nominal SMR; x axis of the tool frame = flange normal, as [protocol] uses it).
+        self.nominal = Robot(kr210_r2700_extra_description(x_normal_tool(b.tool.smr_mm)))
+        true_description = perturbed_description(kr210_r2700_extra_description(Placement()), self.draw.geometry)
+        self.true_robot = Robot(true_description.with_tool(Placement(tuple(self.draw.smr_true_mm))))
+        self.gravity = GravityModel(b, links)
+        c, bl = b.compliance, b.backlash
+        self._stiffness = np.asarray(c.stiffness_Nm_rad, float)
+        self._reducer_fraction = c.reducer_fraction
+        self._lost_deg = bl.lost_motion_deg if sources.backlash else np.zeros(N_JOINTS)
+        self._tau_ref = np.asarray(bl.load_tau_ref_Nm, float)
+        self._floor = np.asarray(bl.load_floor, float)
+        self._amp = _table(b.transmission.amp_deg) if sources.transmission else np.zeros_like(_table(b.transmission.amp_deg))
+        self._cycles = _table(b.transmission.cycles_per_rev)
+        self._mastering_twist_rad = np.zeros(N_JOINTS)
+        if c.load_corrected_mastering:
+            self._mastering_twist_rad = self._twist_rad(self.gravity.torque_Nm(c.mastering_pose_deg))
+        self._joint_sigma = np.asarray(b.repeatability.joint_sigma_deg, float) if sources.joint_noise else np.zeros(N_JOINTS)
+        self._cart_sigma = b.repeatability.cart_sigma_mm if sources.cart_noise else 0.0
+        self._joint_noise_rng = b.rng("joint_noise")
+        self._cart_noise_rng = b.rng("cart_noise")
+        self._residual_rng = b.rng("control_residual")
+        self.delta_T_K = 0.0  # scale temperature vs calibration (set_scale_temperature)
+        self._readhead_params: dict[int, list[ReadheadParams]] = {}
+
+    # -- the joint model -------------------------------------------------------------
+    @property
+    def zero_offset_deg(self) -> NDArray[np.float64]:
+        return self.draw.zero_offset_deg.copy()
+
+    @property
+    def lost_motion_deg(self) -> NDArray[np.float64]:
+        return self._lost_deg.copy()
+
+    def _twist_rad(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Total joint twist (inside + outside the reducer) under torque tau, rad."""
+        if not self.sources.compliance:
+            return np.zeros(N_JOINTS)
+        return -tau / self._stiffness
+
+    def load_weight(self, torque_Nm: ArrayLike) -> NDArray[np.float64]:
+        """w = floor + (1 - floor) exp(-|tau| / tau_ref): share of lost motion a reversal crosses."""
+        tau = np.asarray(torque_Nm, float)
+        return self._floor + (1.0 - self._floor) * np.exp(-np.abs(tau) / self._tau_ref)
+
+    def transmission_deg(self, q_motor_deg: ArrayLike) -> NDArray[np.float64]:
+        """Cyclic transmission error on the output, deg."""
+        q = np.radians(_q6(q_motor_deg))[:, None]
+        return np.sum(self._amp * np.sin(self._cycles * q + self.draw.transmission_phase_rad), axis=1)
+
+    def error_terms(self, q_motor_deg: ArrayLike, approach: ArrayLike) -> JointErrorTerms:
+        """The deterministic parts of q_out - q_m at motor angles q_m and direction state s.
+
+        approach: per joint s in [-1, +1] (+1: last approached moving in +; the dynamic plant
+        passes intermediate values while a reversal crosses the play).
+        """
+        q_m = _q6(q_motor_deg)
+        s = np.clip(np.broadcast_to(np.asarray(approach, float), (N_JOINTS,)), -1.0, 1.0)
+        tau = self.gravity.torque_Nm(q_m)
+        w = self.load_weight(tau)
+        hysteresis = -(self._lost_deg / 2.0) * (w * s + (1.0 - w) * np.sign(tau))
+        twist = (self._twist_rad(tau) - self._mastering_twist_rad) * _DEG
+        return JointErrorTerms(
+            zero_offset_deg=self.draw.zero_offset_deg.copy(),
+            transmission_deg=self.transmission_deg(q_m),
+            hysteresis_deg=hysteresis,
+            twist_deg=self._reducer_fraction * twist,
+            twist_outside_deg=(1.0 - self._reducer_fraction) * twist,
+            torque_Nm=tau,
+        )
+
+    def draw_joint_noise_deg(self) -> NDArray[np.float64]:
+        """One arrival's repeatability offsets (before the grating), deg."""
+        return self._joint_noise_rng.normal(size=N_JOINTS) * self._joint_sigma
+
+    def draw_cart_noise_mm(self) -> NDArray[np.float64]:
+        """One arrival's Cartesian repeatability (not removed by joint feedback), mm."""
+        return self._cart_noise_rng.normal(size=3) * self._cart_sigma
+
+    def output_deg(self, q_motor_deg: ArrayLike, approach: ArrayLike,
+                   joint_noise_deg: ArrayLike | None = None) -> NDArray[np.float64]:
+        """Output-side angles q_out for motor-side q_m (noise: given, or none)."""
+        terms = self.error_terms(q_motor_deg, approach)
+        noise = np.zeros(N_JOINTS) if joint_noise_deg is None else np.asarray(joint_noise_deg, float)
+        return _q6(q_motor_deg) + terms.total_deg + noise
+
+    # -- the pose ----------------------------------------------------------------------
+    def smr_base_mm(self, q_out_deg: ArrayLike, q_motor_deg: ArrayLike | None = None,
+                    cart_noise_mm: ArrayLike | None = None) -> NDArray[np.float64]:
+        """True SMR position (robot base frame, mm) at output angles q_out.
+
+        q_motor_deg (for the torque) is needed only when part of the twist lies outside the
+        reducer (reducer_fraction < 1); q_out stands in for it otherwise.
+        """
+        q = _q6(q_out_deg).copy()
+        if self._reducer_fraction < 1.0 and self.sources.compliance:
+            q_for_torque = q if q_motor_deg is None else _q6(q_motor_deg)
+            tau = self.gravity.torque_Nm(q_for_torque)
+            q = q + (1.0 - self._reducer_fraction) * (self._twist_rad(tau) - self._mastering_twist_rad) * _DEG
+        position, _ = self.true_robot.fk(q)
+        if cart_noise_mm is not None:
+            position = position + np.asarray(cart_noise_mm, float)
+        return position
+
+    @property
+    def tracker_from_base(self) -> NDArray[np.float64]:
+        """True 4x4 transform from the robot base frame to the tracker frame (mm)."""
+        return self.draw.tracker_from_base.copy()
+
+    def to_tracker_mm(self, p_base_mm: ArrayLike) -> NDArray[np.float64]:
+        """A base-frame point (or m x 3 points) in the tracker frame."""
+        p = np.asarray(p_base_mm, float)
+        t = self.draw.tracker_from_base
+        return p @ t[:3, :3].T + t[:3, 3]
+
+    def registration_frame(self, fitted_tracker_from_base: ArrayLike) -> NDArray[np.float64]:
+        """The frame a real construction would give for a best fit: the fit with the budget's
+        [registration] residual (one rigid error of the constructed base frame, rotation
+        about the base origin, the same for every mode). Use its inverse to bring tracker points into the base."""
+        fitted = np.asarray(fitted_tracker_from_base, float)
+        return fitted @ np.linalg.inv(self.draw.registration_residual)
+
+    # -- gratings ----------------------------------------------------------------------
+    def readhead_params(self, joint: int, base: ReadheadParams | None = None) -> ReadheadParams:
+        """The true grating of joint (1..6) as ReadheadParams (base: bits, zero, noise...).
+
+        The twin keeps a reference: set_scale_temperature() changes delta_T_K of every
+        ReadheadParams it handed out (a Readhead reads its params on every sample).
+        """
+        _check_joint(joint)
+        truth = self.draw.gratings[joint - 1]
+        g = self.budget.gratings
+        params = replace(
+            base or ReadheadParams(),
+            radius_mm=truth.radius_mm,
+            resolution_nm=g.resolution_nm,
+            scale_factor_ppm=0.0,  # the true radius carries the scale error
+            eccentricity_um=truth.eccentricity_um,
+            eccentricity_phase_deg=truth.eccentricity_phase_deg,
+            ovality_um=truth.ovality_um,
+            ovality_phase_deg=truth.ovality_phase_deg,
+            cte_ppm_K=g.cte_ppm_K,
+            delta_T_K=self.delta_T_K,
+        )
+        self._readhead_params.setdefault(joint, []).append(params)
+        return params
+
+    def set_scale_temperature(self, delta_T_K: float) -> None:
+        """Scale temperature vs calibration for what follows (every handed-out readhead)."""
+        self.delta_T_K = float(delta_T_K)
+        for params_list in self._readhead_params.values():
+            for params in params_list:
+                params.delta_T_K = self.delta_T_K
+
+    def set_run(self, run: str) -> None:
+        """Scale temperature of a run: "calibration" (0), "sampling" or "validation"."""
+        g = self.budget.gratings
+        temperatures = {"calibration": 0.0, "sampling": g.dT_sampling_K, "validation": g.dT_validation_K}
+        if run not in temperatures:
+            raise ValueError(f"run must be one of {sorted(temperatures)}, got {run!r}")
+        self.set_scale_temperature(temperatures[run])
+
+    def nominal_calibration(self, joint: int, zero_counts: int = ReadheadParams().zero_counts) -> GratingCalibration:
+        """Counts <-> angle from the nominal radius and a zero set at installation (reading
+        `zero_counts` at the true joint zero): what an ideal, uncalibrated set-up assumes."""
+        _check_joint(joint)
+        g = self.budget.gratings
+        counts_per_deg = g.radius_mm[joint - 1] * 1e6 / g.resolution_nm * math.pi / 180.0
+        return GratingCalibration(joint=joint - 1, counts_per_deg=counts_per_deg, zero_counts=float(zero_counts),
+                                  method="nominal")
+
+    def _quasi_readhead(self, joint: int) -> Readhead:
+        params = self.readhead_params(joint)
+        self._readhead_params[joint].remove(params)  # private copy: follow delta_T explicitly
+        params.delta_T_K = self.delta_T_K
+        return Readhead(params)
+
+    def grating_reading_deg(self, joint: int, q_out_deg: float, calibration: GratingCalibration) -> float:
+        """What the gateway would read (deg) on joint's grating at output angle q_out."""
+        readhead = self._quasi_readhead(joint)
+        return float(calibration.counts_to_deg(readhead.counts_at(q_out_deg)))
+
+    def calibrate_gratings(self, joints: Iterable[int] = (1, 2, 3), start_deg: ArrayLike | None = None,
+                           zero_counts: int = ReadheadParams().zero_counts) -> dict[int, GratingCalibration]:
+        """The paper's rough calibration, quasi-statically: each joint alone steps calib_steps
+        x calib_step_deg (open loop) from start_deg (default: the mastering pose), the readings
+        are fitted against the commanded angles. Keys are 0-based joints (as grating_cal)."""
+        g = self.budget.gratings
+        start = _q6(self.budget.compliance.mastering_pose_deg if start_deg is None else start_deg)
+        saved = self.delta_T_K
+        self.delta_T_K = 0.0  # calibration defines the reference temperature
+        out: dict[int, GratingCalibration] = {}
+        try:
+            for joint in joints:
+                _check_joint(joint)
+                readhead = self._quasi_readhead(joint)
+                readhead.params.zero_counts = zero_counts
+                counts = []
+                for k in range(g.calib_steps + 1):
+                    q = start.copy()
+                    q[joint - 1] += k * g.calib_step_deg
+                    approach = np.zeros(N_JOINTS)
+                    approach[joint - 1] = math.copysign(1.0, g.calib_step_deg)
+                    counts.append(readhead.counts_at(float(self.output_deg(q, approach)[joint - 1])))
+                report = calibrate_grating(counts, float(start[joint - 1]), g.calib_step_deg, joint=joint - 1,
+                                           cte_ppm_K=g.cte_ppm_K)
+                out[joint - 1] = report.calibration
+        finally:
+            self.delta_T_K = saved
+        return out
+
+    def _output_for_reading(self, joint: int, target_deg: float, calibration: GratingCalibration,
+                            guess_deg: float) -> float:
+        """Output angle at which the calibrated reading equals target (Newton on the smooth
+        arc model, then the count quantisation: the reading sits inside one count)."""
+        readhead = self._quasi_readhead(joint)
+        p = readhead.params
+        counts_target = float(calibration.deg_to_counts(target_deg)) - p.zero_counts
+        counts_target = math.floor(counts_target) + float(self._residual_rng.uniform())  # inside one count
+        target_m = counts_target * p.resolution_nm * 1e-9
+        q = math.radians(guess_deg)
+        radius_m = p.radius_mm * 1e-3 * (1.0 + p.scale_factor_ppm * 1e-6) * (1.0 + p.cte_ppm_K * 1e-6 * p.delta_T_K)
+        for _ in range(20):
+            s = readhead.scale_m(math.degrees(q))
+            slope = (radius_m + p.eccentricity_um * 1e-6 * math.cos(q - math.radians(p.eccentricity_phase_deg))
+                     + 2.0 * p.ovality_um * 1e-6 * math.cos(2.0 * q - math.radians(p.ovality_phase_deg)))
+            step = (target_m - s) / slope
+            q += step
+            if abs(step) < 1e-13:
+                break
+        return math.degrees(q)
+
+    # -- quasi-static steady state ----------------------------------------------------------
+    def settle(
+        self,
+        q_command_deg: ArrayLike,
+        approach: ArrayLike,
+        feedback_joints: Sequence[int] = (),
+        grating_target_deg: Mapping[int, float] | None = None,
+        calibrations: Mapping[int, GratingCalibration] | None = None,
+        noise: bool = True,
+    ) -> SettledPose:
+        """Steady state at a commanded pose (no per-cycle dynamics).
+
+        approach: per joint direction s of the last approach (+1/-1). Joints in
+        feedback_joints (1-based) are held by their grating loop: the calibrated reading sits
+        at grating_target_deg[joint] (default: the commanded angle) within
+        +/-control_residual_deg (uniform) and one count; their motor side is whatever that
+        takes. calibrations: 0-based joint -> GratingCalibration (default: nominal_calibration).
+        noise: draw this arrival's repeatability (joint and Cartesian).
+        """
+        q_cmd = _q6(q_command_deg)
+        s = np.broadcast_to(np.asarray(approach, float), (N_JOINTS,)).copy()
+        joint_noise = self.draw_joint_noise_deg() if noise else np.zeros(N_JOINTS)
+        cart_noise = self.draw_cart_noise_mm() if noise else np.zeros(3)
+        q_out = self.output_deg(q_cmd, s, joint_noise)
+        q_motor = q_cmd.copy()
+        residual = self.budget.gratings.control_residual_deg
+        for joint in feedback_joints:
+            _check_joint(joint)
+            i = joint - 1
+            cal = (calibrations or {}).get(i) or self.nominal_calibration(joint)
+            target = float(q_cmd[i] if grating_target_deg is None or joint not in grating_target_deg
+                           else grating_target_deg[joint])
+            held = target + (self._residual_rng.uniform(-residual, residual) if residual > 0 else 0.0)
+            q_out[i] = self._output_for_reading(joint, held, cal, guess_deg=q_out[i])
+        if feedback_joints:
+            # The motor side that gives these outputs (fixed point: the terms depend on q_m).
+            idx = np.asarray([j - 1 for j in feedback_joints])
+            for _ in range(4):
+                offsets = self.error_terms(q_motor, s).total_deg + joint_noise
+                q_motor[idx] = q_out[idx] - offsets[idx]
+        smr = self.smr_base_mm(q_out, q_motor, cart_noise)
+        return SettledPose(q_cmd, q_motor, q_out, smr, s, tuple(feedback_joints))
+
+
+class QuasiStaticSession:
+    """A twin visited pose after pose: each joint's approach direction is the sign of its
+    last commanded motion (a joint that does not move keeps its direction)."""
+
+    def __init__(self, twin: KR210Twin, start_deg: ArrayLike = (0.0, -90.0, 90.0, 0.0, 0.0, 0.0),
+                 approach: ArrayLike = 1.0) -> None:
+        self.twin = twin
+        self.q_command_deg = _q6(start_deg).copy()
+        self.approach = np.broadcast_to(np.asarray(approach, float), (N_JOINTS,)).copy()
+
+    def move_to(self, q_command_deg: ArrayLike, feedback_joints: Sequence[int] = (),
+                grating_target_deg: Mapping[int, float] | None = None,
+                calibrations: Mapping[int, GratingCalibration] | None = None, noise: bool = True) -> SettledPose:
+        """PTP to q_command, then settle (see KR210Twin.settle)."""
+        q = _q6(q_command_deg)
+        delta = q - self.q_command_deg
+        self.approach = np.where(delta > 0, 1.0, np.where(delta < 0, -1.0, self.approach))
+        pose = self.twin.settle(q, self.approach, feedback_joints, grating_target_deg, calibrations, noise)
+        if feedback_joints:
+            # The loop's last corrections set the direction of the grating joints.
+            idx = np.asarray([j - 1 for j in feedback_joints])
+            corr = pose.q_motor_deg[idx] - q[idx]
+            self.approach[idx] = np.where(corr > 0, 1.0, np.where(corr < 0, -1.0, self.approach[idx]))
+        self.q_command_deg = q
+        return pose
+
+
+def _table(rows: Sequence[Sequence[float]]) -> NDArray[np.float64]:
+    width = max(len(r) for r in rows)
+    out = np.zeros((len(rows), width))
+    for i, row in enumerate(rows):
+        out[i, : len(row)] = row
+    return out
+
+
+def _q6(q_deg: ArrayLike) -> NDArray[np.float64]:
+    q = np.asarray(q_deg, dtype=float).reshape(-1)
+    if q.shape != (N_JOINTS,):
+        raise ValueError(f"expected {N_JOINTS} joint angles in deg, got shape {np.shape(q_deg)}")
+    return q
+
+
+def _check_joint(joint: int) -> None:
+    if not isinstance(joint, (int, np.integer)) or not 1 <= joint <= N_JOINTS:
+        raise ValueError(f"joint must be 1..{N_JOINTS} (A1..A6), got {joint!r}")
+
+
+__all__ = [
+    "ErrorSources",
+    "GratingTruth",
+    "GravityModel",
+    "JointErrorTerms",
+    "KR210Twin",
+    "KR210_LINK_MASSES",
+    "LinkMass",
+    "QuasiStaticSession",
+    "SettledPose",
+    "TwinDraw",
+    "draw_twin",
+]
