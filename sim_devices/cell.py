@@ -26,7 +26,7 @@ from sim_devices.cia406 import Cia406Emulator
 from sim_devices.e201 import E201Device, E201Emulator
 from sim_devices.modbus import ModbusEmulator
 from sim_devices.readhead import Readhead, ReadheadParams
-from sim_devices.robot_rsi import EmulatedRobotController, ProgramExecutor, RobotRsiSettings
+from sim_devices.robot_rsi import AxisPlant, EmulatedRobotController, ProgramExecutor, RobotRsiSettings
 
 PATHS = ("e201-pty", "e201-tcp", "cia406", "biss-can", "modbus")
 RADIUS_MM = (450.0, 400.0, 350.0, 150.0, 120.0, 100.0)  # the budget's nominal arc radii
@@ -49,6 +49,12 @@ class CellSpec:
     noise_counts: float = 0.0
     mode: CorrectionMode = CorrectionMode.ABSOLUTE
     angle_source_factory: Callable[[int, EmulatedRobotController], Callable[[], float]] | None = None
+    # The axes behind the controller (None: its default lag + dead-time servo), e.g. a
+    # sim_devices.twin_plant.TwinAxisPlant; start it at start_deg.
+    plant: AxisPlant | None = None
+    # (joint, default params) -> the readhead's params, e.g. KR210Twin.readhead_params (the
+    # gateway's encoder entries keep the nominal radius: calibration finds the true scale).
+    readhead_params: Callable[[int, ReadheadParams], ReadheadParams] | None = None
 
 
 class EmulatedCell:
@@ -82,12 +88,14 @@ class EmulatedCell:
                                     cycle_s=spec.cycle_ms / 1000.0, lockstep=spec.lockstep,
                                     timeout_count=spec.timeout_count, correction_mode=spec.mode,
                                     start_axes_deg=tuple(spec.start_deg))
-        self.controller = EmulatedRobotController(ethernet, settings, program=spec.program)
+        self.controller = EmulatedRobotController(ethernet, settings, plant=spec.plant, program=spec.program)
         for joint, path in sorted(spec.paths.items()):
             source = (spec.angle_source_factory(joint, self.controller) if spec.angle_source_factory
                       else self._output_angle(joint))
             params = ReadheadParams(radius_mm=RADIUS_MM[joint - 1], position_bits=_BITS[path],
                                     zero_counts=ZERO_COUNTS, noise_counts=spec.noise_counts, seed=joint)
+            if spec.readhead_params is not None:
+                params = spec.readhead_params(joint, params)
             readhead = Readhead(params, source)
             self.readheads[joint] = readhead
             self.encoders.append(self._device(joint, path, readhead))
@@ -118,7 +126,7 @@ class EmulatedCell:
 
     def _device(self, joint: int, path: str, readhead: Readhead) -> dict[str, Any]:
         p = readhead.params
-        entry: dict[str, Any] = {"joint": joint, "radius_mm": p.radius_mm, "resolution_nm": p.resolution_nm,
+        entry: dict[str, Any] = {"joint": joint, "radius_mm": RADIUS_MM[joint - 1], "resolution_nm": p.resolution_nm,
                                  "zero_counts": p.zero_counts, "name": f"J{joint} {path}"}
         if path in ("e201-pty", "e201-tcp"):
             link = str(Path(self._tmp.name) / f"ttyE201-a{joint}") if path == "e201-pty" else None
