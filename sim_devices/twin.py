@@ -592,11 +592,14 @@ class KR210Twin:
             held = target + (self._residual_rng.uniform(-residual, residual) if residual > 0 else 0.0)
             q_out[i] = self._output_for_reading(joint, held, cal, guess_deg=q_out[i])
         if feedback_joints:
-            # The motor side that gives these outputs (fixed point: the terms depend on q_m).
+            # The motor side that gives these outputs (fixed point: the terms depend on q_m),
+            # and the open-loop joints at the torques of that motor side.
             idx = np.asarray([j - 1 for j in feedback_joints])
-            for _ in range(4):
+            open_idx = np.setdiff1d(np.arange(N_JOINTS), idx)
+            for _ in range(5):
                 offsets = self.error_terms(q_motor, s).total_deg + joint_noise
                 q_motor[idx] = q_out[idx] - offsets[idx]
+            q_out[open_idx] = self.output_deg(q_motor, s, joint_noise)[open_idx]
         smr = self.smr_base_mm(q_out, q_motor, cart_noise)
         return SettledPose(q_cmd, q_motor, q_out, smr, s, tuple(feedback_joints))
 

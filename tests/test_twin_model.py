@@ -172,7 +172,8 @@ def test_grating_loop_removes_joint_errors_but_keeps_grating_errors() -> None:
         for j in (1, 2, 3):
             reading = twin.grating_reading_deg(j, closed.q_out_deg[j - 1], twin.nominal_calibration(j))
             assert abs(reading - POSE[j - 1]) <= residual + 1e-5
-        np.testing.assert_allclose(closed.q_out_deg[3:], open_loop.q_out_deg[3:], atol=1e-12)
+        # the wrist stays open loop (its torques move a little with the corrected A2/A3)
+        np.testing.assert_allclose(closed.q_out_deg[3:], open_loop.q_out_deg[3:], atol=5e-4)
     # Ideal scales: the joints sit at their targets, whatever the robot's own errors.
     np.testing.assert_allclose(held["ideal"][:3], POSE[:3], atol=residual + 1e-5)
     # Real scales: the same place with and without every other error source ...
