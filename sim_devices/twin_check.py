@@ -7,10 +7,12 @@ order (so each joint's approach direction is random). The tracker frame is regis
 measured in the same mode, then the budget's construction residual. The error of a
 validation pose is the norm of (registered measurement - nominal SMR position).
 
-    python -m sim_devices.twin_check --seeds 1-5 [--budget FILE] [--gratings 1,2,3]
+    python -m sim_devices.twin_check --seeds 1-5 [--budget FILE] [--gratings 1,2,3] [--kriging]
 
-This is not the experiment (no Kriging, no RSI); it checks that the twin is as wrong as
-error-budget.md says a twin of this budget should be.
+--kriging adds the paper's compensation (run_compensated: Kriging fitted on n_samples
+registered sample errors, validation poses commanded through the error mapping). This is
+not the experiment (no RSI, no per-cycle loop): it checks that the twin is as wrong, and as
+correctable, as error-budget.md says a twin of this budget should be.
 """
 
 from __future__ import annotations
@@ -76,7 +78,7 @@ def _apply(transform: NDArray[np.float64], points: NDArray[np.float64]) -> NDArr
 class CheckResult:
     seed: int
     errors_mm: NDArray[np.float64]  # registered, per validation point
-    ideal_errors_mm: NDArray[np.float64]  # rigid best fit over the validation points themselves
+    ideal_errors_mm: NDArray[np.float64]  # rigid best fit over the validation points themselves (NaN: n/a)
 
     def summary(self) -> dict[str, float]:
         e, i = self.errors_mm, self.ideal_errors_mm
@@ -114,6 +116,50 @@ def run_check(budget: ErrorBudget, seed: int, feedback_joints: Sequence[int] = (
     return CheckResult(seed, errors, np.linalg.norm(ideal - nominal_val, axis=1))
 
 
+def run_compensated(budget: ErrorBudget, seed: int, feedback_joints: Sequence[int] = (),
+                    kriging_starts: int | None = None) -> CheckResult:
+    """The paper's pipeline on the quasi-static twin: registration (same mode), n_samples
+    sample poses -> universal Kriging of the registered error in joint space ([kriging]),
+    then each validation pose commanded with the paper's error mapping (least squares on
+    A1-A3 with the nominal Jacobian; with gratings, their targets move the same way).
+    A reference for the experiment, not the experiment: no RSI, no per-cycle loop."""
+    from control.kriging import Kriging  # the compensation's own code, only here
+
+    twin = KR210Twin(budget, seed=seed)
+    rng = twin.budget.rng("protocol_poses")
+    p, k = twin.budget.protocol, twin.budget.kriging
+    calibrations = twin.calibrate_gratings(feedback_joints) if feedback_joints else None
+    session = QuasiStaticSession(twin, HOME_DEG)
+    tracker = EmulatedTracker(twin)
+
+    def visit(q: NDArray[np.float64], target: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        goal = q if target is None else target
+        targets = {j: float(goal[j - 1]) for j in feedback_joints}
+        pose = session.move_to(goal, feedback_joints, grating_target_deg=targets, calibrations=calibrations)
+        return np.asarray(tracker.measure(pose.smr_base_mm).xyz_mm)
+
+    reg_poses = box_poses(twin, twin.budget.registration.n_points, rng)
+    sample_poses = box_poses(twin, p.n_samples, rng)
+    val_poses = box_poses(twin, p.n_validation, rng)
+    twin.set_run("sampling")
+    measured_reg = np.array([visit(q) for q in reg_poses])
+    frame_inv = np.linalg.inv(twin.registration_frame(rigid_best_fit(twin.nominal.fk_batch(reg_poses)[0], measured_reg)))
+    measured = np.array([visit(q) for q in sample_poses])
+    errors = _apply(frame_inv, measured) - twin.nominal.fk_batch(sample_poses)[0]
+    model = Kriging(regression=k.trend, theta_bounds=k.theta_bounds, n_starts=kriging_starts or k.n_starts, seed=0)
+    model.fit(sample_poses, errors)
+    twin.set_run("validation")
+    out, ideal = [], []
+    for q in val_poses:
+        jacobian = twin.nominal.position_jacobian(q)[:, :3]
+        dq = np.zeros(6)
+        dq[:3] = np.linalg.lstsq(jacobian, -model.predict(q), rcond=None)[0]
+        p_base = _apply(frame_inv, visit(q, q + dq)[None, :])[0]
+        out.append(np.linalg.norm(p_base - twin.nominal.fk(q)[0]))
+    result = np.array(out)
+    return CheckResult(seed, result, np.full_like(result, np.nan))  # no registration-free figure
+
+
 def _seeds(text: str) -> list[int]:
     out: list[int] = []
     for part in text.split(","):
@@ -129,6 +175,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget", default=None, help="budget TOML (default: the shipped one)")
     parser.add_argument("--seeds", default="1-5", help="seeds, e.g. 1-5 or 1,3,7 (default 1-5)")
     parser.add_argument("--gratings", default="", help="joints held by gratings, e.g. 1,2,3 (default: none)")
+    parser.add_argument("--kriging", action="store_true",
+                        help="compensate with Kriging as the paper does (sampling, fit, corrected validation)")
+    parser.add_argument("--kriging-starts", type=int, default=None, help="optimiser starts (default [kriging] n_starts)")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
 
 
@@ -136,15 +185,20 @@ def run(args: argparse.Namespace) -> int:
     budget = load_budget(args.budget)
     joints = tuple(int(j) for j in args.gratings.split(",") if j.strip())
     start = time.monotonic()
-    rows = [run_check(budget, seed, joints).summary() for seed in _seeds(args.seeds)]
+    if args.kriging:
+        rows = [run_compensated(budget, seed, joints, args.kriging_starts).summary() for seed in _seeds(args.seeds)]
+    else:
+        rows = [run_check(budget, seed, joints).summary() for seed in _seeds(args.seeds)]
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
-        mode = f"gratings A{',A'.join(map(str, joints))}" if joints else "no compensation"
+        mode = f"gratings A{',A'.join(map(str, joints))}" if joints else "no gratings"
+        mode += ", Kriging" if args.kriging else ", no Kriging"
         print(f"{mode}, budget {budget.source}; mm over {budget.protocol.n_validation} validation points")
         print(f"{'seed':>4} {'mean':>7} {'max':>7} {'min':>7} {'ideal-fit mean':>15}")
         for r in rows:
-            print(f"{r['seed']:>4} {r['mean_mm']:7.3f} {r['max_mm']:7.3f} {r['min_mm']:7.3f} {r['ideal_fit_mean_mm']:15.3f}")
+            ideal = "-" if np.isnan(r["ideal_fit_mean_mm"]) else f"{r['ideal_fit_mean_mm']:.3f}"
+            print(f"{r['seed']:>4} {r['mean_mm']:7.3f} {r['max_mm']:7.3f} {r['min_mm']:7.3f} {ideal:>15}")
         means = [r["mean_mm"] for r in rows]
         maxes = [r["max_mm"] for r in rows]
         print(f"over seeds: mean {np.mean(means):.3f} ({min(means):.3f}-{max(means):.3f}), "

@@ -210,3 +210,16 @@ def test_uncompensated_error_of_the_shipped_seed_is_in_the_budget_range() -> Non
     assert 0.35 < result["mean_mm"] < 0.9
     assert 0.15 < result["ideal_fit_mean_mm"] < 0.4
     assert result["max_mm"] < 2.0
+
+
+def test_kriging_on_the_quasi_static_twin_removes_most_of_the_error() -> None:
+    text = SHIPPED_BUDGET_PATH.read_text().replace("n_samples = 200", "n_samples = 80").replace(
+        "n_validation = 100", "n_validation = 25")
+    small = parse_budget(text)
+    from sim_devices.twin_check import run_compensated
+
+    uncompensated = run_check(small, seed=1).errors_mm.mean()
+    similarity = run_compensated(small, seed=1, kriging_starts=3).errors_mm.mean()
+    feedback = run_compensated(small, seed=1, feedback_joints=(1, 2, 3), kriging_starts=3).errors_mm.mean()
+    assert similarity < 0.5 * uncompensated
+    assert feedback < 0.8 * similarity  # the gratings remove lost motion Kriging cannot
