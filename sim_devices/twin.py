@@ -104,8 +104,8 @@ class LinkMass:
 #: Masses from kr210.md (kroshu description); the centres of mass are this twin's estimate
 #: (link frames have x along the arm at q = 0): upper arm at mid-length, the A3 housing with
 #: the wrist motors near the elbow, link 4's mass at the wrist centre (budget: "kroshu
-#: link-4 mass already sits at the wrist"). They give A2 about -3.2..-1.1 kNm and A3 about
-#: -0.95..-0.75 kNm over the paper's box without payload (kr210.md: -3.1..-0.9 / -1.0..-0.7).
+#: link-4 mass already sits at the wrist"). They give A2 about -3.4..-1.1 kNm and A3 about
+#: -1.02..-0.82 kNm over the paper's box without payload (kr210.md: -3.1..-0.9 / -1.0..-0.7).
 KR210_LINK_MASSES: tuple[LinkMass, ...] = (
     LinkMass(377.29, (100.0, 0.0, 200.0)),
     LinkMass(231.49, (575.0, 0.0, 0.0)),
@@ -373,7 +373,8 @@ class KR210Twin:
     def transmission_deg(self, q_motor_deg: ArrayLike) -> NDArray[np.float64]:
         """Cyclic transmission error on the output, deg."""
         q = np.radians(_q6(q_motor_deg))[:, None]
-        return np.sum(self._amp * np.sin(self._cycles * q + self.draw.transmission_phase_rad), axis=1)
+        terms = self._amp * np.sin(self._cycles * q + self.draw.transmission_phase_rad)
+        return terms.sum(axis=1) if terms.shape[1] != 2 else terms[:, 0] + terms[:, 1]
 
     def error_terms(self, q_motor_deg: ArrayLike, approach: ArrayLike) -> JointErrorTerms:
         """The deterministic parts of q_out - q_m at motor angles q_m and direction state s.
@@ -382,7 +383,10 @@ class KR210Twin:
         passes intermediate values while a reversal crosses the play).
         """
         q_m = _q6(q_motor_deg)
-        s = np.clip(np.broadcast_to(np.asarray(approach, float), (N_JOINTS,)), -1.0, 1.0)
+        s = np.asarray(approach, float)
+        if s.shape != (N_JOINTS,):
+            s = np.broadcast_to(s, (N_JOINTS,))
+        s = np.minimum(np.maximum(s, -1.0), 1.0)
         tau = self.gravity.torque_Nm(q_m)
         w = self.load_weight(tau)
         hysteresis = -(self._lost_deg / 2.0) * (w * s + (1.0 - w) * np.sign(tau))
