@@ -96,10 +96,10 @@ def run_check(budget: ErrorBudget, seed: int, feedback_joints: Sequence[int] = (
     session = QuasiStaticSession(twin, HOME_DEG)
     tracker = EmulatedTracker(twin)
 
-    def visit(poses: NDArray[np.float64], run: str) -> NDArray[np.float64]:
+    def visit(poses: NDArray[np.float64], run: str, joints: Sequence[int] = feedback_joints) -> NDArray[np.float64]:
         twin.set_run(run)
         for q in poses:
-            pose = session.move_to(q, feedback_joints, calibrations=calibrations)
+            pose = session.move_to(q, joints, calibrations=calibrations)
             tracker.measure(pose.smr_base_mm)
         return tracker.positions_mm()[-len(poses):]
 
@@ -107,7 +107,8 @@ def run_check(budget: ErrorBudget, seed: int, feedback_joints: Sequence[int] = (
     val_poses = box_poses(twin, budget.protocol.n_validation, rng)
     nominal_reg = twin.nominal.fk_batch(reg_poses)[0]
     nominal_val = twin.nominal.fk_batch(val_poses)[0]
-    measured_reg = visit(reg_poses, "sampling")
+    # per_mode: the frame is built in the mode it is used in; otherwise open loop.
+    measured_reg = visit(reg_poses, "sampling", feedback_joints if reg.per_mode else ())
     frame = twin.registration_frame(rigid_best_fit(nominal_reg, measured_reg))
     measured_val = visit(val_poses, "validation")
     registered = _apply(np.linalg.inv(frame), measured_val)
@@ -132,17 +133,19 @@ def run_compensated(budget: ErrorBudget, seed: int, feedback_joints: Sequence[in
     session = QuasiStaticSession(twin, HOME_DEG)
     tracker = EmulatedTracker(twin)
 
-    def visit(q: NDArray[np.float64], target: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    def visit(q: NDArray[np.float64], target: NDArray[np.float64] | None = None,
+              joints: Sequence[int] = feedback_joints) -> NDArray[np.float64]:
         goal = q if target is None else target
-        targets = {j: float(goal[j - 1]) for j in feedback_joints}
-        pose = session.move_to(goal, feedback_joints, grating_target_deg=targets, calibrations=calibrations)
+        targets = {j: float(goal[j - 1]) for j in joints}
+        pose = session.move_to(goal, joints, grating_target_deg=targets, calibrations=calibrations)
         return np.asarray(tracker.measure(pose.smr_base_mm).xyz_mm)
 
     reg_poses = box_poses(twin, twin.budget.registration.n_points, rng)
     sample_poses = box_poses(twin, p.n_samples, rng)
     val_poses = box_poses(twin, p.n_validation, rng)
     twin.set_run("sampling")
-    measured_reg = np.array([visit(q) for q in reg_poses])
+    reg_joints = feedback_joints if twin.budget.registration.per_mode else ()
+    measured_reg = np.array([visit(q, joints=reg_joints) for q in reg_poses])
     frame_inv = np.linalg.inv(twin.registration_frame(rigid_best_fit(twin.nominal.fk_batch(reg_poses)[0], measured_reg)))
     measured = np.array([visit(q) for q in sample_poses])
     errors = _apply(frame_inv, measured) - twin.nominal.fk_batch(sample_poses)[0]
