@@ -590,7 +590,12 @@ class KR210Twin:
         for joint in feedback_joints:
             _check_joint(joint)
             i = joint - 1
-            cal = (calibrations or {}).get(i) or self.nominal_calibration(joint)
+            if calibrations is None:
+                cal = self.nominal_calibration(joint)
+            elif i in calibrations:
+                cal = calibrations[i]
+            else:
+                raise ValueError(f"calibrations has no entry for joint {joint} (0-based key {i}; have {sorted(calibrations)})")
             target = float(q_cmd[i] if grating_target_deg is None or joint not in grating_target_deg
                            else grating_target_deg[joint])
             held = target + (self._residual_rng.uniform(-residual, residual) if residual > 0 else 0.0)
