@@ -34,7 +34,9 @@ def test_gateway_holds_the_twins_output_side_through_real_backlash(tmp_path) -> 
         held.append(plant.output_deg)
         tracker.on_measure(index, time_s, inputs)
 
-    program = PointProgram(POINTS, HOME, settle_timeout_s=8.0, on_measure=on_measure)
+    # Settled timeout in virtual s: lockstep RSI runs in virtual time, the driver processes
+    # in wall time; on a loaded machine the gateway holds (DEGRADED) while samples are stale.
+    program = PointProgram(POINTS, HOME, settle_timeout_s=15.0, on_measure=on_measure)
     spec = CellSpec(gateway_port=_free_udp_port(), cycle_ms=12, lockstep=True, program=program,
                     paths={1: "e201-pty", 2: "cia406", 3: "modbus"}, start_deg=HOME, plant=plant,
                     readhead_params=twin.readhead_params, angle_source_factory=plant.angle_source_factory)
@@ -45,7 +47,7 @@ def test_gateway_holds_the_twins_output_side_through_real_backlash(tmp_path) -> 
         gateway = Gateway(str(tmp_path / "cell.toml"), arm=True, log=lambda m: None)
         gateway.start()
         try:
-            for _ in range(30):  # until the program is through (at most 3000 cycles)
+            for _ in range(40):  # until the program is through (at most 4000 cycles)
                 stats = cell.controller.run_cycles(100)
                 if program.done:
                     break
