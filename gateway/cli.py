@@ -142,6 +142,7 @@ EMULATORS: list[tuple[str, str, str]] = [
 #: (trace action, module with add_arguments/run, help)
 TRACE_COMMANDS: list[tuple[str, str, str]] = [
     ("info", "gateway.trace_read", "segments, duration, records, drops and gaps of a trace directory"),
+    ("plot", "gateway.trace_plot", "PNG plots: joint error, corrections vs limits, state/Delay, service times"),
 ]
 
 #: (command, module with add_arguments/run, help)
