@@ -144,6 +144,7 @@ TRACE_COMMANDS: list[tuple[str, str, str]] = [
     ("info", "gateway.trace_read", "segments, duration, records, drops and gaps of a trace directory"),
     ("plot", "gateway.trace_plot", "PNG plots: joint error, corrections vs limits, state/Delay, service times"),
     ("export", "gateway.trace_export", "one Parquet or MF4 file from a trace (optional extras pyarrow/asammdf)"),
+    ("replay", "gateway.sim.trace_replay", "feed a recorded session's robot program into a gateway (emulated controller)"),
 ]
 
 #: (command, module with add_arguments/run, help)
