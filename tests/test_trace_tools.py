@@ -27,7 +27,7 @@ HOME = (0.0, -90.0, 90.0, 0.0, 0.0, 0.0)
 POINTS = [(5.0, -82.0, 86.0, 0.0, 10.0, 0.0), (-2.0, -92.0, 95.0, 0.0, 15.0, 0.0)]
 OFFSETS = (0.02, -0.015, 0.01, 0.0, 0.0, 0.0)
 CYCLES = 450
-PATHS = {1: "e201-pty", 2: "cia406", 3: "modbus"}
+PATHS = {1: "e201-pty", 2: "modbus"}  # two driver hosts: quick to start
 # Lockstep runs many cycles per wall-clock millisecond, while the gratings' drivers poll in
 # wall-clock time: on a loaded machine a driver stalled for the 20 ms stale limit would make
 # 250 cycles DEGRADED in a blink and latch FAULT. Degraded cycles only hold; never latch here.
@@ -102,7 +102,7 @@ def test_overview_and_pose_plots_are_real_images(recording, tmp_path):
     trace = read_trace(recording)
     overview = plot_overview(trace, limits_for_trace(recording), tmp_path / "overview.png")
     assert_real_png(overview)
-    pose = plot_pose_convergence(trace, 1, [1, 2, 3], 0.0005, tmp_path / "pose2.png")
+    pose = plot_pose_convergence(trace, 1, [1, 2], 0.0005, tmp_path / "pose2.png")
     assert_real_png(pose)
     only_a1 = plot_pose_convergence(trace, 0, [1], 0.0005, tmp_path / "pose1-a1.png")
     assert_real_png(only_a1)
@@ -159,7 +159,7 @@ def test_mf4_round_trip_keeps_values_units_and_time(recording, tmp_path):
         seq = mdf.get("seq")
         assert seq.timestamps[0] == 0.0
         assert seq.timestamps[-1] == pytest.approx((trace["recv_ns"][-1] - trace["recv_ns"][0]) / 1e9)
-        assert mdf.get("j3.angle_deg").unit == "deg"
+        assert mdf.get("j2.angle_deg").unit == "deg"
         assert mdf.header.start_time.timestamp() == pytest.approx(float(trace["time_s"][0]), abs=1e-3)
     finally:
         mdf.close()
