@@ -23,7 +23,7 @@ examples:
   hilgw demo                                  emulated adapters streaming through the real drivers
   hilgw config check deploy/examples/cell.toml
   hilgw stream --config cell.toml --seconds 10
-  hilgw emulate e201 --listen tcp://127.0.0.1:5201 --sine-amplitude-deg 3
+  hilgw emulate e201 --listen tcp://127.0.0.1:5201 --amplitude-deg 3
 
 every command has its own --help.
 """
@@ -153,6 +153,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("check", "gateway.preflight", "pre-flight: kernel, RT limits, NIC, devices, config vs robot files"),
     ("plc-status", "gateway.plc_status", "Modbus TCP status server for the cell PLC (reads a running loop)"),
     ("metrics", "gateway.metrics", "Prometheus exporter for a running loop"),
+    ("campaign", "gateway.campaign_cli", "measurement campaigns: plan, fit, validate, report"),
 ]
 
 
