@@ -399,6 +399,11 @@ def run(args: argparse.Namespace) -> int:
     if bad:
         print(f"trace plot: --pose {bad[0]}: expected 1 for the first arrival, 2 for the second, ...", file=sys.stderr)
         return 2
+    arrivals = len(arrival_runs(trace))
+    beyond = [k for k in args.pose or () if k > arrivals]
+    if beyond:  # before writing anything
+        print(f"trace plot: --pose {beyond[0]}: the trace has {arrivals} arrival(s) at a pose", file=sys.stderr)
+        return 2
     try:
         written = [plot_overview(trace, limits, out, args.joint, title=f"Cycle trace {_trace_name(args.directory)}: "
                                  f"{len(trace['seq'])} cycles, {limits.cycle_ms:g} ms RSI cycle", dpi=args.dpi)]

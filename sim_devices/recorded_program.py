@@ -13,12 +13,11 @@ Records missing from the trace (ring drops) are simply skipped cycles of the rep
 
 from __future__ import annotations
 
-import time
 from typing import Mapping
 
 import numpy as np
 
-from sim_devices.robot_rsi import ProgramExecutor, SensorInputs
+from sim_devices.robot_rsi import SensorInputs
 
 AXES = 6
 
@@ -81,25 +80,3 @@ class RecordedProgram:
         self.played = min(self.played + 1, len(self.setpoints_deg))
         return self.setpoints_deg[row]
 
-
-class PacedProgram:
-    """Wraps a program so each cycle takes at least `min_cycle_s` of wall time.
-
-    For lockstep runs whose gratings are emulated in the same process: an unpaced lockstep
-    controller holds the GIL almost all the time, and the device emulators' threads then
-    answer the drivers late, so the gateway sees stale samples. The sleep releases the GIL.
-    """
-
-    def __init__(self, program: ProgramExecutor, min_cycle_s: float) -> None:
-        if not min_cycle_s >= 0:
-            raise ValueError(f"min_cycle_s {min_cycle_s}: expected >= 0 s")
-        self.program = program
-        self.min_cycle_s = min_cycle_s
-        self._last = time.monotonic()
-
-    def setpoint_deg(self, time_s: float, inputs: SensorInputs) -> np.ndarray:
-        remaining = self.min_cycle_s - (time.monotonic() - self._last)
-        if remaining > 0:
-            time.sleep(remaining)
-        self._last = time.monotonic()
-        return self.program.setpoint_deg(time_s, inputs)

@@ -20,7 +20,7 @@ from gateway.trace_plot import arrival_runs, limits_for_trace, plot_overview, pl
 from gateway.trace_read import read_trace
 from sim_devices.cell import CellSpec, EmulatedCell
 from sim_devices.program import PointProgram
-from sim_devices.recorded_program import PacedProgram, RecordedProgram, program_setpoints_deg
+from sim_devices.recorded_program import RecordedProgram, program_setpoints_deg
 from sim_devices.robot_rsi import LagDeadTimeServo, SensorInputs
 
 HOME = (0.0, -90.0, 90.0, 0.0, 0.0, 0.0)
@@ -32,7 +32,7 @@ PATHS = {1: "e201-pty", 2: "modbus"}  # two driver hosts: quick to start
 # wall-clock time: on a loaded machine a driver stalled for the 20 ms stale limit would make
 # 250 cycles DEGRADED in a blink and latch FAULT. Degraded cycles only hold; never latch here.
 NO_FAULT_LATCH = "[limits]\ndegraded_fault_cycles = 1000000\n"
-PACE_S = 0.002  # and the lockstep controller sleeps a little per cycle, so the emulators get the GIL
+PACE_S = 0.002  # and each lockstep cycle takes at least this much wall time (the emulators get the GIL)
 START_TIMEOUT_S = 300.0  # process start-up on a machine shared with other work can be slow
 REPLY_TIMEOUT_S = 5.0  # a lockstep reply is late only after this: no timing is judged here
 
@@ -48,8 +48,8 @@ def recording(tmp_path_factory):
     """A short armed session: two points, 450 lockstep cycles of 12 ms; yields the trace dir."""
     base = tmp_path_factory.mktemp("recording")
     program = PointProgram(POINTS, HOME, settle_timeout_s=3.0, speed_fraction=0.3)
-    spec = CellSpec(gateway_port=free_udp_port(), cycle_ms=12, lockstep=True, program=PacedProgram(program, PACE_S),
-                    paths=PATHS,
+    spec = CellSpec(gateway_port=free_udp_port(), cycle_ms=12, lockstep=True, program=program, paths=PATHS,
+                    lockstep_min_period_s=PACE_S,
                     output_offset_deg=OFFSETS)
     with EmulatedCell(spec) as cell:
         (base / "cell.toml").write_text(cell.cell_toml(trace_dir=base / "traces", mode="feedback",
@@ -227,7 +227,7 @@ def test_replay_into_a_fresh_gateway_sends_the_recorded_setpoints(recording, tmp
         gateway.start(ready_timeout_s=START_TIMEOUT_S)
         try:
             result, program = replay_session(session, cell.ethernet_config_path, ("127.0.0.1", spec.gateway_port),
-                                             lockstep=True, plant=plant, min_cycle_s=PACE_S,
+                                             lockstep=True, plant=plant, lockstep_min_period_s=PACE_S,
                                              reply_timeout_s=REPLY_TIMEOUT_S)
         finally:
             gateway.stop()

@@ -19,7 +19,7 @@ import numpy as np
 
 from gateway.ethernet_config import EthernetConfigError, load_ethernet_config
 from gateway.trace_read import TraceReadError, read_sidecar, read_trace, segment_files
-from sim_devices.recorded_program import PacedProgram, RecordedProgram, program_setpoints_deg
+from sim_devices.recorded_program import RecordedProgram, program_setpoints_deg
 from sim_devices.robot_rsi import (
     AxisPlant,
     EmulatedRobotController,
@@ -98,13 +98,14 @@ def _aspos_includes_correction(sidecar: dict) -> bool:
 def replay_session(session: RecordedSession, ethernet_config: str | Path, gateway: tuple[str, int], *,
                    lockstep: bool = False, cycle_ms: int | None = None, plant: AxisPlant | None = None,
                    timeout_count: int = 100, reply_timeout_s: float = 0.5,
-                   min_cycle_s: float = 0.0) -> tuple[ReplayResult, RecordedProgram]:
+                   lockstep_min_period_s: float = 0.002) -> tuple[ReplayResult, RecordedProgram]:
     """Run the emulated controller with the recorded program against `gateway` (host, port).
 
     Blocks until every recorded cycle was played or the controller stopped (RSITimeout,
     AXISCORRMON, a Stop from the gateway). `plant` lets a caller share the axes with emulated
-    gratings; `min_cycle_s` paces a lockstep run (see PacedProgram). Returns the result and
-    the program (what was handed out and what was seen).
+    gratings; `lockstep_min_period_s` is the least wall time of a lockstep cycle, so gratings
+    sampled on the wall clock stay near the virtual time. Returns the result and the program
+    (what was handed out and what was seen).
     """
     cycle = cycle_ms or session.cycle_ms or 4
     if cycle not in (4, 12):
@@ -112,11 +113,11 @@ def replay_session(session: RecordedSession, ethernet_config: str | Path, gatewa
     config = load_ethernet_config(ethernet_config)
     program = RecordedProgram(session.setpoints_deg)
     settings = RobotRsiSettings(gateway_host=gateway[0], gateway_port=gateway[1], cycle_s=cycle / 1000.0,
-                                lockstep=lockstep, reply_timeout_s=reply_timeout_s, ipoc_start=session.ipoc_start,
+                                lockstep=lockstep, lockstep_min_period_s=lockstep_min_period_s,
+                                reply_timeout_s=reply_timeout_s, ipoc_start=session.ipoc_start,
                                 ipoc_step=session.ipoc_step, timeout_count=timeout_count,
                                 start_axes_deg=program.start_deg)
-    executor = PacedProgram(program, min_cycle_s) if min_cycle_s > 0 else program
-    with EmulatedRobotController(config, settings, plant=plant, program=executor) as controller:
+    with EmulatedRobotController(config, settings, plant=plant, program=program) as controller:
         stats = controller.run_cycles(len(session.setpoints_deg), finish=True)
     settled = sum(1 for s in program.settled if s)
     early = stats.stop_reason is not None and stats.cycles < len(session.setpoints_deg)
