@@ -28,7 +28,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
-from gateway.safety import CLAMP_BITS_PER_AXIS, Clamp
+from gateway.safety import Clamp
 from gateway.states import GatewayState
 from gateway.trace_read import TraceReadError, read_sidecar, read_trace, segment_files
 
@@ -100,16 +100,15 @@ def time_axis_s(trace: Mapping[str, np.ndarray]) -> np.ndarray:
     return (recv - recv[0]) / 1e9 if len(recv) else np.zeros(0)
 
 
-def arrival_runs(trace: Mapping[str, np.ndarray]) -> list[tuple[int, int]]:
-    """[start, end) row ranges where the gateway saw the robot standing at a pose (flags bit 1)."""
-    arrived = (trace["flags"].astype(np.int64) & ARRIVED_BIT) != 0
-    edges = np.diff(np.concatenate(([0], arrived.astype(np.int8), [0])))
-    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
-
-
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) ranges where a boolean array is True."""
     edges = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
     return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
+
+
+def arrival_runs(trace: Mapping[str, np.ndarray]) -> list[tuple[int, int]]:
+    """[start, end) row ranges where the gateway saw the robot standing at a pose (flags bit 1)."""
+    return _runs((trace["flags"].astype(np.int64) & ARRIVED_BIT) != 0)
 
 
 def _check_joints(trace: Mapping[str, np.ndarray], joints: Sequence[int] | None) -> list[int]:
@@ -182,9 +181,8 @@ def plot_pose_convergence(trace: Mapping[str, np.ndarray], pose_index: int, join
         threshold_mdeg = coarse_threshold_deg * 1000.0
         logarithmic.axhline(threshold_mdeg, color="0.35", lw=1.0, ls="-.",
                             label=f"coarse → fine at {threshold_mdeg:.3g} mdeg (dots: switch)")
-        for axis in (linear,):
-            axis.axhline(threshold_mdeg, color="0.35", lw=0.8, ls="-.")
-            axis.axhline(-threshold_mdeg, color="0.35", lw=0.8, ls="-.")
+        for sign in (1, -1):
+            linear.axhline(sign * threshold_mdeg, color="0.35", lw=0.8, ls="-.")
     for k, (a, b) in enumerate(_runs(coarse)):
         logarithmic.axvspan(t[a], t[min(b, len(t) - 1)], color="0.85", lw=0, zorder=0,
                             label="coarse phase (a joint above the threshold)" if k == 0 else None)
