@@ -245,3 +245,15 @@ def test_replay_into_a_fresh_gateway_sends_the_recorded_setpoints(recording, tmp
     assert result.settled_cycles > 0 and result.recorded_settled_cycles > 0
     assert replayed["corr.a1_deg"][-1] == pytest.approx(-OFFSETS[0], abs=0.0006)
     assert not np.array_equal(replayed["corr.a1_deg"], recorded["corr.a1_deg"])
+
+
+def test_replay_cli_refuses_bad_input_by_name(recording, tmp_path, capsys):
+    assert hilgw(["trace", "replay", str(tmp_path / "none"), "--ethernet-config", str(tmp_path / "x.xml"),
+                  "--gateway", "127.0.0.1:59152"]) == 2
+    assert "not a directory" in capsys.readouterr().err
+    assert hilgw(["trace", "replay", str(recording), "--ethernet-config", str(tmp_path / "x.xml"),
+                  "--gateway", "127.0.0.1:59152"]) == 2
+    assert "x.xml" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        hilgw(["trace", "replay", str(recording), "--ethernet-config", "x.xml", "--gateway", "localhost"])
+    assert "expected HOST:PORT" in capsys.readouterr().err
