@@ -211,7 +211,7 @@ def test_replay_into_a_fresh_gateway_sends_the_recorded_setpoints(recording, tmp
     session = load_session(recording)
     recorded = read_trace(recording)
     assert len(session.setpoints_deg) == CYCLES and session.cycle_ms == 12 and session.ipoc_step == 1
-    assert session.ipoc_start == int(recorded["ipoc"][0])
+    assert session.ipoc_start == int(recorded["ipoc"][0]) and session.mode.value == "absolute"
     # The fresh cell's gratings read the replaying controller's axes (shared plant).
     plant = LagDeadTimeServo(session.setpoints_deg[0])
 

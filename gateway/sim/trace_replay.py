@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from gateway.ethernet_config import EthernetConfigError, load_ethernet_config
+from gateway.rsi import CorrectionMode
 from gateway.trace_read import TraceReadError, read_sidecar, read_trace, segment_files
 from sim_devices.recorded_program import RecordedProgram, program_setpoints_deg
 from sim_devices.robot_rsi import (
@@ -56,6 +57,7 @@ class RecordedSession:
     ipoc_step: int
     cycle_ms: int | None
     settled_cycles: int
+    mode: CorrectionMode = CorrectionMode.ABSOLUTE
 
 
 def load_session(path: str | Path, aspos_includes_correction: bool | None = None) -> RecordedSession:
@@ -67,8 +69,9 @@ def load_session(path: str | Path, aspos_includes_correction: bool | None = None
     trace = read_trace(path)
     files = [path] if path.is_file() else segment_files(path)
     sidecar = (read_sidecar(files[0]) if files else None) or {}
+    rsi = _recorded_rsi_config(sidecar)
     if aspos_includes_correction is None:
-        aspos_includes_correction = _aspos_includes_correction(sidecar)
+        aspos_includes_correction = rsi.aspos_includes_correction if rsi is not None else True
     ipoc = trace["ipoc"].astype(np.int64) if "ipoc" in trace else np.zeros(0, np.int64)
     steps = np.diff(ipoc)
     positive = steps[steps > 0]
@@ -79,26 +82,29 @@ def load_session(path: str | Path, aspos_includes_correction: bool | None = None
         ipoc_step=int(np.min(positive)) if len(positive) else 1,  # the smallest step: gaps are lost packets
         cycle_ms=int(cycle_ms) if cycle_ms in (4, 12) else None,
         settled_cycles=int(np.count_nonzero(trace["flags"].astype(np.int64) & 1)) if "flags" in trace else 0,
+        mode=CorrectionMode(rsi.mode) if rsi is not None else CorrectionMode.ABSOLUTE,
     )
 
 
-def _aspos_includes_correction(sidecar: dict) -> bool:
+def _recorded_rsi_config(sidecar: dict):
+    """The [rsi] section of the cell file the sidecar names, when it still loads; else None."""
     config_file = (sidecar.get("meta") or {}).get("config_file")
     if config_file and Path(config_file).is_file():
         from drivers.options import ConfigError
         from gateway.config import load_config
 
         try:
-            return load_config(config_file).rsi.aspos_includes_correction
+            return load_config(config_file).rsi
         except (ConfigError, OSError, ValueError):
             pass
-    return True
+    return None
 
 
 def replay_session(session: RecordedSession, ethernet_config: str | Path, gateway: tuple[str, int], *,
                    lockstep: bool = False, cycle_ms: int | None = None, plant: AxisPlant | None = None,
                    timeout_count: int = 100, reply_timeout_s: float = 0.5,
-                   lockstep_min_period_s: float = 0.002) -> tuple[ReplayResult, RecordedProgram]:
+                   lockstep_min_period_s: float = 0.002,
+                   mode: CorrectionMode | None = None) -> tuple[ReplayResult, RecordedProgram]:
     """Run the emulated controller with the recorded program against `gateway` (host, port).
 
     Blocks until every recorded cycle was played or the controller stopped (RSITimeout,
@@ -116,7 +122,7 @@ def replay_session(session: RecordedSession, ethernet_config: str | Path, gatewa
                                 lockstep=lockstep, lockstep_min_period_s=lockstep_min_period_s,
                                 reply_timeout_s=reply_timeout_s, ipoc_start=session.ipoc_start,
                                 ipoc_step=session.ipoc_step, timeout_count=timeout_count,
-                                start_axes_deg=program.start_deg)
+                                start_axes_deg=program.start_deg, correction_mode=mode or session.mode)
     with EmulatedRobotController(config, settings, plant=plant, program=program) as controller:
         stats = controller.run_cycles(len(session.setpoints_deg), finish=True)
     settled = sum(1 for s in program.settled if s)
@@ -147,6 +153,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="send the next <Rob> as soon as the reply came (faster than real time)")
     parser.add_argument("--cycle-ms", type=int, choices=(4, 12), default=None,
                         help="RSI cycle (default: the trace's, else 4)")
+    parser.add_argument("--mode", choices=[m.value for m in CorrectionMode], default=None,
+                        help="RSI_ON correction mode (default: the trace's cell file, else absolute)")
     parser.add_argument("--aspos-excludes-correction", action="store_true",
                         help="the recording's ASPos did not include the correction "
                              "(default: from the trace's cell file)")
@@ -158,9 +166,10 @@ def run(args: argparse.Namespace) -> int:
         session = load_session(args.directory, False if args.aspos_excludes_correction else None)
         print(f"replaying {len(session.setpoints_deg)} cycles from {args.directory} to "
               f"{args.gateway[0]}:{args.gateway[1]} ({args.cycle_ms or session.cycle_ms or 4} ms, "
-              f"{'lockstep' if args.lockstep else 'wall clock'})", flush=True)
+              f"{'lockstep' if args.lockstep else 'wall clock'}, {args.mode or session.mode.value})", flush=True)
         result, _program = replay_session(session, args.ethernet_config, args.gateway, lockstep=args.lockstep,
-                                          cycle_ms=args.cycle_ms)
+                                          cycle_ms=args.cycle_ms,
+                                          mode=CorrectionMode(args.mode) if args.mode else None)
     except (TraceReadError, EthernetConfigError, ValueError, OSError) as exc:
         print(f"trace replay: {exc}", file=sys.stderr)
         return 2
