@@ -1,11 +1,11 @@
 """`hilgw demo`: the gateway compensating an emulated cell, through every real layer.
 
 The emulated KUKA controller talks RSI over UDP at 12 ms wall clock and plays a point
-program (PTP, wait for Settled, measure, move on). Three gratings sit on three real device
-paths: E201 over a pty (A1), CiA 406 through the CAN hub (A2), Modbus TCP (A3). The joints'
-output side is off from what the motor side believes by a few hundredths of a degree (the
-lost motion and twist a grating sees); the gateway, armed in feedback mode, drives each
-grating joint to its commanded angle and raises Settled. The run ends with a table per
+program (PTP, wait for Settled, measure, move on); its axes are the digital twin's (a KR210
+drawn from the shipped error budget, with servo dynamics, backlash and gravity twist). Three
+gratings sit on three real device paths: E201 over a pty (A1), CiA 406 through the CAN hub
+(A2), Modbus TCP (A3), reading the twin's output-side angles. The gateway, armed in feedback
+mode, drives each grating joint to its commanded angle and raises Settled. The run ends with a table per
 point, the controller's counters and where the cycle trace is.
 """
 
@@ -16,13 +16,17 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable, TextIO
+from typing import TextIO
 
 from gateway.states import GatewayState
 from gateway.supervisor import Gateway
 from gateway.trace_read import read_trace, trace_info
 from sim_devices.cell import CellSpec, EmulatedCell
+from sim_devices.budget import load_budget
 from sim_devices.program import PointProgram
+from sim_devices.robot_rsi import StopReason
+from sim_devices.twin import KR210Twin
+from sim_devices.twin_plant import TwinAxisPlant
 
 HOME_DEG = (0.0, -90.0, 90.0, 0.0, 0.0, 0.0)
 POINTS_DEG = (
@@ -31,44 +35,28 @@ POINTS_DEG = (
     (15.0, -70.0, 75.0, -5.0, 25.0, 10.0),
     (0.0, -85.0, 95.0, 0.0, 35.0, 0.0),
 )
-OFFSETS_DEG = (0.021, -0.017, 0.012, 0.0, 0.0, 0.0)
-LOST_MOTION_DEG = 0.016  # about 1 arcmin: the output lags by half of it against the last motion
-
-
-def _output_side(joint: int, controller) -> "Callable[[], float]":
-    """What a grating on `joint` reads: motor side + offset + direction-dependent lost motion."""
-    index = joint - 1
-    state = {"last": None, "direction": 1.0}
-
-    def angle() -> float:
-        motor = float(controller.plant.actual_deg[index])
-        last = state["last"]
-        if last is not None and abs(motor - last) > 1e-9:
-            state["direction"] = 1.0 if motor > last else -1.0
-        state["last"] = motor
-        return motor + OFFSETS_DEG[index] - state["direction"] * LOST_MOTION_DEG / 2
-
-    return angle
-
-
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         return probe.getsockname()[1]
 
 
-def run_cell_demo(out_dir: Path | None = None, out: TextIO = sys.stdout) -> int:
+def run_cell_demo(out_dir: Path | None = None, out: TextIO = sys.stdout, seed: int = 3) -> int:
     base = Path(out_dir or tempfile.mkdtemp(prefix="hilgw-demo-"))
     out_dir = base / time.strftime("run-%Y%m%dT%H%M%S")  # never mix two runs' traces
     out_dir.mkdir(parents=True, exist_ok=True)
     program = PointProgram(POINTS_DEG, HOME_DEG, settle_timeout_s=8.0, speed_fraction=0.25)
+    twin = KR210Twin(load_budget(seed=seed))
+    twin.set_run("sampling")
+    plant = TwinAxisPlant(twin, start_deg=HOME_DEG)
     spec = CellSpec(gateway_port=_free_port(), cycle_ms=12, lockstep=False, program=program,
-                    paths={1: "e201-pty", 2: "cia406", 3: "modbus"}, angle_source_factory=_output_side,
-                    noise_counts=1.0)
+                    paths={1: "e201-pty", 2: "cia406", 3: "modbus"}, start_deg=HOME_DEG, plant=plant,
+                    readhead_params=twin.readhead_params, angle_source_factory=plant.angle_source_factory)
     out.write("hil-gateway demo: emulated KUKA controller (RSI, 12 ms) + gratings on E201/pty (A1), "
               "CiA 406/CAN hub (A2), Modbus TCP (A3)\n")
-    out.write(f"output side = motor side + {OFFSETS_DEG[:3]} deg + lost motion of {LOST_MOTION_DEG} deg by "
-              "approach direction; the gateway drives the gratings to the commanded angles\n")
+    out.write(f"the robot is the digital twin of a KR210 R2700 extra (shipped error budget, seed {seed}): zero "
+              "offsets, gravity twist, lost motion by approach, transmission error, servo dead time and lag; "
+              "the gateway drives the grating joints to the commanded angles (feedback mode)\n")
     out.flush()
     with EmulatedCell(spec) as cell:
         cell_file = out_dir / "demo-cell.toml"
@@ -122,8 +110,8 @@ def run_cell_demo(out_dir: Path | None = None, out: TextIO = sys.stdout) -> int:
     out.write(f"gateway: replies {c.get('replies')}, rejected {c.get('rejected')}, holds {c.get('holds')}, "
               f"clamps {c.get('clamps')}, slow (>2 ms) {c.get('slow_service')}\n")
     out.write(f"correction held at the end [deg]: {[round(float(v), 4) for v in controller.total_correction_deg[:3]]}"
-              f" (offsets {list(OFFSETS_DEG[:3])}, lost motion +-{LOST_MOTION_DEG / 2} deg by approach)\n")
+              " (what the motor side needed to put the output side on target)\n")
     out.write(f"cycle trace: {info['records']} records in {len(info['segments'])} segment(s), dropped "
-              f"{info['dropped']} -> {out_dir / 'traces'}  (plot it: hilgw trace info {out_dir / 'traces'})\n")
-    ok = stats.faulty == 0 and not stats.stopped and all(not r.timed_out for r in program.results)
+              f"{info['dropped']} -> {out_dir / 'traces'}  (plot it: hilgw trace plot {out_dir / 'traces'})\n")
+    ok = stats.faulty == 0 and stats.stop_reason in (None, StopReason.USER) and len(program.results) == len(POINTS_DEG)
     return 0 if ok else 1
