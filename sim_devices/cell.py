@@ -42,6 +42,7 @@ class CellSpec:
     cycle_ms: int = 4
     lockstep: bool = False
     lockstep_min_period_s: float = 0.002  # keeps wall-clock-sampled gratings near virtual time
+    reply_timeout_s: float = 2.0  # lockstep: a reply later than this counts late (a loaded CI stalls)
     paths: Mapping[int, str] = field(default_factory=lambda: {1: "e201-pty", 2: "cia406", 3: "modbus"})
     output_offset_deg: Sequence[float] = (0.02, -0.015, 0.01, 0.0, 0.0, 0.0)
     start_deg: Sequence[float] = (0.0, -90.0, 90.0, 0.0, 0.0, 0.0)
@@ -88,6 +89,7 @@ class EmulatedCell:
         settings = RobotRsiSettings(gateway_host="127.0.0.1", gateway_port=spec.gateway_port,
                                     cycle_s=spec.cycle_ms / 1000.0, lockstep=spec.lockstep,
                                     lockstep_min_period_s=spec.lockstep_min_period_s,
+                                    reply_timeout_s=spec.reply_timeout_s,
                                     timeout_count=spec.timeout_count, correction_mode=spec.mode,
                                     start_axes_deg=tuple(spec.start_deg))
         self.controller = EmulatedRobotController(ethernet, settings, plant=spec.plant, program=spec.program)

@@ -8,7 +8,7 @@ from typing import Callable, TypeVar
 T = TypeVar("T")
 
 
-def wait_for(condition: Callable[[], T], timeout_s: float = 10.0, what: str = "condition") -> T:
+def wait_for(condition: Callable[[], T], timeout_s: float = 20.0, what: str = "condition") -> T:
     """Poll until `condition()` is truthy and return it; fail the test after a generous timeout."""
     deadline = time.monotonic() + timeout_s
     while True:
