@@ -2,9 +2,9 @@
 
 The emulated KUKA controller talks RSI over UDP at 12 ms wall clock and plays a point
 program (PTP, wait for Settled, measure, move on); its axes are the digital twin's (a KR210
-drawn from the shipped error budget, with servo dynamics, backlash and gravity twist). Three
-gratings sit on three real device paths: E201 over a pty (A1), CiA 406 through the CAN hub
-(A2), Modbus TCP (A3), reading the twin's output-side angles. The gateway, armed in feedback
+drawn from the shipped error budget, with servo dynamics, backlash and gravity twist). Four
+gratings sit on the four real device paths: E201 over a pty (A1), CiA 406 through the CAN hub
+(A2), Modbus TCP (A3), raw BiSS frames over CAN (A4), reading the twin's output-side angles. The gateway, armed in feedback
 mode, drives each grating joint to its commanded angle and raises Settled. The run ends with a table per
 point, the controller's counters and where the cycle trace is.
 """
@@ -50,10 +50,10 @@ def run_cell_demo(out_dir: Path | None = None, out: TextIO = sys.stdout, seed: i
     twin.set_run("sampling")
     plant = TwinAxisPlant(twin, start_deg=HOME_DEG)
     spec = CellSpec(gateway_port=_free_port(), cycle_ms=12, lockstep=False, program=program,
-                    paths={1: "e201-pty", 2: "cia406", 3: "modbus"}, start_deg=HOME_DEG, plant=plant,
+                    paths={1: "e201-pty", 2: "cia406", 3: "modbus", 4: "biss-can"}, start_deg=HOME_DEG, plant=plant,
                     readhead_params=twin.readhead_params, angle_source_factory=plant.angle_source_factory)
     out.write("hil-gateway demo: emulated KUKA controller (RSI, 12 ms) + gratings on E201/pty (A1), "
-              "CiA 406/CAN hub (A2), Modbus TCP (A3)\n")
+              "CiA 406/CAN hub (A2), Modbus TCP (A3), raw BiSS over CAN (A4)\n")
     out.write(f"the robot is the digital twin of a KR210 R2700 extra (shipped error budget, seed {seed}): zero "
               "offsets, gravity twist, lost motion by approach, transmission error, servo dead time and lag; "
               "the gateway drives the grating joints to the commanded angles (feedback mode)\n")
@@ -75,10 +75,10 @@ def run_cell_demo(out_dir: Path | None = None, out: TextIO = sys.stdout, seed: i
                     status = gateway.read_status()
                     state = GatewayState(status.state).name if status else "-"
                     errors = " ".join(f"{j.error_deg * 1000:+7.2f}" if j.error_deg == j.error_deg else "    ---"
-                                      for j in (status.joints[:3] if status else ()))
+                                      for j in (status.joints[:4] if status else ()))
                     out.write(f"  t={time.monotonic() - started:5.1f}s point {program.current_index + 1}/"
                               f"{len(POINTS_DEG)} {program.phase.value:<8} gateway {state:<8} "
-                              f"joint error A1..A3 [mdeg] {errors}  settled {int(status.settled) if status else 0}\n")
+                              f"joint error A1..A4 [mdeg] {errors}  settled {int(status.settled) if status else 0}\n")
                     out.flush()
             time.sleep(0.3)
         finally:
@@ -87,7 +87,7 @@ def run_cell_demo(out_dir: Path | None = None, out: TextIO = sys.stdout, seed: i
             gateway.stop()
     trace = read_trace(out_dir / "traces")
     info = trace_info(out_dir / "traces")
-    out.write("\npoint  settle time [s]  A1 error [mdeg]  A2 error [mdeg]  A3 error [mdeg]\n")
+    out.write("\npoint  settle time [s]  A1 error [mdeg]  A2 error [mdeg]  A3 error [mdeg]  A4 error [mdeg]\n")
     cycle_s = spec.cycle_ms / 1000.0
     for result in program.results:
         settle = "timed out" if result.timed_out else f"{result.settled_s - result.arrived_s:6.2f}"
@@ -100,16 +100,16 @@ def run_cell_demo(out_dir: Path | None = None, out: TextIO = sys.stdout, seed: i
         candidates = ((trace["ipoc"] <= measured_ipoc) & (trace["ipoc"] >= arrived_ipoc)
                       & (trace["flags"] & 1 == 1)).nonzero()[0]
         if len(candidates):
-            errors = "  ".join(f"{trace[f'j{j}.error_deg'][candidates[-1]] * 1000:15.3f}" for j in (1, 2, 3))
+            errors = "  ".join(f"{trace[f'j{j}.error_deg'][candidates[-1]] * 1000:15.3f}" for j in (1, 2, 3, 4))
         else:
-            errors = "  ".join(f"{'not settled':>15}" for _ in (1, 2, 3))
+            errors = "  ".join(f"{'not settled':>15}" for _ in (1, 2, 3, 4))
         out.write(f"{result.index + 1:>5}  {settle:>15}  {errors}\n")
     c = status.counters if status else {}
     out.write(f"\ncontroller: {stats.cycles} cycles, late {stats.late}, faulty {stats.faulty}, "
               f"stopped {stats.stopped}\n")
     out.write(f"gateway: replies {c.get('replies')}, rejected {c.get('rejected')}, holds {c.get('holds')}, "
               f"clamps {c.get('clamps')}, slow (>2 ms) {c.get('slow_service')}\n")
-    out.write(f"correction held at the end [deg]: {[round(float(v), 4) for v in controller.total_correction_deg[:3]]}"
+    out.write(f"correction held at the end [deg]: {[round(float(v), 4) for v in controller.total_correction_deg[:4]]}"
               " (what the motor side needed to put the output side on target)\n")
     out.write(f"cycle trace: {info['records']} records in {len(info['segments'])} segment(s), dropped "
               f"{info['dropped']} -> {out_dir / 'traces'}  (plot it: hilgw trace plot {out_dir / 'traces'})\n")
