@@ -326,7 +326,7 @@ def test_slcan_lines_decode_or_raise_slcan_error(line: bytes, allow_timestamp: b
     except SlcanError:
         return
     assert isinstance(frame, CanFrame)
-    again = encode_frame(frame, timestamp_ms=stamp)
+    again = encode_frame(frame, timestamp_ms=stamp).rstrip(b"\r")  # the wire line; decode takes split lines
     assert decode_frame(again, allow_timestamp=allow_timestamp) == (frame, stamp)
     assert again.rstrip(b"\r").upper() == line.rstrip(b"\r").upper()
 
