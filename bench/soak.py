@@ -15,6 +15,7 @@ duration; the late count is reported instead (the cell's real Timeout is 100).
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,7 @@ def sample(run: CellRun, started: float) -> dict[str, Any]:
     counters = dict(status.counters) if status is not None else {}
     return {
         "t_s": round(time.monotonic() - started, 1),
+        "loadavg_1min": round(os.getloadavg()[0], 2),  # the machine is shared: context for the late count
         "cycles": stats.cycles, "late": stats.late, "faulty": stats.faulty, "stopped": stats.stopped,
         "rss_kib": {role: rss_kib(pid) for role, pid in run.pids().items()},
         "trace_bytes": directory_bytes(run.trace_dir),
@@ -74,6 +76,8 @@ def soak(minutes: float, sample_s: float, timeout_count: int) -> dict[str, Any]:
         "send_overruns": stats.send_overruns, "max_send_lateness_us": round(stats.max_send_lateness_us),
         "stopped": stats.stopped, "stop_reason": stats.stop_reason.value if stats.stop_reason else None,
         "late_per_hour": round(stats.late / duration_s * 3600.0, 1),
+        "loadavg_1min_mean": round(sum(s["loadavg_1min"] for s in samples) / len(samples), 2),
+        "loadavg_1min_max": max(s["loadavg_1min"] for s in samples), "cpus": os.cpu_count(),
         "laps": program.laps, "points_done": last["points_done"], "points_timed_out": last["points_timed_out"],
         "rss_first_kib": first["rss_kib"], "rss_last_kib": last["rss_kib"], "rss_growth_kib": rss_growth,
         "rss_growth_after_first_minute_kib": _growth_after(samples, 60.0),
@@ -109,6 +113,9 @@ def plot(result: dict[str, Any], path: Path) -> None:
     axes[1].plot(t_min, [s["slow_service"] or 0 for s in samples], label="slow service > 2 ms (loop)")
     axes[1].plot(t_min, [s["trace_dropped"] or 0 for s in samples], label="trace records dropped")
     axes[1].set_ylabel("count (cumulative)")
+    load_axis = axes[1].twinx()
+    load_axis.plot(t_min, [s["loadavg_1min"] for s in samples], color="grey", linestyle=":", label="load avg 1 min")
+    load_axis.set_ylabel("machine load (1 min)")
     axes[1].legend(fontsize=7)
     axes[2].plot(t_min, [s["trace_bytes"] / 1e6 for s in samples])
     axes[2].set_ylabel("trace dir (MB)")
