@@ -76,13 +76,17 @@ def start_host(name: str, board: SampleBoard, counters: CounterBoard, encoders: 
                *, ready_timeout_s: float = 30.0) -> DriverHost:
     """Start a host process for `encoders` (validated option mappings) and wait until it runs."""
     context = mp.get_context("spawn")
-    stop, ready = StopFlag(context), context.Event()
+    # Readiness is a shared byte, not an Event: a supervisor SIGKILLed inside Event.wait()
+    # leaves its Condition expecting a wake-up, and the child's Event.set() then blocks forever
+    # (the host would outlive the supervisor holding its device). See gateway.stop_flag.
+    stop, ready = StopFlag(context), StopFlag(context)
     process = context.Process(target=host_main, name=f"hilgw-drivers-{name}",
                               args=(board.name, counters.name, [dict(e) for e in encoders], stop, ready),
                               daemon=True)
     process.start()
     deadline = time.monotonic() + ready_timeout_s
-    while not ready.wait(0.05):
+    while not ready.is_set():
+        time.sleep(0.02)
         if not process.is_alive() or time.monotonic() > deadline:
             process.kill()
             raise RuntimeError(f"driver host {name!r} did not start (exit code {process.exitcode})")

@@ -79,14 +79,15 @@ class Gateway:
                 self.ring, config.trace, meta, directory=config.resolve(config.trace.dir),
                 cycle_ms=config.rsi.cycle_ms, fault_state_code=int(GatewayState.FAULT))
         self.loop_stop = StopFlag(context)
-        ready = context.Event()
+        ready = StopFlag(context)  # a shared byte, not an Event: see start_host
         self.loop_process = context.Process(
             target=loop_main, name="hilgw-loop", daemon=True,
             args=(str(config.source), self.board.name, self.status.name, self.ring.name if self.ring else None,
                   self.arm, self.loop_stop, ready, self.port_override))
         self.loop_process.start()
         deadline = time.monotonic() + ready_timeout_s
-        while not ready.wait(0.05):
+        while not ready.is_set():
+            time.sleep(0.02)
             if not self.loop_process.is_alive() or time.monotonic() > deadline:
                 code = self.loop_process.exitcode
                 self.stop()
