@@ -19,6 +19,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from bench.udp_proxy import UdpProxy
 from gateway.supervisor import Gateway
 from sim_devices.cell import CellSpec, EmulatedCell
 from sim_devices.program import PointProgram
@@ -90,16 +91,22 @@ class CellRun:
     trace_root: Path | None = None
     extra_toml: str = ""
     noise_counts: float = 0.0
+    use_proxy: bool = False  # put a fault-injecting UDP proxy between controller and gateway
 
     def __post_init__(self) -> None:
         self._tmp = tempfile.TemporaryDirectory(prefix="hilgw-run-")
         root = self.trace_root or Path(self._tmp.name)
         self.trace_dir = root / "traces"
         self.cell_file = root / "cell.toml"
-        self.port = free_udp_port()
+        self.port = free_udp_port()  # what the gateway binds
+        self.proxy: UdpProxy | None = None
+        robot_target_port = self.port
+        if self.use_proxy:
+            self.proxy = UdpProxy(("127.0.0.1", self.port))
+            robot_target_port = self.proxy.front_port
         if self.program is None:
             self.program = LoopingProgram(POINTS_DEG, HOME_DEG)
-        self.spec = CellSpec(gateway_port=self.port, cycle_ms=self.cycle_ms, lockstep=self.lockstep,
+        self.spec = CellSpec(gateway_port=robot_target_port, cycle_ms=self.cycle_ms, lockstep=self.lockstep,
                              program=self.program, paths=dict(self.paths), output_offset_deg=OFFSETS_DEG,
                              timeout_count=self.timeout_count, noise_counts=self.noise_counts)
         self.cell = EmulatedCell(self.spec)
@@ -112,7 +119,10 @@ class CellRun:
         self.cell.start()
         self.trace_dir.mkdir(parents=True, exist_ok=True)
         self.cell_file.write_text(self.cell.cell_toml(trace_dir=self.trace_dir, mode="feedback", extra=self.extra_toml))
-        self.gateway = Gateway(str(self.cell_file), arm=True, log=self._log)
+        if self.proxy is not None:
+            self.proxy.start()
+        self.gateway = Gateway(str(self.cell_file), arm=True, log=self._log,
+                               port_override=self.port if self.proxy is not None else None)
         try:
             self.gateway.start()
         except BaseException:
@@ -159,6 +169,8 @@ class CellRun:
             self.controller.stop()
         if self.gateway is not None:
             self.gateway.stop()
+        if self.proxy is not None:
+            self.proxy.close()
         self.cell.close()
 
     def cleanup(self) -> None:
