@@ -232,7 +232,7 @@ def _trace_disk_full(run: CellRun) -> None:
     pid = run.gateway.writer.pid
     size = max((p.stat().st_size for p in run.trace_dir.glob("*.csv")), default=0)
     run.row_extra["writer_pid_limited"] = pid
-    resource.prlimit(pid, resource.RLIMIT_FSIZE, (size + 4096, size + 4096))
+    resource.prlimit(pid, resource.RLIMIT_FSIZE, (size + 4096, resource.RLIM_INFINITY))  # soft limit: can be lifted again
 
 
 def _trace_disk_ok(run: CellRun) -> None:
