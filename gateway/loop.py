@@ -71,6 +71,13 @@ class LoopSettings:
     aspos_includes_correction: bool = True
     fault_on_clamp: int = int(Clamp.NONFINITE | Clamp.TOTAL | Clamp.JOINT_LIMIT)
     max_datagram_bytes: int = 4096
+    # Plausibility against the robot's own axis feedback (AIPos), None = off. A grating that
+    # disagrees with its motor-side axis by more than this is not used (a stale backlog, a
+    # wrong zero, a swapped cable: nothing the small correction could fix).
+    max_disagreement_deg: float | None = None
+    # A grating whose count has not changed at all while its axis moved this far is frozen
+    # (a stuck readhead or adapter: no protocol flag can say so). None = off.
+    frozen_motion_deg: float | None = None
 
 
 @dataclass
@@ -148,6 +155,8 @@ class CycleLoop:
         self.clamp_flags = 0
         self.last_frame = None
         self._samples: list[EncoderSample | None] = [None] * 6
+        self._count_reference: list[tuple[int, float] | None] = [None] * 6  # (counts, AIPos) when counts last changed
+        self._implausible = [False] * 6
         self._trace_index = {name: i for i, name in enumerate(trace_fields)}
         self._trace_record: list[object] = [0] * len(trace_fields)
         self._trace_seq = 0
@@ -215,6 +224,8 @@ class CycleLoop:
             self.robot_delay = frame.delay_count
         hold |= self._update_program_pose(frame.aspos_deg)
         healthy = self._read_gratings(recv_ns)
+        if healthy and not hold & HoldReason.MOVING:
+            healthy = self._plausible(frame.aipos_deg)
         if not healthy:
             hold |= HoldReason.SAMPLE_UNUSABLE
         usable = healthy and not (hold & HoldReason.ROBOT_DATA)
@@ -357,6 +368,45 @@ class CycleLoop:
             else:
                 angles[joint - 1] = self.to_angle_deg[joint](sample.raw_counts)
         return healthy
+
+    def _plausible(self, aipos: Sequence[float] | None) -> bool:
+        """Fresh, unflagged gratings that contradict the robot's own axis feedback are not used.
+
+        Runs only at standstill (while moving, the loop holds anyway and AIPos runs ahead of a
+        sample by up to its age). Two checks, each off when its setting is None: the grating
+        angle differs from AIPos by more than `max_disagreement_deg`; or its count has not
+        changed at all while AIPos moved more than `frozen_motion_deg` (at nanometre
+        resolution a real readhead's count always changes when the joint moves).
+        """
+        limit = self.settings.max_disagreement_deg
+        frozen_limit = self.settings.frozen_motion_deg
+        if aipos is None or len(aipos) < 6 or (limit is None and frozen_limit is None):
+            return True
+        plausible = True
+        for joint in self.settings.grating_joints:
+            index = joint - 1
+            sample = self._samples[index]
+            angle = self._angles[index]
+            axis = aipos[index]
+            problem = None
+            if limit is not None and not abs(angle - axis) <= limit:
+                problem = f"reads {angle:.4f} deg, the robot's A{joint} is at {axis:.4f} deg"
+            if frozen_limit is not None and sample is not None:
+                reference = self._count_reference[index]
+                if reference is None or sample.raw_counts != reference[0]:
+                    self._count_reference[index] = (sample.raw_counts, axis)
+                elif abs(axis - reference[1]) > frozen_limit:
+                    problem = (f"count {sample.raw_counts} unchanged while A{joint} moved "
+                               f"{axis - reference[1]:+.4f} deg: frozen")
+            if problem is not None:
+                self._angles[index] = math.nan
+                plausible = False
+                if not self._implausible[index]:
+                    self._messages.append(f"grating J{joint} implausible, not used: {problem}")
+            elif self._implausible[index]:
+                self._messages.append(f"grating J{joint} plausible again")
+            self._implausible[index] = problem is not None
+        return plausible
 
     # --- after the reply ---------------------------------------------------------------
     def after_reply(self, recv_ns: int, send_ns: int) -> None:
