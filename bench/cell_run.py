@@ -92,6 +92,9 @@ class CellRun:
     extra_toml: str = ""
     noise_counts: float = 0.0
     use_proxy: bool = False  # put a fault-injecting UDP proxy between controller and gateway
+    # CiA 406 SYNC period: one SYNC per RSI cycle (the cell file's default of 1 ms makes this
+    # 2-core machine's Python CAN host fall behind and deliver old PDOs as fresh ones).
+    can_sync_ms: float | None = 4.0
 
     def __post_init__(self) -> None:
         self._tmp = tempfile.TemporaryDirectory(prefix="hilgw-run-")
@@ -118,6 +121,9 @@ class CellRun:
     def start(self) -> CellRun:
         self.cell.start()
         self.trace_dir.mkdir(parents=True, exist_ok=True)
+        for entry in self.cell.encoders:
+            if entry["type"] == "cia406" and self.can_sync_ms is not None:
+                entry["sync_period_ms"] = self.can_sync_ms
         self.cell_file.write_text(self.cell.cell_toml(trace_dir=self.trace_dir, mode="feedback", extra=self.extra_toml))
         if self.proxy is not None:
             self.proxy.start()

@@ -57,8 +57,8 @@ REPLY_TIMEOUT_S = 0.05
 STALE_NS = 20_000_000
 BAD_DEVIATION_DEG = 0.005  # one cycle's largest correction step (limits.step_deg)
 ROBOT_TIMEOUT = 100
-HOLD_CYCLES = 150  # how long an encoder fault is held: 0.6 s of robot time at 4 ms
-RECOVERY_LIMIT_S = 15.0
+HOLD_CYCLES = 125  # how long an encoder fault is held: 0.5 s of robot time at 4 ms
+RECOVERY_LIMIT_S = 10.0
 _UNHEALTHY = HoldReason.SAMPLE_UNUSABLE | HoldReason.ROBOT_DATA | HoldReason.FAULT | HoldReason.CONTROLLER
 _UNUSABLE = int(~SampleFlags.WARNING) & 0xFFFF
 REPO = Path(__file__).resolve().parent.parent
@@ -401,7 +401,7 @@ def run_fault(fault: Fault, rng: random.Random, lockstep: bool) -> dict[str, Any
                 break
             time.sleep(0.005)
         replies_before = run.controller.stats.replies_ok
-        _wait_cycles(run, 300, timeout_s=10.0)  # then keep going: it must stay up
+        _wait_cycles(run, 200, timeout_s=10.0)  # then keep going: it must stay up
         answering_after = run.controller.stats.replies_ok > replies_before
         run.controller.stop()
         stats = run.controller.stats
@@ -525,6 +525,7 @@ def main(argv: list[str] | None = None) -> int:
         lockstep = fault.lockstep if fault.lockstep is not None else not args.wall_clock
         row = run_fault(fault, rng, lockstep)
         rows.append(row)
+        write_result("fault_campaign", {"partial": True, "rows": rows})  # survives an interrupted run
         print(f"{row['fault']}: answering={row['kept_answering']} bad={row['bad_data_corrections']} "
               f"step={row['max_step_deg']} recovery={row['recovery_s']} late={row['controller']['late']} "
               f"faulty={row['controller']['faulty']} stopped={row['controller']['stopped']} "

@@ -22,6 +22,8 @@ from typing import Any
 
 from bench.cell_run import CellRun, LoopingProgram, HOME_DEG, POINTS_DEG, rss_kib
 from bench.common import RESULTS_DIR, write_result
+from gateway.states import GatewayState
+from gateway.status_block import Command
 from gateway.trace_read import trace_info
 
 
@@ -47,7 +49,7 @@ def sample(run: CellRun, started: float) -> dict[str, Any]:
     }
 
 
-def soak(minutes: float, sample_s: float, timeout_count: int) -> dict[str, Any]:
+def soak(minutes: float, sample_s: float, timeout_count: int, auto_reset: bool = True) -> dict[str, Any]:
     program = LoopingProgram(POINTS_DEG, HOME_DEG)
     run = CellRun(cycle_ms=4, lockstep=False, program=program, timeout_count=timeout_count)
     samples: list[dict[str, Any]] = []
@@ -55,9 +57,14 @@ def soak(minutes: float, sample_s: float, timeout_count: int) -> dict[str, Any]:
         started = time.monotonic()
         run.controller.start(None)
         end = started + minutes * 60.0
+        resets = 0
         while time.monotonic() < end and not run.controller.stats.stopped:
             time.sleep(min(sample_s, max(0.0, end - time.monotonic())))
             samples.append(sample(run, started))
+            if auto_reset and samples[-1]["state"] == GatewayState.FAULT:
+                run.gateway.command(Command.RESET)  # as an operator would, so compensation goes on
+                resets += 1
+            samples[-1]["resets"] = resets
             print(f"soak t={samples[-1]['t_s']:.0f}s late={samples[-1]['late']} "
                   f"rss={samples[-1]['rss_kib']} trace={samples[-1]['trace_bytes']}", flush=True)
         run.controller.stop()
@@ -84,7 +91,8 @@ def soak(minutes: float, sample_s: float, timeout_count: int) -> dict[str, Any]:
         "trace": {"records": info["records"], "dropped": info["dropped"], "missing_records": info["missing_records"],
                   "partial_rows": info["partial_rows"], "segments": len(info["segments"]),
                   "bytes": last["trace_bytes"], "bytes_per_hour": round(last["trace_bytes"] / duration_s * 3600.0)},
-        "host_restarts": host_restarts, "supervisor_messages": messages[-20:],
+        "host_restarts": host_restarts, "fault_resets": resets,
+        "samples_in_fault": sum(1 for s in samples if s["state"] == GatewayState.FAULT), "supervisor_messages": messages[-20:],
         "note": "supervisor RSS includes the emulated cell (controller, emulators), which run in that process",
         "samples": samples,
     }
@@ -132,8 +140,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--minutes", type=float, default=60.0)
     parser.add_argument("--sample-s", type=float, default=10.0)
     parser.add_argument("--timeout-count", type=int, default=10_000_000)
+    parser.add_argument("--no-reset", action="store_true", help="leave a latched FAULT alone (default: RESET it)")
     args = parser.parse_args(argv)
-    result = soak(args.minutes, args.sample_s, args.timeout_count)
+    result = soak(args.minutes, args.sample_s, args.timeout_count, auto_reset=not args.no_reset)
     path = write_result("soak", result)
     plot(result, RESULTS_DIR / "soak.png")
     summary = {k: v for k, v in result.items() if k not in ("samples", "supervisor_messages")}
