@@ -495,7 +495,12 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             f"{t['missing']} missing ({t['dropped']} dropped, {t['lost_to_write_errors']} write errors, counted)"
             if t["intact"] else f"NOT intact: {t['missing']} missing, {t['partial_rows']} partial")
         stopped = "stopped (" + ",".join(s for s in c["stop_reasons"] if s != "USER") + ")" if c["stopped"] else "no"
-        lines.append(f"| {r['fault']} | {'yes' if r['kept_answering'] else 'NO'} | {r['bad_data_corrections']} "
+        bad = str(r["bad_data_corrections"])
+        if r["bad_data_corrections"]:
+            causes = sorted({why.split(" ", 1)[0] + (" off truth" if "truth" in why else " flagged/stale")
+                             for example in r["bad_examples"] for why in example["why"]})
+            bad += f" ({', '.join(causes)}; max {r['max_truth_deviation_at_a_change_deg']:.3f} deg)"
+        lines.append(f"| {r['fault']} | {'yes' if r['kept_answering'] else 'NO'} | {bad} "
                      f"| {r['max_step_deg']:.4f} | {recovery} | {c['late']} / {c['faulty']} / {stopped} | {trace} |")
     return "\n".join(lines)
 
@@ -516,7 +521,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=8)
     parser.add_argument("--wall-clock", action="store_true", help="controller at 4 ms wall clock, not lockstep")
     parser.add_argument("--no-doc", action="store_true", help="do not rewrite docs/reliability.md")
+    parser.add_argument("--render", metavar="JSON", help="only re-render the table from a saved result")
     args = parser.parse_args(argv)
+    if args.render:
+        saved = json.loads(Path(args.render).read_text())
+        table = markdown(saved["rows"])
+        print(table)
+        if not args.no_doc:
+            write_doc(table, saved.get("doc_header", "Rendered from " + args.render))
+        return 0
     rng = random.Random(args.seed)
     selected = [f for f in faults() if not args.only or any(o.lower() in f.name.lower() for o in args.only)]
     rows = []
@@ -539,6 +552,8 @@ def main(argv: list[str] | None = None) -> int:
               f" --seed {args.seed}{' --wall-clock' if args.wall_clock else ''}` ({len(rows)} rows, "
               f"{result['duration_s']:.0f} s; controller {'4 ms wall clock' if args.wall_clock else 'in lockstep'},"
               f" reply timeout {REPLY_TIMEOUT_S * 1000:.0f} ms; details in bench/results/fault_campaign.json).")
+    result["doc_header"] = header
+    write_result("fault_campaign", result)
     print(table)
     if not args.no_doc and not args.only:
         write_doc(table, header)
