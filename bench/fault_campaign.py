@@ -139,7 +139,7 @@ def _drop(count: int) -> Callable[[Any], None]:
 def _restart_rsi(run: CellRun) -> None:
     """What the operator does after an RSI timeout stop: start the RSI context again (new IPOCs)."""
     controller = run.controller
-    controller.wait(5.0)
+    controller.wait(30.0)  # 100 late cycles at up to REPLY_TIMEOUT_S each
     carried = controller.stats
     controller.stats = RobotRsiStats()
     controller._ipoc = controller.settings.ipoc_start
@@ -522,6 +522,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--wall-clock", action="store_true", help="controller at 4 ms wall clock, not lockstep")
     parser.add_argument("--no-doc", action="store_true", help="do not rewrite docs/reliability.md")
     parser.add_argument("--render", metavar="JSON", help="only re-render the table from a saved result")
+    parser.add_argument("--resume", metavar="JSON", help="keep the rows of a saved (partial) result, run the rest")
     args = parser.parse_args(argv)
     if args.render:
         saved = json.loads(Path(args.render).read_text())
@@ -533,10 +534,21 @@ def main(argv: list[str] | None = None) -> int:
     rng = random.Random(args.seed)
     selected = [f for f in faults() if not args.only or any(o.lower() in f.name.lower() for o in args.only)]
     rows = []
+    done = {}
+    if args.resume:
+        done = {r["fault"]: r for r in json.loads(Path(args.resume).read_text())["rows"]}
     started = time.monotonic()
     for fault in selected:
         lockstep = fault.lockstep if fault.lockstep is not None else not args.wall_clock
-        row = run_fault(fault, rng, lockstep)
+        if fault.name in done:
+            rng.random()
+            rows.append(done[fault.name])
+            continue
+        try:
+            row = run_fault(fault, rng, lockstep)
+        except Exception as exc:  # a broken row must not end the campaign; it shows as an error
+            print(f"{fault.name}: bench error {exc!r}", flush=True)
+            continue
         rows.append(row)
         write_result("fault_campaign", {"partial": True, "rows": rows})  # survives an interrupted run
         print(f"{row['fault']}: answering={row['kept_answering']} bad={row['bad_data_corrections']} "
