@@ -514,8 +514,11 @@ class CycleLoop:
         """Answer datagrams on `sock` until `should_stop()`; counts silence as LOST."""
         settings = self.settings
         cycle_s = settings.cycle_ms / 1000.0
-        buffer = bytearray(_RECV_BUFFER)
-        view = memoryview(buffer)
+        # Two buffers: while draining a backlog, the newest datagram from the robot is kept in
+        # one while the next is read into the other.
+        buffers = (bytearray(_RECV_BUFFER), bytearray(_RECV_BUFFER))
+        views = (memoryview(buffers[0]), memoryview(buffers[1]))
+        current = 0
         silent_cycles = 0
         c = self.counters.values
         sock.settimeout(cycle_s)
@@ -523,7 +526,7 @@ class CycleLoop:
         clock = self.clock_ns
         while not should_stop():
             try:
-                size, address = recv_into(buffer)
+                size, address = recv_into(buffers[current])
             except socket.timeout:
                 silent_cycles += 1
                 if silent_cycles >= settings.lost_after_cycles:
@@ -536,20 +539,26 @@ class CycleLoop:
                 continue
             recv_ns = clock()
             silent_cycles = 0
-            # Answer only the newest: a backlog answered in order keeps every reply late.
+            # Answer only the newest: a backlog answered in order keeps every reply late. But a
+            # datagram from another sender never displaces the robot's: a flood from elsewhere
+            # would otherwise leave the robot unanswered until its RSI Timeout.
             sock.setblocking(False)
             try:
                 while True:
                     try:
-                        newer_size, newer_address = recv_into(buffer)
+                        newer_size, newer_address = recv_into(buffers[1 - current])
                     except (BlockingIOError, InterruptedError):
                         break
+                    if not self._from_robot(newer_address) and self._from_robot(address):
+                        c[_C_WRONG_SOURCE] += 1
+                        continue
+                    current = 1 - current
                     size, address = newer_size, newer_address
                     c[_C_DRAINED] += 1
                     recv_ns = clock()
             finally:
                 sock.settimeout(cycle_s)
-            reply = self.handle(view[:size], address, recv_ns)
+            reply = self.handle(views[current][:size], address, recv_ns)
             if reply is None:
                 continue
             try:
@@ -560,6 +569,10 @@ class CycleLoop:
             send_ns = clock()
             c[_C_REPLIES] += 1
             self.after_reply(recv_ns, send_ns)
+
+    def _from_robot(self, address: tuple[str, int]) -> bool:
+        """The robot's address, and the session's port once there is a session."""
+        return address[0] == self.settings.robot_ip and (self.robot_port is None or address[1] == self.robot_port)
 
     def _flush_messages(self) -> None:
         if self._messages:
