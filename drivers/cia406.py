@@ -310,12 +310,13 @@ class Cia406Driver(EncoderDriver):
     # --- callbacks (notifier thread) -------------------------------------------------------
     def _on_pdo(self, pdo_map: Any) -> None:
         now = time.monotonic_ns()
+        received_ns = _received_ns(getattr(pdo_map, "timestamp", None), now)
         data = bytes(pdo_map.data)
         with self._lock:
             counters = self.counters
             if len(data) != self._payload_len:
                 counters.malformed += 1
-                self._publish_failure(SampleFlags.CRC_ERROR, now,
+                self._publish_failure(SampleFlags.CRC_ERROR, received_ns,
                                       f"TPDO of {len(data)} bytes, expected {self._payload_len}")
                 return
             counters.frames += 1
@@ -343,7 +344,7 @@ class Cia406Driver(EncoderDriver):
                 counters.warning_bits += 1
             if not self._heartbeat_ok:
                 flags |= SampleFlags.STALE
-            self._publish(position & self.position_mask, flags, now)
+            self._publish(position & self.position_mask, flags, received_ns)
 
     def _count_cyclic_gap(self, now_ns: int) -> None:
         if not self._last_pdo_ns:
@@ -386,3 +387,18 @@ class Cia406Driver(EncoderDriver):
                 self.last_problem = f"heartbeat of node {self.node_id} is back"
             if state == 0:
                 self._booted = True
+
+
+def _received_ns(bus_timestamp_s: float | None, now_ns: int) -> int:
+    """When the frame reached the bus interface, on the monotonic clock.
+
+    python-can stamps a message on arrival (the kernel's receive time on socketcan, the moment
+    the line was read on slcan) in wall-clock seconds. A driver host that falls behind works
+    through a backlog: its samples must be as old as the frames, so the loop's stale check sees
+    them, not as fresh as the moment they were processed. A stamp in the future (clock step)
+    counts as now.
+    """
+    if not bus_timestamp_s:
+        return now_ns
+    behind_ns = int((time.time() - bus_timestamp_s) * 1e9)
+    return now_ns - behind_ns if behind_ns > 0 else now_ns
