@@ -47,10 +47,11 @@ def loop_settings(config: CellConfig) -> LoopSettings:
         standstill_cycles=control.standstill_cycles,
         fault_after_degraded_cycles=config.limits.degraded_fault_cycles,
         stop_on_fault=rsi.stop_on_fault, aspos_includes_correction=rsi.aspos_includes_correction,
-        # Gratings are checked against AIPos: a disagreement beyond twice the total correction
-        # allowed cannot be a real elastic error; no count change over 0.002 deg of motion is a
-        # frozen value (about 30 counts even at 50 nm on a 100 mm radius).
-        max_disagreement_deg=max(1.0, 2.0 * config.limits.total_deg), frozen_motion_deg=0.002,
+        # Gratings are checked against AIPos: a disagreement beyond the total correction the
+        # gateway may apply (plus 0.1 deg) is nothing it could fix, so the sample is wrong (an
+        # old position delivered late, a frozen readhead, a wrong zero); no count change over
+        # 0.002 deg of motion is a frozen value (about 30 counts even at 50 nm, 100 mm radius).
+        max_disagreement_deg=config.limits.total_deg + 0.1, frozen_motion_deg=0.002,
     )
 
 
