@@ -384,6 +384,7 @@ def run_fault(fault: Fault, rng: random.Random, lockstep: bool) -> dict[str, Any
             fault.clear(run)
         cleared_ns = time.monotonic_ns()
         reset_sent = False
+        next_reset = 0.0
         recovered_ns = None
         loop_dead = False
         deadline = time.monotonic() + RECOVERY_LIMIT_S
@@ -393,9 +394,10 @@ def run_fault(fault: Fault, rng: random.Random, lockstep: bool) -> dict[str, Any
                 loop_dead = True
                 break
             status = run.gateway.read_status()
-            if status is not None and status.state == GatewayState.FAULT and not reset_sent:
-                run.gateway.command(Command.RESET)
+            if status is not None and status.state == GatewayState.FAULT and time.monotonic() >= next_reset:
+                run.gateway.command(Command.RESET)  # as an operator would, again if it latches again
                 reset_sent = True
+                next_reset = time.monotonic() + 1.0
             if _healthy(run) and not run.controller.stats.stopped:
                 recovered_ns = time.monotonic_ns()
                 break
