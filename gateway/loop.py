@@ -85,6 +85,13 @@ class LoopSettings:
     aspos_includes_correction: bool = True
     fault_on_clamp: int = int(Clamp.NONFINITE | Clamp.TOTAL | Clamp.JOINT_LIMIT)
     max_datagram_bytes: int = 4096
+    # Plausibility against the robot's own axis feedback (AIPos), None = off. A grating that
+    # disagrees with its motor-side axis by more than this is not used (a stale backlog, a
+    # wrong zero, a swapped cable: nothing the small correction could fix).
+    max_disagreement_deg: float | None = None
+    # A grating whose count has not changed at all while its axis moved this far is frozen
+    # (a stuck readhead or adapter: no protocol flag can say so). None = off.
+    frozen_motion_deg: float | None = None
 
 
 @dataclass
@@ -163,6 +170,8 @@ class CycleLoop:
         self.last_frame = None
         self._samples: list[tuple | None] = [None] * 6
         self._errors = [math.nan] * 6
+        self._count_reference: list[tuple[int, float] | None] = [None] * 6  # (counts, AIPos) when counts last changed
+        self._implausible = [False] * 6
         self._trace_record: list[object] = [0] * len(trace_fields)
         self._trace_slots = _TraceSlots(trace_fields, settings.grating_joints)
         self._trace_seq = 0
@@ -230,6 +239,8 @@ class CycleLoop:
             self.robot_delay = frame.delay_count
         hold |= self._update_program_pose(frame.aspos_deg)
         healthy = self._read_gratings(recv_ns)
+        if healthy and not hold & HoldReason.MOVING:
+            healthy = self._plausible(frame.aipos_deg)
         if not healthy:
             hold |= _H_SAMPLE_UNUSABLE
         usable = healthy and not (hold & _H_ROBOT_DATA)
@@ -373,6 +384,45 @@ class CycleLoop:
                 angles[joint - 1] = self.to_angle_deg[joint](sample[_RAW])
         return healthy
 
+    def _plausible(self, aipos: Sequence[float] | None) -> bool:
+        """Fresh, unflagged gratings that contradict the robot's own axis feedback are not used.
+
+        Runs only at standstill (while moving, the loop holds anyway and AIPos runs ahead of a
+        sample by up to its age). Two checks, each off when its setting is None: the grating
+        angle differs from AIPos by more than `max_disagreement_deg`; or its count has not
+        changed at all while AIPos moved more than `frozen_motion_deg` (at nanometre
+        resolution a real readhead's count always changes when the joint moves).
+        """
+        limit = self.settings.max_disagreement_deg
+        frozen_limit = self.settings.frozen_motion_deg
+        if aipos is None or len(aipos) < 6 or (limit is None and frozen_limit is None):
+            return True
+        plausible = True
+        for joint in self.settings.grating_joints:
+            index = joint - 1
+            sample = self._samples[index]
+            angle = self._angles[index]
+            axis = aipos[index]
+            problem = None
+            if limit is not None and not abs(angle - axis) <= limit:
+                problem = f"reads {angle:.4f} deg, the robot's A{joint} is at {axis:.4f} deg"
+            if frozen_limit is not None and sample is not None:
+                reference = self._count_reference[index]
+                if reference is None or sample[_RAW] != reference[0]:
+                    self._count_reference[index] = (sample[_RAW], axis)
+                elif abs(axis - reference[1]) > frozen_limit:
+                    problem = (f"count {sample[_RAW]} unchanged while A{joint} moved "
+                               f"{axis - reference[1]:+.4f} deg: frozen")
+            if problem is not None:
+                self._angles[index] = math.nan
+                plausible = False
+                if not self._implausible[index]:
+                    self._messages.append(f"grating J{joint} implausible, not used: {problem}")
+            elif self._implausible[index]:
+                self._messages.append(f"grating J{joint} plausible again")
+            self._implausible[index] = problem is not None
+        return plausible
+
     # --- after the reply ---------------------------------------------------------------
     def after_reply(self, recv_ns: int, send_ns: int) -> None:
         """Trace, status, messages, commands: off the reply path, before the next receive."""
@@ -464,8 +514,11 @@ class CycleLoop:
         """Answer datagrams on `sock` until `should_stop()`; counts silence as LOST."""
         settings = self.settings
         cycle_s = settings.cycle_ms / 1000.0
-        buffer = bytearray(_RECV_BUFFER)
-        view = memoryview(buffer)
+        # Two buffers: while draining a backlog, the newest datagram from the robot is kept in
+        # one while the next is read into the other.
+        buffers = (bytearray(_RECV_BUFFER), bytearray(_RECV_BUFFER))
+        views = (memoryview(buffers[0]), memoryview(buffers[1]))
+        current = 0
         silent_cycles = 0
         c = self.counters.values
         sock.settimeout(cycle_s)
@@ -473,7 +526,7 @@ class CycleLoop:
         clock = self.clock_ns
         while not should_stop():
             try:
-                size, address = recv_into(buffer)
+                size, address = recv_into(buffers[current])
             except socket.timeout:
                 silent_cycles += 1
                 if silent_cycles >= settings.lost_after_cycles:
@@ -486,20 +539,26 @@ class CycleLoop:
                 continue
             recv_ns = clock()
             silent_cycles = 0
-            # Answer only the newest: a backlog answered in order keeps every reply late.
+            # Answer only the newest: a backlog answered in order keeps every reply late. But a
+            # datagram from another sender never displaces the robot's: a flood from elsewhere
+            # would otherwise leave the robot unanswered until its RSI Timeout.
             sock.setblocking(False)
             try:
                 while True:
                     try:
-                        newer_size, newer_address = recv_into(buffer)
+                        newer_size, newer_address = recv_into(buffers[1 - current])
                     except (BlockingIOError, InterruptedError):
                         break
+                    if not self._from_robot(newer_address) and self._from_robot(address):
+                        c[_C_WRONG_SOURCE] += 1
+                        continue
+                    current = 1 - current
                     size, address = newer_size, newer_address
                     c[_C_DRAINED] += 1
                     recv_ns = clock()
             finally:
                 sock.settimeout(cycle_s)
-            reply = self.handle(view[:size], address, recv_ns)
+            reply = self.handle(views[current][:size], address, recv_ns)
             if reply is None:
                 continue
             try:
@@ -510,6 +569,10 @@ class CycleLoop:
             send_ns = clock()
             c[_C_REPLIES] += 1
             self.after_reply(recv_ns, send_ns)
+
+    def _from_robot(self, address: tuple[str, int]) -> bool:
+        """The robot's address, and the session's port once there is a session."""
+        return address[0] == self.settings.robot_ip and (self.robot_port is None or address[1] == self.robot_port)
 
     def _flush_messages(self) -> None:
         if self._messages:
