@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench setup clean
+.PHONY: demo test bench fuzz soak setup clean
 
 setup: $(STAMP)
 
@@ -23,6 +23,15 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bench.run_all
+
+# Coverage-guided fuzzing (atheris, a fuzz-only dependency), about 60 s per target.
+fuzz: $(STAMP)
+	$(PY) -m pip install --quiet --disable-pip-version-check -r fuzz/requirements.txt
+	$(PY) -m fuzz.run --seconds 60
+
+# One hour at 4 ms on the emulated cell: late replies, memory, trace size.
+soak: $(STAMP)
+	$(PY) -m bench.soak --minutes 60
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -11,6 +11,7 @@ from pathlib import Path
 
 def main() -> int:
     names = sorted(m.name for m in pkgutil.iter_modules([str(Path(__file__).parent)]) if m.name.startswith("bench_"))
+    names.append("fault_campaign")  # the whole-loop fault table (the soak has its own target)
     failures = []
     for name in names:
         print(f"=== {name} ===", flush=True)

@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from drivers.sample import EncoderSample, SampleFlags
+from drivers.sample import SampleFlags
 from gateway.loop import CycleLoop, LoopSettings
 from gateway.rsi import CorrectionMode, RobBuilder, RobLayout, SenLayout
 from gateway.safety import SafetyLimits, SafetyStage
@@ -32,10 +32,11 @@ class Cell:
         angle = self.lagging.get(joint, self.actual[joint - 1] + self.offset[joint - 1])
         return round(angle * COUNTS_PER_DEG)
 
-    def read(self, joint):
-        return EncoderSample(self.counts(joint), 0.0, SampleFlags.NONE, 900, 1, joint)
+    def read_fields(self, joint):
+        # (raw_counts, position_mm, flags, joint, time_ns, seq), as the sample board gives them
+        return (self.counts(joint), 0.0, int(SampleFlags.NONE), joint, 900, 1)
 
-    read_good = read
+    read_good_fields = read_fields
 
 
 class Servo:
