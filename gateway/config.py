@@ -48,6 +48,9 @@ LIMITS_OPTIONS: dict[str, Option] = {
                                check=non_negative),
     "axiscorr_deg": Option(float, 5.0, "the RSI context's AXISCORR limit (robot side)", check=positive),
     "axiscorrmon_deg": Option(float, 6.0, "the RSI context's AXISCORRMON MaxAx (robot side)", check=positive),
+    "frozen_motion_deg": Option(float, 0.05, "a grating whose count does not change while its axis moves "
+                                "this far is frozen; must exceed the joint's lost motion (backlash)",
+                                check=positive),
     "degraded_fault_cycles": Option(int, 250, "DEGRADED this many cycles in a row latches FAULT",
                                     check=positive),
 }
@@ -132,6 +135,7 @@ class LimitsConfig:
     joint_margin_deg: float
     axiscorr_deg: float
     axiscorrmon_deg: float
+    frozen_motion_deg: float
     degraded_fault_cycles: int
 
 

@@ -51,7 +51,7 @@ def loop_settings(config: CellConfig) -> LoopSettings:
         # gateway may apply (plus 0.1 deg) is nothing it could fix, so the sample is wrong (an
         # old position delivered late, a frozen readhead, a wrong zero); no count change over
         # 0.002 deg of motion is a frozen value (about 30 counts even at 50 nm, 100 mm radius).
-        max_disagreement_deg=config.limits.total_deg + 0.1, frozen_motion_deg=0.002,
+        max_disagreement_deg=config.limits.total_deg + 0.1, frozen_motion_deg=config.limits.frozen_motion_deg,
     )
 
 
