@@ -106,6 +106,9 @@ def decode_input_registers(registers: list[int], word_order: str = "msw_first") 
     """A reading from IR 0..9 (the driver's side)."""
     if len(registers) != INPUT_REGISTER_COUNT:
         raise RegisterMapError(f"expected {INPUT_REGISTER_COUNT} input registers, got {len(registers)}")
+    for address, value in enumerate(registers):
+        if not (isinstance(value, int) and 0 <= value <= 0xFFFF):
+            raise RegisterMapError(f"IR {address} = {value!r}: a register is 0..65535")
     return ModuleReading(
         position=join_words(registers[0:4], word_order),
         status=registers[IR_STATUS],

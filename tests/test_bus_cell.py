@@ -11,7 +11,9 @@ from tests.waiting import wait_for
 
 def test_every_path_of_the_bus_cell_streams_the_joint_angle() -> None:
     angles = {1: lambda: 10.0, 2: lambda: -5.0, 3: lambda: 0.25}
-    with BusCell(angles) as cell:
+    # Every device and driver shares this one process here; a lighter bus keeps the GIL free enough
+    # for the CiA 406 SDO set-up (the gateway runs drivers in their own processes).
+    with BusCell(angles, biss_can_rate_hz=250.0, cia406_sync_ms=4.0) as cell:
         assert [e["type"] for e in cell.encoders] == ["cia406", "biss-can", "modbus"]
         for entry in cell.encoders:
             validate_encoder(entry)  # valid [[encoders]] entries as they stand
