@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import enum
 import struct
+import time
 from dataclasses import dataclass
 from multiprocessing import shared_memory
 
@@ -125,7 +126,9 @@ class StatusBlock(SharedBlock):
     # --- reader side -------------------------------------------------------------------
     def read(self) -> LoopStatus | None:
         buf = self._buf
-        for _ in range(100):
+        for attempt in range(2000):
+            if attempt and attempt % 50 == 0:
+                time.sleep(0)  # the writer was preempted mid-write: let it finish
             header = _HEADER.unpack_from(buf, 0)
             if header[0] & 1 or header[0] == 0:
                 if header[0] == 0:
