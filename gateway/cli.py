@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Callable
 
 from gateway import __version__
 
@@ -105,27 +104,15 @@ def build_parser() -> argparse.ArgumentParser:
     stream.add_argument("--joints", default="", help="only these joints, e.g. 1,2")
     stream.set_defaults(handler=_stream)
 
-    for name, module, help_text in COMMANDS:
-        sub = commands.add_parser(name, help=help_text)
-        add_arguments, run = _load_emulator(module)
-        add_arguments(sub)
-        sub.set_defaults(handler=run)
+    _add_module_commands(commands, COMMANDS)
 
     trace = commands.add_parser("trace", help="inspect cycle traces")
     trace_commands = trace.add_subparsers(dest="trace_command", metavar="ACTION", required=True)
-    for name, module, help_text in TRACE_COMMANDS:
-        sub = trace_commands.add_parser(name, help=help_text)
-        add_arguments, run = _load_emulator(module)
-        add_arguments(sub)
-        sub.set_defaults(handler=run)
+    _add_module_commands(trace_commands, TRACE_COMMANDS)
 
     emulate = commands.add_parser("emulate", help="run an emulated device (no hardware needed)")
     devices = emulate.add_subparsers(dest="device", metavar="DEVICE", required=True)
-    for name, module, help_text in EMULATORS:
-        sub = devices.add_parser(name, help=help_text)
-        add_arguments, run = _load_emulator(module)
-        add_arguments(sub)
-        sub.set_defaults(handler=run)
+    _add_module_commands(devices, EMULATORS)
     return parser
 
 
@@ -157,11 +144,15 @@ COMMANDS: list[tuple[str, str, str]] = [
 ]
 
 
-def _load_emulator(module_name: str) -> tuple[Callable, Callable]:
+def _add_module_commands(subparsers: argparse._SubParsersAction, table: list[tuple[str, str, str]]) -> None:
+    """One subcommand per (name, module, help): the module provides add_arguments and run."""
     import importlib
 
-    module = importlib.import_module(module_name)
-    return module.add_arguments, module.run
+    for name, module_name, help_text in table:
+        module = importlib.import_module(module_name)
+        sub = subparsers.add_parser(name, help=help_text)
+        module.add_arguments(sub)
+        sub.set_defaults(handler=module.run)
 
 
 def main(argv: list[str] | None = None) -> int:
