@@ -372,6 +372,10 @@ class CycleLoop:
         board = self.samples
         for joint in self.settings.grating_joints:
             sample = board.read_fields(joint)
+            if sample is None:
+                # Slot busy (its writer preempted mid-update) or never written: last cycle's
+                # sample is still a real measurement; its age keeps growing to the stale limit.
+                sample = self._samples[joint - 1]
             if sample is not None and sample[_FLAGS] & _UNUSABLE and not sample[_FLAGS] & ~_LINK_ONLY:
                 good = board.read_good_fields(joint)
                 if good is not None:

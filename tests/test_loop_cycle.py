@@ -129,8 +129,11 @@ def test_unusable_sample_holds_and_never_reaches_the_controller(mode, fault):
     elif fault == "readhead-error":
         board.samples[2] = board.samples[2].with_flags(SampleFlags.ERROR)  # good one is fresh: no matter
     elif fault == "missing":
+        # The slot stays unreadable (its writer stuck mid-update): last cycle's sample stands
+        # in only until it is stale, 100 ms later it is not.
         del board.samples[2]
         del board.good[2]
+        now = 100_000_000
     else:
         now = 10**9  # every sample is a second old
     aspos = [a + held[i] for i, a in enumerate(HOME)]

@@ -122,3 +122,36 @@ def test_checks_are_off_when_not_configured():
     for k in range(5):
         cycle(loop, cell, 2 + k)
     assert not loop.hold_reason & HoldReason.SAMPLE_UNUSABLE
+
+
+class BusyBoard(Cell):
+    """A sample board whose slots are sometimes caught mid-update (read_fields gives None)."""
+
+    def __init__(self):
+        super().__init__()
+        self.busy = False
+        self.sample_time_ns = 900
+
+    def read_fields(self, joint):
+        if self.busy:
+            return None
+        return (self.counts(joint), 0.0, int(SampleFlags.NONE), joint, self.sample_time_ns, 1)
+
+    read_good_fields = read_fields
+
+
+def test_a_busy_slot_uses_the_last_sample_until_it_is_stale():
+    loop, _ = make()
+    board = BusyBoard()
+    loop.samples = board
+    stale_ns = loop.settings.stale_after_ns
+    for k in range(200):
+        board.busy = k % 2 == 1  # every other read finds the writer mid-update
+        cycle(loop, board, 100 + k)
+    assert loop.state is GatewayState.ARMED  # no degradation from a busy slot
+    assert loop.total_deg[:3] == pytest.approx([-0.02, 0.015, -0.01], abs=1e-4)
+    # The writer never finishes: the last sample ages past the stale limit and is refused.
+    board.busy = True
+    data = ROB.build(400, rist_mm_deg=[0] * 6, aipos_deg=board.actual, aspos_deg=board.actual, delay_count=0)
+    loop.handle(data, ROBOT, board.sample_time_ns + stale_ns + 1)
+    assert loop.hold_reason & HoldReason.SAMPLE_UNUSABLE
