@@ -116,13 +116,16 @@ def plot_joint_convergence(
     window: tuple[int, int] | None = None,
     title: str | None = None,
     dpi: int = 120,
+    cycle_s: float | None = None,
 ) -> Path:
     """Fig. 4 equivalent for one pose: joint error (target - grating, deg) vs time.
 
     Top: signed error (linear) with the fine-phase band; bottom: |error| on a log scale with
     the fine threshold and the tolerance. Coarse phase (some joint outside the fine
     threshold) and fine phase are shaded; the first settled cycle is marked. pose indexes
-    pose_windows(trace); window overrides it with explicit [start, stop) rows."""
+    pose_windows(trace); window overrides it with explicit [start, stop) rows. cycle_s: time
+    axis in robot time (one row per RSI cycle), e.g. for a lockstep trace whose receive
+    times are compressed; default: the rows' receive times."""
     for column in ("recv_ns",):
         if column not in trace:
             raise ValueError(f"trace has no {column!r} column (columns: {sorted(trace)[:12]} ...)")
@@ -140,7 +143,10 @@ def plot_joint_convergence(
     start, stop = window
     if stop - start < 2:
         raise ValueError(f"pose window {window} has fewer than 2 cycles")
-    t_s = (np.asarray(trace["recv_ns"][start:stop], dtype=np.float64) - float(trace["recv_ns"][start])) / 1e9
+    if cycle_s is not None:
+        t_s = np.arange(stop - start, dtype=np.float64) * cycle_s
+    else:
+        t_s = (np.asarray(trace["recv_ns"][start:stop], dtype=np.float64) - float(trace["recv_ns"][start])) / 1e9
     errors = {j: np.asarray(trace[f"j{j}.error_deg"][start:stop], dtype=float) for j in joints}
     flags = np.asarray(trace.get("flags", np.zeros(stop - start, dtype=np.int64))[start:stop], dtype=np.int64)
     stacked = np.abs(np.vstack(list(errors.values())))
@@ -166,7 +172,8 @@ def plot_joint_convergence(
     ax_log.axhline(fine_threshold_deg, color="tab:blue", linestyle=":", linewidth=1.0, label=f"fine threshold {fine_threshold_deg:g} deg")
     ax_log.axhspan(1e-7, tolerance_deg, color="tab:red", alpha=0.10, label=f"tolerance {tolerance_deg:g} deg")
     ax_log.set_ylim(1e-5, max(float(stacked.max()) * 2.0, fine_threshold_deg * 3.0))
-    ax_log.set_xlabel("time since arrival (s)")
+    ax_log.set_xlabel("time since arrival (s)" if cycle_s is None else
+                      f"robot time since arrival (s; {cycle_s * 1000:g} ms RSI cycles)")
     ax_log.set_ylabel("|joint error| (deg, log)")
     ax_log.legend(fontsize=8, loc="upper right")
     for axis in (ax, ax_log):

@@ -69,6 +69,7 @@ def write_report(
     trace_pose: int = 0,
     tolerance_deg: float = 0.0005,
     fine_threshold_deg: float = 0.01,
+    trace_cycle_s: float | None = None,
 ) -> dict[str, Path]:
     """Write results.json, table.md and the figures to out_dir; returns their paths."""
     if not errors_by_condition:
@@ -93,6 +94,7 @@ def write_report(
     paths["error_distribution"] = plot_error_distribution(errors_by_condition, out / "error_distribution.png")
     if trace is not None:
         paths["joint_convergence"] = plot_joint_convergence(
-            trace, out / "joint_convergence.png", pose=trace_pose, tolerance_deg=tolerance_deg, fine_threshold_deg=fine_threshold_deg
+            trace, out / "joint_convergence.png", pose=trace_pose, tolerance_deg=tolerance_deg, fine_threshold_deg=fine_threshold_deg,
+            cycle_s=trace_cycle_s,
         )
     return paths

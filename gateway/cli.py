@@ -110,6 +110,10 @@ def build_parser() -> argparse.ArgumentParser:
     trace_commands = trace.add_subparsers(dest="trace_command", metavar="ACTION", required=True)
     _add_module_commands(trace_commands, TRACE_COMMANDS)
 
+    sim = commands.add_parser("sim", help="experiments on the digital twin (no hardware needed)")
+    sim_commands = sim.add_subparsers(dest="sim_command", metavar="ACTION", required=True)
+    _add_module_commands(sim_commands, SIM_COMMANDS)
+
     emulate = commands.add_parser("emulate", help="run an emulated device (no hardware needed)")
     devices = emulate.add_subparsers(dest="device", metavar="DEVICE", required=True)
     _add_module_commands(devices, EMULATORS)
@@ -132,6 +136,12 @@ TRACE_COMMANDS: list[tuple[str, str, str]] = [
     ("plot", "gateway.trace_plot", "PNG plots: joint error, corrections vs limits, state/Delay, service times"),
     ("export", "gateway.trace_export", "one Parquet or MF4 file from a trace (optional extras pyarrow/asammdf)"),
     ("replay", "gateway.sim.trace_replay", "feed a recorded session's robot program into a gateway (emulated controller)"),
+]
+
+#: (sim action, module with add_arguments/run, help)
+SIM_COMMANDS: list[tuple[str, str, str]] = [
+    ("experiment", "gateway.sim.experiment", "the seed paper's experiment on the twin, end to end through the real stack"),
+    ("twin-check", "sim_devices.twin_check", "the paper's protocol on the quasi-static twin (a reference, no RSI)"),
 ]
 
 #: (command, module with add_arguments/run, help)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import re
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -57,6 +58,15 @@ class CellSpec:
     # (joint, default params) -> the readhead's params, e.g. KR210Twin.readhead_params (the
     # gateway's encoder entries keep the nominal radius: calibration finds the true scale).
     readhead_params: Callable[[int, ReadheadParams], ReadheadParams] | None = None
+    # lockstep: after each cycle's axis step, wait until every readhead has been read twice
+    # (the first read may have started before the step; the second one's predecessor has
+    # then reached the gateway), at most sensor_sync_timeout_s. Virtual time then never
+    # outruns the wall-clock-sampled devices, so the gateway sees each cycle's state as a
+    # real cell does (samples a fraction of a cycle old), at the devices' sampling rate.
+    sync_sensors: bool = False
+    sensor_sync_reads: int = 2  # 1: the gateway may see the previous cycle's sample (cheaper)
+    sensor_sync_timeout_s: float = 0.02
+    e201_poll_hz: float | None = None  # the gateway's poll rate of E201 adapters (None: driver default)
 
 
 class EmulatedCell:
@@ -92,7 +102,10 @@ class EmulatedCell:
                                     reply_timeout_s=spec.reply_timeout_s,
                                     timeout_count=spec.timeout_count, correction_mode=spec.mode,
                                     start_axes_deg=tuple(spec.start_deg))
-        self.controller = EmulatedRobotController(ethernet, settings, plant=spec.plant, program=spec.program)
+        self.sensor_sync_timeouts = 0
+        sync = self._wait_for_fresh_readings if spec.lockstep and spec.sync_sensors else None
+        self.controller = EmulatedRobotController(ethernet, settings, plant=spec.plant, program=spec.program,
+                                                  lockstep_sync=sync)
         for joint, path in sorted(spec.paths.items()):
             source = (spec.angle_source_factory(joint, self.controller) if spec.angle_source_factory
                       else self._output_angle(joint))
@@ -103,6 +116,18 @@ class EmulatedCell:
             readhead = Readhead(params, source)
             self.readheads[joint] = readhead
             self.encoders.append(self._device(joint, path, readhead))
+
+    def _wait_for_fresh_readings(self) -> None:
+        readheads = list(self.readheads.values())
+        if not readheads:
+            return
+        targets = [r.acquisitions + self.spec.sensor_sync_reads for r in readheads]
+        deadline = time.monotonic() + self.spec.sensor_sync_timeout_s
+        while any(r.acquisitions < t for r, t in zip(readheads, targets)):
+            if time.monotonic() > deadline:
+                self.sensor_sync_timeouts += 1  # a silent device must not stop the robot
+                return
+            time.sleep(0.0001)
 
     def _local_ethernet_config(self) -> Path:
         """The robot's Ethernet config with this machine's gateway address and port in it.
@@ -137,6 +162,8 @@ class EmulatedCell:
             device = E201Emulator(E201Device(readhead, seed=joint), pty_link=link,
                                   tcp=("127.0.0.1", 0) if path == "e201-tcp" else None).start()
             entry.update(type="e201", url=device.address, position_bits=p.position_bits)
+            if self.spec.e201_poll_hz is not None:
+                entry["poll_hz"] = float(self.spec.e201_poll_hz)
         elif path == "cia406":
             channel = self._hub_address()
             node_id = 10 + joint
@@ -155,13 +182,15 @@ class EmulatedCell:
         return entry
 
     def cell_toml(self, *, trace_dir: str | Path, mode: str = "feedback", model: str = "", calibration: str = "",
-                  extra: str = "") -> str:
-        """A cell file for a gateway on this machine running against this cell."""
+                  control: Mapping[str, Any] | None = None, extra: str = "") -> str:
+        """A cell file for a gateway on this machine running against this cell; `control`
+        adds keys to its [control] section (e.g. tool_xyz_mm)."""
         spec = self.spec
         lines = ["[rsi]", f'ethernet_config = "{self.ethernet_config_path}"', 'listen = "127.0.0.1"',
                  f"port = {spec.gateway_port}", 'robot_ip = "127.0.0.1"', f'mode = "{spec.mode.value}"',
                  f"cycle_ms = {spec.cycle_ms}", f"timeout_packets = {spec.timeout_count}", "",
-                 "[control]", f'mode = "{mode}"', f'model = "{model}"', f'calibration = "{calibration}"', "",
+                 "[control]", f'mode = "{mode}"', f'model = "{model}"', f'calibration = "{calibration}"',
+                 *(f"{key} = {_toml_value(value)}" for key, value in (control or {}).items()), "",
                  "[trace]", f'dir = "{Path(trace_dir).resolve()}"', "", "[rt]", "gc_freeze = true", ""]
         for entry in self.encoders:
             lines.append("[[encoders]]")
@@ -189,6 +218,8 @@ class EmulatedCell:
 
 
 def _toml_value(value: Any) -> str:
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, (int, float, np.integer, np.floating)):

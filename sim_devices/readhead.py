@@ -69,6 +69,7 @@ class Readhead:
         self.status = ReadheadStatus()
         self._rng = np.random.default_rng(self.params.seed)
         self._lock = threading.Lock()
+        self.acquisitions = 0  # read() calls: a lockstep cell waits for fresh ones (EmulatedCell)
 
     def set_angle_deg(self, angle_deg: float) -> None:
         """Fix the joint angle (used when no angle source is attached)."""
@@ -101,6 +102,7 @@ class Readhead:
     def read(self) -> tuple[int, bool, bool]:
         """One acquisition: (counts, error, warning), honouring injected readhead faults."""
         status = self.status
+        self.acquisitions += 1  # one device thread reads a readhead: no lock needed
         counts = status.frozen_counts if status.frozen_counts is not None else self.counts_at(self.angle_deg())
         return counts, status.error, status.warning
 

@@ -313,6 +313,7 @@ class EmulatedRobotController:
         plant: AxisPlant | None = None,
         program: ProgramExecutor | None = None,
         pose_from_axes: Callable[[Sequence[float]], Sequence[float]] = kr210_flange_pose_mm_deg,
+        lockstep_sync: Callable[[], None] | None = None,
     ) -> None:
         if ethernet_config.only_send:
             raise EthernetConfigError(
@@ -368,6 +369,9 @@ class EmulatedRobotController:
             raise ValueError(f"start_axes_deg needs 6 values, got {settings.start_axes_deg}")
         self.plant: AxisPlant = plant or LagDeadTimeServo(self._start)
         self.program: ProgramExecutor = program or HoldPosition(self._start)
+        # lockstep: called after each axis step, before the next <Rob> (e.g. to wait until the
+        # emulated sensors have sampled the new state: virtual time must not outrun them)
+        self._lockstep_sync = lockstep_sync if settings.lockstep else None
         self._pose = pose_from_axes
         self.gateway_address = (
             settings.gateway_host or ethernet_config.ip_number,
@@ -544,6 +548,8 @@ class EmulatedRobotController:
         setpoint = self.program.setpoint_deg(self._time_s, self.sensor_inputs)
         self._command = np.asarray(setpoint, float) + self._total_correction
         self.plant.step(self._command, self.settings.cycle_s)
+        if self._lockstep_sync is not None:
+            self._lockstep_sync()
 
     def _receive(self, ipoc_text: str, sent_ns: int, sent_wall_ns: int,
                  deadline_ns: int | None):

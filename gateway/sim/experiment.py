@@ -1,0 +1,627 @@
+"""`hilgw sim experiment`: the seed paper's experiment on the digital twin, through the real stack.
+
+Every measurement comes from a session (gateway.sim.experiment_session): the emulated KUKA
+controller plays a point program over RSI/UDP against a real gateway (loop, driver hosts,
+trace writer), the gratings are read by the real drivers over emulated devices, the
+emulated tracker writes the CSV a campaign imports. Between sessions this module does what
+a commissioning engineer does with `hilgw campaign`: register the tracker frame, calibrate
+the gratings from the traced readings, fit the Kriging models, and finally compare.
+
+Sessions (one gateway start each; independent ones run in parallel, `--jobs`):
+
+    open         mode none, no gratings: registration + sample + validation poses
+    similarity   mode similarity (Kriging of open's sample errors), no gratings: validation
+    cal_G        mode none, gratings G read: each joint of G steps calib_steps x 1 deg
+    feedback_G   mode feedback (calibrated gratings G): registration + sample poses
+    fk_G         mode feedback+kriging (Kriging of feedback_G's errors): validation
+
+for G = --gratings (default A1-A3, the paper) and all six joints. The registration frame is
+built in the mode it is used in (budget [registration] per_mode): open's for none and
+similarity, feedback_G's for fk_G. Baselines computed from open's samples without another
+run: Levenberg-Marquardt geometric calibration, and LM + Kriging of its residuals (their
+rows give the residual a perfect execution of the predicted correction would leave).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import queue
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence, TextIO
+
+import numpy as np
+
+from control.campaign import (
+    CalibratedErrorModel,
+    Registration,
+    RigidTransform,
+    fit_error_model,
+    geometric_calibration,
+    measurement_errors,
+    plan_poses,
+    register_frames,
+    validate,
+)
+from control.grating_cal import calibrate_grating, save_calibrations
+from gateway.campaign_files import SHIPPED_BUDGET, load_campaign_settings, plan_table, write_plan_csv
+from gateway.campaign_report import PAPER_TABLE, write_report
+from gateway.sim.experiment_session import SessionResult, SessionSpec, grating_counts_at, start_session_process
+from gateway.trace_read import read_trace
+
+#: Device path of each grating joint: "e201" puts every grating on an E201 over a pty (one
+#: USB-serial adapter per readhead); "mixed" spreads them over every path the product reads.
+PATH_SETS = {
+    "e201": {j: "e201-pty" for j in range(1, 7)},
+    "mixed": {1: "e201-pty", 2: "cia406", 3: "modbus", 4: "biss-can", 5: "e201-tcp", 6: "e201-tcp"},
+}
+ALL_JOINTS = (1, 2, 3, 4, 5, 6)
+
+
+@dataclass
+class ExperimentOptions:
+    budget: str | None = None
+    seed: int = 1
+    samples: int | None = None  # None: the budget's [protocol] n_samples
+    validation: int | None = None
+    registration: int | None = None
+    cycle_ms: int = 12
+    gratings: tuple[int, ...] = (1, 2, 3)
+    six: bool = True  # also run feedback_kriging with gratings on all six joints
+    paths: str = "e201"
+    realtime: bool = False
+    jobs: int = 2
+    calib_steps: int | None = None  # None: the budget's [gratings] calib_steps
+    out: str = "experiment-out"
+    kriging_starts: int | None = None
+    baselines: bool = True
+
+
+@dataclass
+class _Job:
+    spec: SessionSpec
+    after: tuple[str, ...] = ()
+    prepare: Callable[[], SessionSpec] | None = None  # builds the spec once `after` are done
+    process: Any = None
+    done: int = 0
+    result: SessionResult | None = None
+
+
+class ExperimentError(RuntimeError):
+    """A stage of the experiment failed; the message names the session and its log."""
+
+
+class _Progress:
+    """One line per session (redrawn in place on a terminal), plus plain messages."""
+
+    def __init__(self, out: TextIO, totals: dict[str, int]) -> None:
+        self.out = out
+        self.totals = dict(totals)
+        self.done = {name: 0 for name in totals}
+        self.state = {name: "waiting" for name in totals}
+        self.tty = out.isatty()
+        self._drawn = 0
+        self._last_plain: dict[str, int] = {}
+        self.started = time.monotonic()
+
+    def update(self, name: str, done: int | None = None, state: str | None = None) -> None:
+        if done is not None:
+            self.done[name] = done
+        if state is not None:
+            self.state[name] = state
+        if self.tty:
+            self._redraw()
+        else:
+            tenth = int(10 * self.done[name] / max(1, self.totals[name]))
+            if state is not None or tenth != self._last_plain.get(name):
+                self._last_plain[name] = tenth
+                self.out.write(f"  [{time.monotonic() - self.started:6.1f} s] {self._line(name)}\n")
+                self.out.flush()
+
+    def message(self, text: str) -> None:
+        if self.tty and self._drawn:
+            self.out.write(f"\x1b[{self._drawn}F\x1b[J")
+            self._drawn = 0
+        self.out.write(f"{text}\n")
+        if self.tty:
+            self._redraw()
+        self.out.flush()
+
+    def _line(self, name: str) -> str:
+        total = max(1, self.totals[name])
+        width = 30
+        filled = int(width * self.done[name] / total)
+        return (f"{name:<14} [{'#' * filled}{'.' * (width - filled)}] {self.done[name]:>4}/{self.totals[name]:<4} "
+                f"{self.state[name]}")
+
+    def _redraw(self) -> None:
+        if self._drawn:
+            self.out.write(f"\x1b[{self._drawn}F")
+        for name in self.totals:
+            self.out.write(f"\x1b[2K{self._line(name)}\n")
+        self._drawn = len(self.totals)
+        self.out.flush()
+
+
+# --- planning ---------------------------------------------------------------------------------
+
+def _plans(options: ExperimentOptions, settings: Any, robot: Any) -> dict[str, Any]:
+    """Registration, sample and validation poses as `hilgw campaign plan` makes them."""
+    protocol = settings.protocol
+    rng = np.random.default_rng(options.seed)
+    counts = {"registration": options.registration or settings.registration_points,
+              "samples": options.samples or protocol["n_samples"],
+              "validation": options.validation or protocol["n_validation"]}
+    box = {key: protocol[key] for key in ("box_center_mm", "box_size_mm", "nominal_abc_deg", "abc_halfrange_deg")}
+    plans = {}
+    for set_name, prefix in (("registration", "R"), ("samples", "S"), ("validation", "V")):
+        plan = plan_poses(robot, counts[set_name], rng=rng, **box)
+        plans[set_name] = plan.reordered(rng.permutation(len(plan)), name_prefix=prefix)  # random approach sides
+    return plans
+
+
+def calibration_points(joints: Sequence[int], start_deg: Sequence[float], steps: int,
+                       step_deg: float) -> tuple[list[tuple[float, ...]], list[str], list[int]]:
+    """The paper's grating calibration: each joint alone steps `steps` x `step_deg` from the
+    start pose (steps + 1 readings). Returns points, names and the joint of each point."""
+    points, names, owners = [], [], []
+    for joint in joints:
+        for k in range(steps + 1):
+            q = list(start_deg)
+            q[joint - 1] += k * step_deg
+            points.append(tuple(q))
+            names.append(f"C{joint}_{k:03d}")
+            owners.append(joint)
+    return points, names, owners
+
+
+# --- the run ----------------------------------------------------------------------------------
+
+class Experiment:
+    """Plans, runs the sessions, analyses; `run()` returns the results document."""
+
+    def __init__(self, options: ExperimentOptions, out: TextIO = sys.stdout) -> None:
+        from gateway.campaign_cli import nominal_robot
+        from sim_devices.budget import load_budget
+        from sim_devices.twin import KR210Twin
+
+        if options.cycle_ms not in (4, 12):
+            raise ExperimentError(f"--cycle-ms {options.cycle_ms}: RSI runs at 4 or 12 ms")
+        bad = [j for j in options.gratings if j not in ALL_JOINTS]
+        if bad or not options.gratings or len(set(options.gratings)) != len(options.gratings):
+            raise ExperimentError(f"--gratings {options.gratings}: expected distinct joints from 1..6")
+        if options.paths not in PATH_SETS:
+            raise ExperimentError(f"--paths {options.paths!r}: expected one of {', '.join(PATH_SETS)}")
+        self.options = options
+        self.out = out
+        self.budget_path = str(options.budget) if options.budget else str(SHIPPED_BUDGET)
+        self.settings = load_campaign_settings(self.budget_path)
+        self.budget = load_budget(self.budget_path, seed=options.seed)
+        self.twin = KR210Twin(self.budget)  # the orchestrator's copy: registration residual only
+        self.robot = nominal_robot(self.settings.smr_mm)
+        self.kriging = self.settings.kriging
+        if options.kriging_starts:
+            from dataclasses import replace
+
+            self.kriging = replace(self.kriging, n_starts=options.kriging_starts,
+                                   n_screen=max(self.kriging.n_screen, options.kriging_starts))
+        n_terms = {"constant": 1, "linear": 7, "quadratic": 28}[self.kriging.trend]
+        n_samples = options.samples or self.settings.protocol["n_samples"]
+        if n_samples < 2 * n_terms:
+            raise ExperimentError(f"--samples {n_samples}: a {self.kriging.trend} Kriging on 6 joint angles needs at "
+                                  f"least {2 * n_terms} sample poses")
+        self.out_dir = Path(options.out)
+        self.plans = _plans(options, self.settings, self.robot)
+        self.grating_sets = {"": tuple(sorted(options.gratings))}
+        if options.six and tuple(sorted(options.gratings)) != ALL_JOINTS:
+            self.grating_sets["_6"] = ALL_JOINTS
+        self.frames: dict[str, Registration] = {}
+        self.errors: dict[str, np.ndarray] = {}
+        self.extra_rows: dict[str, dict[str, Any]] = {}
+        self.calibrations: dict[str, Any] = {}
+        self.fit_notes: dict[str, dict[str, Any]] = {}
+
+    # -- sessions ---------------------------------------------------------------------------
+    def _spec(self, name: str, sets: Sequence[str], kinds: Sequence[str], **kwargs: Any) -> SessionSpec:
+        q = np.vstack([self.plans[s].q_deg for s in sets])
+        names = [n for s in sets for n in self.plans[s].names]
+        run_kinds = [k for s, k in zip(sets, kinds) for _ in range(len(self.plans[s]))]
+        return self._make_spec(name, [tuple(map(float, row)) for row in q], names, run_kinds, **kwargs)
+
+    def _make_spec(self, name: str, points: Sequence[Sequence[float]], names: Sequence[str], kinds: Sequence[str],
+                   **kwargs: Any) -> SessionSpec:
+        o = self.options
+        return SessionSpec(name=name, out_dir=str(self.out_dir / "sessions" / name), budget_path=self.budget_path,
+                           seed=o.seed, points_deg=tuple(tuple(p) for p in points), point_names=tuple(names),
+                           run_kinds=tuple(kinds), tool_xyz_mm=self.settings.smr_mm, cycle_ms=o.cycle_ms,
+                           realtime=o.realtime, **kwargs)
+
+    def _jobs(self) -> dict[str, _Job]:
+        jobs: dict[str, _Job] = {}
+        jobs["open"] = _Job(self._spec("open", ("registration", "samples", "validation"),
+                                       ("sampling", "sampling", "validation"), mode="none"))
+        jobs["similarity"] = _Job(self._spec("similarity", ("validation",), ("validation",), mode="similarity",
+                                             model_path="(fitted after open)"), after=("open",),
+                                  prepare=lambda: self._spec("similarity", ("validation",), ("validation",),
+                                                             mode="similarity",
+                                                             model_path=str(self.out_dir / "model_similarity.npz")))
+        g = self.budget.gratings
+        steps = self.options.calib_steps or g.calib_steps
+        start = self.budget.compliance.mastering_pose_deg
+        calibrated = tuple(sorted(set().union(*self.grating_sets.values())))
+        cal_points, cal_names, _ = calibration_points(calibrated, start, steps, g.calib_step_deg)
+        # One calibration session reads every grating installed for any condition: the same
+        # readheads serve the A1-A3 and the six-grating runs.
+        jobs["calibration"] = _Job(self._make_spec("calibration", cal_points, cal_names,
+                                                   ["calibration"] * len(cal_points), mode="none",
+                                                   grating_paths=self._paths(calibrated), min_dwell_s=0.3))
+        for suffix, joints in self.grating_sets.items():
+            tag = suffix or "_3"
+            cal_file = str(self.out_dir / f"gratings{suffix}.json")
+            model_file = str(self.out_dir / f"model_feedback_kriging{suffix}.npz")
+
+            def feedback_spec(tag: str = tag, joints: tuple = joints, cal_file: str = cal_file) -> SessionSpec:
+                return self._spec(f"feedback{tag}", ("registration", "samples"), ("sampling", "sampling"),
+                                  mode="feedback", grating_paths=self._paths(joints), calibration_path=cal_file)
+
+            def fk_spec(tag: str = tag, joints: tuple = joints, cal_file: str = cal_file,
+                        model_file: str = model_file) -> SessionSpec:
+                return self._spec(f"fk{tag}", ("validation",), ("validation",), mode="feedback+kriging",
+                                  grating_paths=self._paths(joints), calibration_path=cal_file, model_path=model_file)
+
+            jobs[f"feedback{tag}"] = _Job(feedback_spec(), after=("calibration",), prepare=feedback_spec)
+            jobs[f"fk{tag}"] = _Job(fk_spec(), after=(f"feedback{tag}",), prepare=fk_spec)
+        return jobs
+
+    def _paths(self, joints: Sequence[int]) -> dict[int, str]:
+        return {j: PATH_SETS[self.options.paths][j] for j in joints}
+
+    def run(self) -> dict[str, Any]:
+        started = time.monotonic()
+        if self.out_dir.exists():
+            shutil.rmtree(self.out_dir / "sessions", ignore_errors=True)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        write_plan_csv(self.out_dir / "plan.csv", plan_table(self.plans, {
+            "tool_xyz_mm": list(self.settings.smr_mm), "q_start_deg": [0.0, -90.0, 90.0, 0.0, 0.0, 0.0],
+            "seed": self.options.seed, "settings_source": self.settings.source}))
+        jobs = self._jobs()
+        self._describe(jobs)
+        progress = _Progress(self.out, {name: len(job.spec.points_deg) for name, job in jobs.items()})
+        events = mp.get_context("spawn").Queue()
+        running: dict[str, _Job] = {}
+        finished: set[str] = set()
+        try:
+            while len(finished) < len(jobs):
+                for name, job in jobs.items():
+                    if (name in finished or name in running or len(running) >= self.options.jobs
+                            or not all(a in finished for a in job.after)):
+                        continue
+                    if job.prepare is not None:
+                        job.spec = job.prepare()
+                    job.process = start_session_process(job.spec, events)
+                    running[name] = job
+                    progress.update(name, state="running")
+                try:
+                    kind, name, payload = events.get(timeout=0.5)
+                except queue.Empty:
+                    for name, job in running.items():
+                        if not job.process.is_alive() and job.process.exitcode not in (0, None):
+                            raise ExperimentError(f"session {name} died (exit code {job.process.exitcode}); "
+                                                  f"see {Path(job.spec.out_dir) / 'gateway.log'}")
+                    continue
+                job = jobs[name]
+                if kind == "progress":
+                    progress.update(name, done=payload)
+                    continue
+                job.process.join(30)
+                running.pop(name, None)
+                if kind == "failed":
+                    raise ExperimentError(f"session {name} failed: {payload}; see {Path(job.spec.out_dir) / 'gateway.log'}")
+                job.result = SessionResult(**payload)
+                finished.add(name)
+                state = f"done in {job.result.wall_s:.1f} s (robot {job.result.robot_time_s:.0f} s)"
+                if not job.result.completed:
+                    raise ExperimentError(f"session {name} did not complete ({len(job.result.measure_ipoc)} of "
+                                          f"{len(job.spec.points_deg)} points, controller stopped: "
+                                          f"{job.result.stop_reason}); see {Path(job.spec.out_dir) / 'gateway.log'}")
+                progress.update(name, state=state)
+                self._after(name, job, progress)
+        finally:
+            for job in running.values():
+                if job.process is not None and job.process.is_alive():
+                    job.process.terminate()
+                    job.process.join(10)
+        return self._finish(jobs, time.monotonic() - started, progress)
+
+    def _describe(self, jobs: dict[str, _Job]) -> None:
+        o = self.options
+        self.out.write(f"hilgw sim experiment: the paper's protocol on the KR210 twin (budget {self.budget_path}, "
+                       f"seed {o.seed})\n")
+        self.out.write(f"  {len(self.plans['registration'])} registration, {len(self.plans['samples'])} sample, "
+                       f"{len(self.plans['validation'])} validation poses; RSI {o.cycle_ms} ms "
+                       f"{'wall clock' if o.realtime else 'lockstep'}; gratings "
+                       f"{' and '.join('A' + ',A'.join(map(str, j)) for j in self.grating_sets.values())} on "
+                       f"{o.paths} paths; {o.jobs} sessions at a time; output {self.out_dir}\n")
+        self.out.flush()
+
+    # -- analysis between sessions ----------------------------------------------------------
+    def _measured(self, result: SessionResult) -> np.ndarray:
+        from gateway.campaign_files import read_tracker_csv
+
+        points = read_tracker_csv(result.tracker_csv)
+        if list(points.names) != list(result.point_names):
+            raise ExperimentError(f"session {result.name}: tracker file {result.tracker_csv} has points "
+                                  f"{len(points.names)}, the program measured {len(result.point_names)}")
+        return np.asarray(points.positions_mm, dtype=float)
+
+    def _register(self, key: str, measured_tracker_mm: np.ndarray) -> Registration:
+        """Best fit of the registration poses, then the twin's frame-construction residual
+        ([registration] residual_*): what building a base frame from measurements gives."""
+        nominal = self.robot.fk_batch(self.plans["registration"].q_deg)[0]
+        fit = register_frames(nominal, measured_tracker_mm)
+        tracker_from_base = self.twin.registration_frame(fit.transform.inverse().matrix)
+        transform = RigidTransform.from_matrix(np.linalg.inv(tracker_from_base))
+        residuals = transform.apply(measured_tracker_mm) - nominal
+        norms = np.linalg.norm(residuals, axis=1)
+        registration = Registration(transform, residuals, float(np.sqrt(np.mean(norms ** 2))), float(norms.max()),
+                                    float(norms.mean()), len(norms))
+        self.frames[key] = registration
+        return registration
+
+    def _set_errors(self, registration: Registration, measured: np.ndarray, set_name: str) -> np.ndarray:
+        return measurement_errors(self.robot, self.plans[set_name].q_deg, registration.apply(measured))
+
+    def _fit(self, key: str, errors: np.ndarray, progress: _Progress) -> Path:
+        t0 = time.perf_counter()
+        model = fit_error_model(self.plans["samples"].q_deg, errors, self.kriging)
+        path = self.out_dir / f"model_{key}.npz"
+        model.save(path)
+        self.fit_notes[key] = {"fit_s": round(time.perf_counter() - t0, 2), "theta": np.asarray(model.theta).tolist(),
+                               "sample_error_mean_mm": float(np.linalg.norm(errors, axis=1).mean())}
+        progress.message(f"  fitted {path.name}: {len(errors)} samples in {self.fit_notes[key]['fit_s']} s")
+        return path
+
+    def _after(self, name: str, job: _Job, progress: _Progress) -> None:
+        result = job.result
+        assert result is not None
+        n_reg, n_samples = len(self.plans["registration"]), len(self.plans["samples"])
+        if name == "open":
+            measured = self._measured(result)
+            registration = self._register("open", measured[:n_reg])
+            sample_errors = self._set_errors(registration, measured[n_reg:n_reg + n_samples], "samples")
+            self.errors["none"] = np.linalg.norm(self._set_errors(registration, measured[n_reg + n_samples:],
+                                                                  "validation"), axis=1)
+            self._fit("similarity", sample_errors, progress)
+            if self.options.baselines:
+                self._baselines(registration.apply(measured[n_reg:n_reg + n_samples]),
+                                self._set_errors(registration, measured[n_reg + n_samples:], "validation"), progress)
+        elif name == "similarity":
+            self.errors["similarity"] = np.linalg.norm(self._set_errors(self.frames["open"], self._measured(result),
+                                                                        "validation"), axis=1)
+        elif name == "calibration":
+            self._calibrate(name, job)
+            progress.message("  grating calibration: " + ", ".join(
+                f"A{c['joint']} {c['counts_per_deg']:.1f} counts/deg (rms {c['residual_rms_deg'] * 1e3:.2f} mdeg)"
+                for c in self.calibrations["joints"]))
+        elif name.startswith("feedback"):
+            suffix = name[len("feedback"):]
+            measured = self._measured(result)
+            registration = self._register(name, measured[:n_reg])
+            errors = self._set_errors(registration, measured[n_reg:], "samples")
+            self.extra_rows[f"feedback{suffix}_samples"] = {
+                "mean_mm": float(np.linalg.norm(errors, axis=1).mean()),
+                "max_mm": float(np.linalg.norm(errors, axis=1).max()),
+                "note": "gratings only, no model, at the sample poses"}
+            self._fit(f"feedback_kriging{'' if suffix == '_3' else suffix}", errors, progress)
+        elif name.startswith("fk"):
+            suffix = name[len("fk"):]
+            key = "feedback_kriging" if suffix == "_3" else f"feedback_kriging{suffix}"
+            self.errors[key] = np.linalg.norm(self._set_errors(self.frames[f"feedback{suffix}"],
+                                                               self._measured(result), "validation"), axis=1)
+
+    def _calibrate(self, name: str, job: _Job) -> None:
+        """Counts per degree and reference of every grating from the traced readings at the
+        calibration steps; one calibration file per grating set."""
+        result = job.result
+        assert result is not None
+        g = self.budget.gratings
+        joints = sorted(job.spec.grating_paths)
+        counts = grating_counts_at(read_trace(result.trace_dir), result, joints)
+        owners = [int(n[1:n.index("_")]) for n in result.point_names]
+        start = self.budget.compliance.mastering_pose_deg
+        calibrations = {}
+        for joint in joints:
+            rows = [k for k, owner in enumerate(owners) if owner == joint]
+            try:
+                report = calibrate_grating(counts[joint][rows], float(start[joint - 1]), g.calib_step_deg,
+                                           joint=joint - 1, cte_ppm_K=g.cte_ppm_K)
+            except ValueError as exc:
+                raise ExperimentError(f"grating calibration of A{joint} from {result.trace_dir}: {exc}") from exc
+            calibrations[joint] = report
+        files = {}
+        for suffix, set_joints in self.grating_sets.items():
+            path = self.out_dir / f"gratings{suffix}.json"
+            save_calibrations(path, [calibrations[j].calibration for j in set_joints])
+            files[suffix or "_3"] = str(path)
+        self.calibrations = {"files": files, "steps": len(result.point_names) // max(1, len(joints)) - 1,
+                             "joints": [{"joint": j, "counts_per_deg": r.calibration.counts_per_deg,
+                                         "counts_per_deg_mean_difference": r.counts_per_deg_mean_difference,
+                                         "zero_counts": r.calibration.zero_counts,
+                                         "residual_rms_deg": r.calibration.residual_rms_deg}
+                                        for j, r in calibrations.items()]}
+
+    def _baselines(self, sample_base_mm: np.ndarray, validation_errors: np.ndarray, progress: _Progress) -> None:
+        """Model-based calibration from the same (open-loop) samples, validated offline."""
+        q_samples, q_val = self.plans["samples"].q_deg, self.plans["validation"].q_deg
+        t0 = time.perf_counter()
+        calibration = geometric_calibration(self.robot, q_samples, sample_base_mm)
+        lm = CalibratedErrorModel(self.robot, calibration)
+        self.extra_rows["lm_calibration"] = {**validate(lm, q_val, validation_errors).stats,
+                                             "fit_s": round(time.perf_counter() - t0, 2),
+                                             "parameters": len(calibration.parameter_names)}
+        residual_model = fit_error_model(q_samples, calibration.residual_mm, self.kriging)
+        lm_k = CalibratedErrorModel(self.robot, calibration, residual_model)
+        self.extra_rows["lm_kriging"] = {**validate(lm_k, q_val, validation_errors).stats,
+                                         "fit_s": round(time.perf_counter() - t0, 2)}
+        progress.message(f"  baselines: LM calibration ({len(calibration.parameter_names)} parameters) and LM + "
+                         f"Kriging fitted in {time.perf_counter() - t0:.1f} s")
+
+    # -- report ----------------------------------------------------------------------------
+    def _finish(self, jobs: dict[str, _Job], runtime_s: float, progress: _Progress) -> dict[str, Any]:
+        order = [k for k in ("none", "similarity", "feedback_kriging", "feedback_kriging_6") if k in self.errors]
+        errors = {k: self.errors[k] for k in order}
+        sessions = {name: job.result for name, job in jobs.items() if job.result is not None}
+        rsi = {"cycles": sum(r.cycles for r in sessions.values()), "late": sum(r.late for r in sessions.values()),
+               "faulty": sum(r.faulty for r in sessions.values())}
+        extra = {
+            "budget": self.budget_path, "seed": self.options.seed, "runtime_s": round(runtime_s, 1),
+            **rsi,
+            "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(self.options).items()},
+            "sessions": {name: {"cycles": r.cycles, "late": r.late, "faulty": r.faulty, "stopped": r.stopped,
+                                "stop_reason": r.stop_reason, "wall_s": round(r.wall_s, 1),
+                                "robot_time_s": round(r.robot_time_s, 1), "points": len(r.point_names),
+                                "startup_s": round(r.startup_s, 1), "sensor_sync_timeouts": r.sensor_sync_timeouts,
+                                "settled": int(sum(r.settled)),
+                                "settle_s_median": _median([s for s in r.settle_s if s is not None]),
+                                "gateway_counters": r.gateway_counters, "trace_dir": r.trace_dir}
+                         for name, r in sessions.items()},
+            "registration": {k: {"rms_mm": r.rms_mm, "max_mm": r.max_mm, "n_points": r.n_points}
+                             for k, r in self.frames.items()},
+            "gratings": self.calibrations, "fits": self.fit_notes, "baselines": self.extra_rows,
+        }
+        trace, pose = None, 0
+        fk = sessions.get("fk_3")
+        if fk is not None:
+            trace = read_trace(fk.trace_dir)
+            pose = _most_corrected_pose(trace)
+            extra["fig4_pose"] = pose + 1
+        paths = write_report(self.out_dir, errors, point_names=list(self.plans["validation"].names), extra=extra,
+                             trace=trace, trace_pose=pose, trace_cycle_s=self.options.cycle_ms / 1000.0)
+        document = json.loads(paths["results"].read_text(encoding="utf-8"))
+        self._print_table(document, paths, runtime_s, progress)
+        return document
+
+    def _print_table(self, document: dict[str, Any], paths: dict[str, Path], runtime_s: float,
+                     progress: _Progress) -> None:
+        lines = ["", "Position error at the validation points (mm): ours beside the paper's Table 1",
+                 f"{'condition':<34} {'ours: range':>17} {'mean':>7} {'p95':>7}   {'paper: range':>17} {'mean':>7}"]
+        labels = {"none": "no compensation", "similarity": "error similarity (Kriging only)",
+                  "feedback_kriging": f"gratings A{',A'.join(map(str, self.grating_sets['']))} + Kriging",
+                  "feedback_kriging_6": "gratings A1-A6 + Kriging"}
+        for key, label in labels.items():
+            if key not in document:
+                continue
+            r = document[key]
+            paper = PAPER_TABLE.get(key)
+            paper_text = f"[{paper[0]:.3f}, {paper[1]:.3f}] {paper[2]:7.3f}" if paper else ""
+            lines.append(f"{label:<34} [{r['min_mm']:.3f}, {r['max_mm']:.3f}] {r['mean_mm']:7.3f} {r['p95_mm']:7.3f}   "
+                         f"{paper_text:>25}")
+        for key, label in (("lm_calibration", "LM calibration (offline)"), ("lm_kriging", "LM + Kriging (offline)")):
+            row = self.extra_rows.get(key)
+            if row:
+                lines.append(f"{label:<34} [{row['min_mm']:.3f}, {row['max_mm']:.3f}] {row['mean_mm']:7.3f} "
+                             f"{row['p95_mm']:7.3f}")
+        lines.append(f"RSI: {document['cycles']} cycles, {document['late']} late, {document['faulty']} faulty; "
+                     f"runtime {runtime_s:.1f} s")
+        lines.append(f"results: {paths['results']}  table: {paths['table']}")
+        lines.append(f"figures: {paths['errors_per_point']}  {paths['error_distribution']}"
+                     + (f"  {paths['joint_convergence']}" if "joint_convergence" in paths else ""))
+        lines.append(f"traces and logs: {self.out_dir / 'sessions'}/*/")
+        progress.message("\n".join(lines))
+
+
+def _most_corrected_pose(trace: dict[str, np.ndarray]) -> int:
+    """The pose window whose grating joints start farthest from their targets: the one where
+    Fig. 4 shows both the coarse and the fine phase best."""
+    from gateway.campaign_plots import grating_joints_in, pose_windows
+
+    windows = pose_windows(trace)
+    joints = grating_joints_in(trace)
+    if not windows or not joints:
+        return 0
+    start_errors = [max(abs(float(trace[f"j{j}.error_deg"][start])) for j in joints) for start, _ in windows]
+    finite = [e if math.isfinite(e) else -1.0 for e in start_errors]
+    return int(np.argmax(finite))
+
+
+def _median(values: Sequence[float]) -> float | None:
+    return round(float(np.median(values)), 3) if values else None
+
+
+# --- CLI ------------------------------------------------------------------------------------------
+
+def _joints(text: str) -> tuple[int, ...]:
+    try:
+        joints = tuple(int(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected joint numbers like 1,2,3") from None
+    if not joints or any(not 1 <= j <= 6 for j in joints) or len(set(joints)) != len(joints):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected distinct joint numbers from 1 to 6, e.g. 1,2,3")
+    return joints
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text}: expected an integer >= 1")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Run the seed paper's experiment on the KR210 digital twin through the real stack: RSI over UDP, "
+        "the gateway's loop, the encoder drivers over emulated devices, the control core. Grating "
+        "calibration (60 x 1 deg per joint), registration, 200 sample and 100 validation poses in the "
+        "paper's box, under the conditions none, similarity, feedback_kriging (gratings A1-A3) and "
+        "feedback_kriging_6 (gratings on all six joints). Prints the paper's Table 1 beside ours and "
+        "writes results.json, table.md, figures and every session's cycle trace to --out.")
+    parser.add_argument("--budget", help="error budget TOML (default: the shipped kr210_budget.toml)")
+    parser.add_argument("--seed", type=int, default=1, help="twin and pose seed (default 1)")
+    parser.add_argument("--samples", type=_positive, help="sample poses (default: the budget's n_samples, 200)")
+    parser.add_argument("--validation", type=_positive, help="validation poses (default: n_validation, 100)")
+    parser.add_argument("--registration", type=_positive,
+                        help="registration poses per frame (default: [registration] n_points, 30)")
+    parser.add_argument("--calib-steps", type=_positive, help="grating calibration steps per joint (default 60)")
+    parser.add_argument("--cycle-ms", type=int, choices=(4, 12), default=12, help="RSI cycle (default 12)")
+    parser.add_argument("--gratings", type=_joints, default=(1, 2, 3),
+                        help="joints with gratings for feedback_kriging (default 1,2,3, as the paper)")
+    parser.add_argument("--no-six", action="store_true", help="skip the run with gratings on all six joints")
+    parser.add_argument("--paths", choices=sorted(PATH_SETS), default="e201",
+                        help="device path of the gratings: e201 (E201 over a pty each, default) or mixed "
+                             "(E201 pty, CiA 406, Modbus TCP, BiSS over CAN, E201 TCP)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="wall-clock RSI cycles (default: lockstep, each cycle as soon as the gateway answered)")
+    parser.add_argument("--jobs", type=_positive, default=2, help="sessions run at the same time (default 2)")
+    parser.add_argument("--kriging-starts", type=_positive, help="Kriging optimiser starts (default: [kriging] n_starts)")
+    parser.add_argument("--no-baselines", action="store_true", help="skip the LM calibration baselines")
+    parser.add_argument("--out", default="experiment-out", help="output directory (default ./experiment-out)")
+
+
+def run(args: argparse.Namespace) -> int:
+    options = ExperimentOptions(
+        budget=args.budget, seed=args.seed, samples=args.samples, validation=args.validation,
+        registration=args.registration, cycle_ms=args.cycle_ms, gratings=args.gratings, six=not args.no_six,
+        paths=args.paths, realtime=args.realtime, jobs=args.jobs, calib_steps=args.calib_steps, out=args.out,
+        kriging_starts=args.kriging_starts, baselines=not args.no_baselines)
+    try:
+        document = Experiment(options).run()
+    except (ExperimentError, ValueError) as exc:
+        print(f"hilgw sim experiment: {exc}", file=sys.stderr)
+        return 1
+    return 0 if document["late"] == 0 and document["faulty"] == 0 or options.realtime else 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="hilgw sim experiment")
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
