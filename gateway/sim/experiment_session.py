@@ -152,7 +152,8 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
                          lockstep_min_period_s=0.0, program=program, paths=dict(spec.grating_paths),
                          start_deg=HOME_DEG, plant=plant, readhead_params=twin.readhead_params,
                          angle_source_factory=plant.angle_source_factory, sync_sensors=spec.sensor_sync_reads > 0,
-                         e201_poll_hz=spec.e201_poll_hz, sensor_sync_reads=spec.sensor_sync_reads)
+                         e201_poll_hz=spec.e201_poll_hz, sensor_sync_reads=spec.sensor_sync_reads,
+                         sensor_sync_timeout_s=0.1)  # virtual time waits for starved devices (< LOST)
     started = time.monotonic()
     with EmulatedCell(cell_spec) as cell:
         controller = cell.controller
@@ -234,9 +235,10 @@ def grating_counts_at(trace: Mapping[str, np.ndarray], result: SessionResult, jo
     ipoc = np.asarray(trace["ipoc"], dtype=np.int64)
     out = {j: np.empty(len(result.measure_ipoc)) for j in joints}
     for k, (arrive, measure) in enumerate(zip(result.arrive_ipoc, result.measure_ipoc)):
-        rows = np.flatnonzero((ipoc >= arrive) & (ipoc < measure))[-window_cycles:]
-        for j in joints:  # only cycles with a sample in hand (flags 0xFFFF: none that cycle)
+        rows = np.flatnonzero((ipoc >= arrive) & (ipoc < measure))
+        for j in joints:  # only cycles with a good sample of every joint (0xFFFF: none that cycle)
             rows = rows[np.asarray(trace[f"j{j}.sample_flags"])[rows] == 0]
+        rows = rows[-window_cycles:]
         if rows.size == 0:
             raise ValueError(f"session {result.name}: no traced cycle between arrival and measurement at "
                              f"point {result.point_names[k]} (IPOC {arrive}..{measure})")

@@ -1,0 +1,152 @@
+"""`hilgw sim experiment`: the stages' helpers, and a reduced experiment end to end."""
+
+import json
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from control.grating_cal import load_calibrations
+from control.kriging import Kriging
+from gateway.cli import main as hilgw
+from gateway.sim.experiment import (
+    Experiment,
+    ExperimentError,
+    ExperimentOptions,
+    _joints,
+    _most_corrected_pose,
+    calibration_points,
+)
+from gateway.sim.experiment_session import SessionResult, grating_counts_at
+from sim_devices.cell import CellSpec, EmulatedCell
+
+
+def test_calibration_steps_each_joint_alone_from_the_start_pose():
+    points, names, owners = calibration_points((2, 5), (0.0, -90.0, 90.0, 0.0, 10.0, 0.0), steps=3, step_deg=1.0)
+    assert len(points) == 8 and owners == [2] * 4 + [5] * 4
+    assert [p[1] for p in points[:4]] == [-90.0, -89.0, -88.0, -87.0]
+    assert all(p[4] == 10.0 for p in points[:4])  # the other joints stay put
+    assert [p[4] for p in points[4:]] == [10.0, 11.0, 12.0, 13.0] and all(p[1] == -90.0 for p in points[4:])
+    assert names[0] == "C2_000" and names[-1] == "C5_003"
+
+
+def test_readings_are_averaged_over_the_last_good_cycles_before_each_measurement():
+    ipoc = np.arange(100, 140)
+    counts = 1000.0 + 10.0 * (ipoc - 100)
+    flags = np.zeros(len(ipoc), dtype=np.int64)
+    flags[ipoc == 118] = 0xFFFF  # no sample that cycle: must not enter the mean
+    counts[ipoc == 118] = 0.0
+    trace = {"ipoc": ipoc, "j2.raw_counts": counts, "j2.sample_flags": flags}
+    result = SessionResult(name="cal", out_dir="", point_names=["A", "B"], settled=[True, True], settle_s=[0.1, 0.1],
+                           measure_ipoc=[110, 120], arrive_ipoc=[100, 111], tracker_csv="", trace_dir="", cycles=40,
+                           late=0, faulty=0, stopped=False, stop_reason=None, robot_time_s=0.5, wall_s=1.0,
+                           gateway_counters={}, state_at_end="ARMED", completed=True)
+    got = grating_counts_at(trace, result, [2], window_cycles=3)[2]
+    assert got[0] == pytest.approx(np.mean([1070.0, 1080.0, 1090.0]))  # IPOC 107..109
+    assert got[1] == pytest.approx(np.mean([1160.0, 1170.0, 1190.0]))  # 116, 117, 119 (118 had none)
+    empty = SessionResult(**{**result.__dict__, "measure_ipoc": [100], "arrive_ipoc": [100], "point_names": ["X"]})
+    with pytest.raises(ValueError, match="point X"):
+        grating_counts_at(trace, empty, [2])
+
+
+def test_fig4_shows_the_pose_that_needed_the_largest_correction():
+    flags = np.array([0, 2, 2, 0, 2, 2, 2, 0, 2, 2])  # three pose windows (bit 1: arrived)
+    error = np.array([0, 0.01, 0.0, 0, 0.05, 0.01, 0.0, 0, -0.02, 0.0])
+    assert _most_corrected_pose({"flags": flags, "j1.error_deg": error}) == 1
+
+
+@pytest.mark.parametrize("text, problem", [("1,7", "1 to 6"), ("1,1", "distinct"), ("a", "joint numbers"), ("", "e.g. 1,2,3")])
+def test_gratings_option_names_the_bad_value(text, problem):
+    import argparse
+
+    with pytest.raises(argparse.ArgumentTypeError, match=problem):
+        _joints(text)
+
+
+def test_too_few_samples_for_the_trend_are_refused_before_anything_runs(tmp_path):
+    with pytest.raises(ExperimentError, match="--samples 10: a linear Kriging on 6 joint angles needs at least 14"):
+        Experiment(ExperimentOptions(samples=10, out=str(tmp_path)))
+    with pytest.raises(ExperimentError, match="--cycle-ms 8"):
+        Experiment(ExperimentOptions(cycle_ms=8, out=str(tmp_path)))
+
+
+class _Readhead:
+    def __init__(self):
+        self.acquisitions = 0
+
+
+def test_lockstep_barrier_waits_for_two_fresh_readings_and_gives_up_on_a_silent_device():
+    cell = EmulatedCell(CellSpec(gateway_port=1, paths={}, lockstep=True, sync_sensors=True,
+                                 sensor_sync_timeout_s=0.5))
+    try:
+        busy, silent = _Readhead(), _Readhead()
+        cell.readheads = {1: busy}
+        cell.sensor_sync_timeouts = 0
+        stop = threading.Event()
+
+        def poll():  # a device read every millisecond
+            while not stop.is_set():
+                busy.acquisitions += 1
+                time.sleep(0.001)
+
+        poller = threading.Thread(target=poll)
+        poller.start()
+        before = busy.acquisitions
+        cell._wait_for_fresh_readings()
+        assert busy.acquisitions >= before + 2 and cell.sensor_sync_timeouts == 0
+        cell.readheads = {1: busy, 2: silent}
+        cell.spec.sensor_sync_timeout_s = 0.05
+        started = time.monotonic()
+        cell._wait_for_fresh_readings()
+        assert cell.sensor_sync_timeouts == 1 and time.monotonic() - started < 5.0
+        stop.set()
+        poller.join()
+    finally:
+        cell.close()
+
+
+@pytest.mark.timeout(900)
+def test_a_reduced_experiment_runs_every_stage_through_the_real_stack(tmp_path, capsys):
+    out = tmp_path / "exp"
+    code = hilgw(["sim", "experiment", "--samples", "14", "--validation", "3", "--registration", "3",
+                  "--calib-steps", "2", "--kriging-starts", "2", "--seed", "2", "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    results = json.loads((out / "results.json").read_text())
+    for key in ("none", "similarity", "feedback_kriging", "feedback_kriging_6"):
+        r = results[key]
+        assert len(r["errors_mm"]) == 3 and all(math.isfinite(e) and e > 0 for e in r["errors_mm"])
+        assert r["min_mm"] <= r["mean_mm"] <= r["max_mm"] and r["p95_mm"] <= r["max_mm"]
+    assert results["seed"] == 2 and results["budget"].endswith("kr210_budget.toml") and results["runtime_s"] > 0
+    assert results["late"] == 0 and results["faulty"] == 0 and results["cycles"] > 1000
+    # No compensation is in the budget's range of magnitudes; six gratings remove most of it.
+    assert 0.2 < results["none"]["mean_mm"] < 1.5
+    assert results["feedback_kriging_6"]["mean_mm"] < 0.6 * results["none"]["mean_mm"]
+    sessions = results["sessions"]
+    assert set(sessions) == {"open", "similarity", "calibration", "feedback_3", "fk_3", "feedback_6", "fk_6"}
+    for name, s in sessions.items():
+        # Settled before the program's timeout: always without a grating loop; with one, a
+        # starved machine can make a point or two time out (measured anyway, counted).
+        assert s["settled"] >= (s["points"] if name in ("open", "similarity", "calibration") else 0.75 * s["points"]), name
+        assert s["late"] == 0 and s["faulty"] == 0 and s["stop_reason"] == "stopped by user", name  # ended by us, not by RSI
+        trace = list((tmp_path / "exp" / "sessions" / name / "traces").glob("*.csv"))
+        assert trace, f"session {name} left no cycle trace"
+        rows = (tmp_path / "exp" / "sessions" / name / "tracker.csv").read_text().splitlines()
+        assert rows[0].startswith("Name,X,Y,Z") and len(rows) == s["points"] + 1
+    # Grating calibration from the traced readings: counts per degree near the nominal
+    # radius / 50 nm (the twin's scale factor and arc errors are a few hundred ppm).
+    three, six = load_calibrations(out / "gratings.json"), load_calibrations(out / "gratings_6.json")
+    assert sorted(three) == [0, 1, 2] and sorted(six) == [0, 1, 2, 3, 4, 5]
+    for joint, radius_mm in zip(range(6), (450.0, 400.0, 350.0, 150.0, 120.0, 100.0)):
+        nominal = radius_mm * 1e6 / 50.0 * math.pi / 180.0
+        assert six[joint].counts_per_deg == pytest.approx(nominal, rel=5e-3)
+    for model in ("similarity", "feedback_kriging", "feedback_kriging_6"):
+        assert Kriging.load(out / f"model_{model}.npz").n_samples == 14
+    for figure in ("errors_per_point.png", "error_distribution.png", "joint_convergence.png"):
+        assert (out / figure).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    table = (out / "table.md").read_text()
+    assert "0.572" in table and "feedback_kriging_6" in table  # the paper's figure beside ours
+    assert "ours beside the paper's Table 1" in printed and "0 late, 0 faulty" in printed
+    assert results["baselines"]["lm_calibration"]["mean_mm"] > 0
