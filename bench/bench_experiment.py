@@ -1,0 +1,158 @@
+"""Benchmark of the main job: `hilgw sim experiment` over several seeds, beside the
+quasi-static reference of the same twin (sim_devices.twin_check.run_compensated).
+
+    python -m bench.bench_experiment [--seeds 1-5] [--quick] [--no-reference] [--keep DIR]
+
+Per seed: the full experiment through the real stack (lockstep, 12 ms, gratings A1-A3 and
+A1-A6 on E201 paths, the budget's protocol) and, as the baseline, the paper's pipeline on the
+quasi-static twin with the same budget and seed (no RSI, no cycles). Writes
+bench/results/experiment.json: per seed and condition mean / max / min / p95 (mm), runtime
+and RSI counters; over seeds the mean of the means, the mean and worst of the maxima; and
+each of the issue's targets with whether it was met (reported, never asserted).
+`--quick` runs a reduced protocol (40 samples, 20 validation) to check the pipeline.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+if "--default-blas-threads" not in sys.argv:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # a 200 x 200 Cholesky is much slower with threads on 2 shared cores
+
+import argparse  # noqa: E402
+import io  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from bench.common import machine, write_result  # noqa: E402
+
+CONDITIONS = ("none", "similarity", "feedback_kriging", "feedback_kriging_6")
+#: The issue's targets per condition: (mean at most, max at most); none: mean range.
+TARGETS = {"similarity": (0.164, 0.382), "feedback_kriging": (0.077, 0.167), "feedback_kriging_6": (0.05, 0.12)}
+NONE_MEAN_RANGE = (0.45, 0.70)
+RUNTIME_TARGET_S = 120.0
+
+
+def _seeds(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        if "-" in part:
+            lo, hi = (int(v) for v in part.split("-", 1))
+            out.extend(range(lo, hi + 1))
+        elif part.strip():
+            out.append(int(part))
+    return out
+
+
+def run_seed(seed: int, out_dir: Path, quick: bool) -> dict:
+    from gateway.sim.experiment import Experiment, ExperimentOptions
+
+    options = ExperimentOptions(seed=seed, out=str(out_dir), samples=40 if quick else None,
+                                validation=20 if quick else None)
+    log = io.StringIO()  # progress lines are not the bench's output
+    started = time.monotonic()
+    document = Experiment(options, out=log).run()
+    row = {key: {k: document[key][k] for k in ("mean_mm", "max_mm", "min_mm", "p95_mm")}
+           for key in CONDITIONS if key in document}
+    row.update(seed=seed, runtime_s=round(time.monotonic() - started, 1), cycles=document["cycles"],
+               late=document["late"], faulty=document["faulty"],
+               lm_calibration=document["baselines"].get("lm_calibration", {}).get("mean_mm"),
+               lm_kriging=document["baselines"].get("lm_kriging", {}).get("mean_mm"),
+               settled={name: f"{s['settled']}/{s['points']}" for name, s in document["sessions"].items()},
+               session_wall_s={name: s["wall_s"] for name, s in document["sessions"].items()})
+    return row
+
+
+def reference_seed(seed: int) -> dict:
+    from sim_devices.budget import load_budget
+    from sim_devices.twin_check import run_compensated
+
+    budget = load_budget(None)
+    out = {}
+    for key, joints in (("feedback_kriging", (1, 2, 3)), ("feedback_kriging_6", (1, 2, 3, 4, 5, 6)),
+                        ("similarity", ())):
+        e = run_compensated(budget, seed, joints).errors_mm
+        out[key] = {"mean_mm": float(np.mean(e)), "max_mm": float(np.max(e))}
+    return out
+
+
+def summarise(rows: list[dict]) -> dict:
+    summary = {}
+    for key in CONDITIONS:
+        means = [r[key]["mean_mm"] for r in rows if key in r]
+        maxes = [r[key]["max_mm"] for r in rows if key in r]
+        if means:
+            summary[key] = {"mean_of_means_mm": round(float(np.mean(means)), 4),
+                            "means_range_mm": [round(min(means), 4), round(max(means), 4)],
+                            "mean_of_max_mm": round(float(np.mean(maxes)), 4), "worst_max_mm": round(max(maxes), 4)}
+    return summary
+
+
+def targets(summary: dict, rows: list[dict]) -> dict:
+    out = {}
+    if "none" in summary:
+        m = summary["none"]["mean_of_means_mm"]
+        out["none mean in 0.45-0.70 mm"] = {"measured": m, "met": NONE_MEAN_RANGE[0] <= m <= NONE_MEAN_RANGE[1]}
+    for key, (mean_limit, max_limit) in TARGETS.items():
+        if key in summary:
+            s = summary[key]
+            out[f"{key} mean <= {mean_limit}"] = {"measured": s["mean_of_means_mm"], "met": s["mean_of_means_mm"] <= mean_limit}
+            out[f"{key} max <= {max_limit} (mean over seeds)"] = {"measured": s["mean_of_max_mm"],
+                                                                  "met": s["mean_of_max_mm"] <= max_limit}
+    runtimes = [r["runtime_s"] for r in rows]
+    out[f"runtime < {RUNTIME_TARGET_S:.0f} s"] = {"measured": max(runtimes), "met": max(runtimes) < RUNTIME_TARGET_S}
+    out["zero late and faulty replies"] = {"measured": [r["late"] + r["faulty"] for r in rows],
+                                           "met": all(r["late"] == 0 and r["faulty"] == 0 for r in rows)}
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", default="1-5", help="seeds (default 1-5)")
+    parser.add_argument("--quick", action="store_true", help="reduced protocol (40 samples, 20 validation)")
+    parser.add_argument("--no-reference", action="store_true", help="skip the quasi-static reference")
+    parser.add_argument("--keep", help="keep each seed's experiment output under this directory")
+    parser.add_argument("--default-blas-threads", action="store_true", help="leave BLAS threading as configured")
+    args = parser.parse_args()
+    base = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="hilgw-bench-experiment-"))
+    rows, references = [], {}
+    for seed in _seeds(args.seeds):
+        row = run_seed(seed, base / f"seed-{seed}", args.quick)
+        rows.append(row)
+        line = "  ".join(f"{k} {row[k]['mean_mm']:.3f}/{row[k]['max_mm']:.3f}" for k in CONDITIONS if k in row)
+        print(f"seed {seed}: {line}  (mean/max mm; {row['runtime_s']:.0f} s, late {row['late']}, "
+              f"faulty {row['faulty']})", flush=True)
+        if not args.no_reference:
+            references[seed] = reference_seed(seed)
+            print("  quasi-static reference: " + "  ".join(
+                f"{k} {v['mean_mm']:.3f}/{v['max_mm']:.3f}" for k, v in references[seed].items()), flush=True)
+    summary = summarise(rows)
+    reference_summary = {}
+    for key in ("similarity", "feedback_kriging", "feedback_kriging_6"):
+        if references:
+            means = [r[key]["mean_mm"] for r in references.values()]
+            maxes = [r[key]["max_mm"] for r in references.values()]
+            reference_summary[key] = {"mean_of_means_mm": round(float(np.mean(means)), 4),
+                                      "mean_of_max_mm": round(float(np.mean(maxes)), 4)}
+    result = {"machine": machine(), "load_average": os.getloadavg(), "quick": args.quick, "seeds": rows,
+              "summary": summary, "quasi_static_reference": {"per_seed": references, "summary": reference_summary},
+              "targets": targets(summary, rows), "outputs": str(base)}
+    path = write_result("experiment", result)
+    print(f"\n{'condition':<20} {'mean (range over seeds)':>28} {'max avg / worst':>18} {'reference mean/max':>20}")
+    for key, s in summary.items():
+        ref = reference_summary.get(key)
+        ref_text = f"{ref['mean_of_means_mm']:.3f} / {ref['mean_of_max_mm']:.3f}" if ref else ""
+        print(f"{key:<20} {s['mean_of_means_mm']:>8.3f} ({s['means_range_mm'][0]:.3f}-{s['means_range_mm'][1]:.3f})"
+              f"{'':>6} {s['mean_of_max_mm']:.3f} / {s['worst_max_mm']:.3f} {ref_text:>20}")
+    for name, t in result["targets"].items():
+        print(f"  target {name}: {t['measured']} -> {'met' if t['met'] else 'NOT met'}")
+    print(f"wrote {path}; experiment outputs in {base}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
