@@ -27,6 +27,14 @@ Modes (the planner, on arrival at a pose q with the nominal robot and an error m
 Open-loop increments are bounded by the loop's coarse step per cycle, like the loop itself.
 Joint indices are 0-based (0 = A1). The error model is anything with predict(q (6,)) -> (3,)
 in mm (control.kriging.Kriging): the error it predicts is measured minus nominal position.
+
+Approach inputs (`approach_joints`): lost motion puts a joint on one side of its backlash or
+the other depending on the direction it arrived from, which joint angles alone cannot tell.
+With approach_joints the model's inputs are q followed by the approach direction (+1 / -1)
+of those joints (control.campaign.kriging_inputs); the Compensator derives it from the
+commanded poses it sees (`begin` with the session's start pose, then every `start`), as
+control.campaign.approach_directions does for the fit: a joint that did not move keeps its
+last direction, +1 before its first move.
 """
 
 from __future__ import annotations
@@ -83,6 +91,7 @@ class CompensationPlanner:
         feedback_joints: Sequence[int] = (0, 1, 2),
         correction_joints: Sequence[int] | None = None,
         max_condition: float = 50.0,
+        approach_joints: Sequence[int] = (),
     ) -> None:
         self.robot = robot
         self.n_joints = robot.n_joints
@@ -100,6 +109,7 @@ class CompensationPlanner:
         if not uses_gratings:
             self.feedback_joints = ()
         self.error_model = error_model if uses_model else None
+        self.approach_joints = _joint_set(approach_joints, self.n_joints, "approach_joints") if uses_model else ()
         # The paper corrects the joints that carry gratings (A1..A3); with similarity only A1..A3.
         default_correction = self.feedback_joints if (uses_gratings and self.feedback_joints) else (0, 1, 2)
         self.correction_joints = _joint_set(correction_joints if correction_joints is not None else default_correction, self.n_joints, "correction_joints")
@@ -114,15 +124,22 @@ class CompensationPlanner:
             else None
         )
 
-    def plan(self, q_commanded_deg: ArrayLike) -> CompensationPlan:
-        """Plan at a commanded pose. Raises SingularPoseError near singularities."""
+    def plan(self, q_commanded_deg: ArrayLike, approach: ArrayLike | None = None) -> CompensationPlan:
+        """Plan at a commanded pose; `approach` (n_joints signs) is needed with approach_joints.
+        Raises SingularPoseError near singularities."""
         q = np.asarray(q_commanded_deg, dtype=float).reshape(-1)
         if q.shape != (self.n_joints,) or not np.all(np.isfinite(q)):
             raise ValueError(f"q_commanded_deg must be {self.n_joints} finite angles, got {np.shape(q_commanded_deg)}")
         error = np.zeros(3)
         dq = np.zeros(self.n_joints)
         if self.error_model is not None and self.error_map is not None:
-            error = np.asarray(self.error_model.predict(q), dtype=float).reshape(-1)
+            x = q
+            if self.approach_joints:
+                a = np.asarray(approach if approach is not None else np.ones(self.n_joints), dtype=float).reshape(-1)
+                if a.shape != (self.n_joints,):
+                    raise ValueError(f"approach must have {self.n_joints} values, got {a.shape}")
+                x = np.concatenate([q, a[list(self.approach_joints)]])
+            error = np.asarray(self.error_model.predict(x), dtype=float).reshape(-1)
             if error.shape != (3,) or not np.all(np.isfinite(error)):
                 raise ValueError(f"error model must predict 3 finite components (mm), got {error.tolist()}")
             dq = self.error_map.joint_error(q, error)
@@ -143,6 +160,14 @@ class Compensator:
         self.plan: CompensationPlan | None = None
         self._remaining = [0.0] * self.n_joints
         self._total = [0.0] * self.n_joints
+        self._last_pose: NDArray[np.float64] | None = None
+        self.approach = np.ones(self.n_joints)  # direction each joint arrived from (+1 / -1)
+
+    def begin(self, q_deg: ArrayLike) -> None:
+        """The pose the robot stands at when an RSI session starts: the reference for the
+        approach direction of the first arrival."""
+        self._last_pose = np.asarray(q_deg, dtype=float).reshape(-1).copy()
+        self.approach = np.ones(self.n_joints)
 
     def start(self, q_commanded_deg: ArrayLike, held_correction_deg: Sequence[float] | None = None) -> CompensationPlan:
         """Plan at the commanded pose and reset the loop toward its targets.
@@ -152,7 +177,13 @@ class Compensator:
         what is still missing to reach their planned offset; grating joints need no such care,
         the grating measures where the joint really is.
         """
-        plan = self.planner.plan(q_commanded_deg)
+        q = np.asarray(q_commanded_deg, dtype=float).reshape(-1)
+        if self._last_pose is not None and self._last_pose.shape == q.shape:
+            step = q - self._last_pose
+            moving = np.abs(step) > 1e-9
+            self.approach = np.where(moving, np.sign(step), self.approach)
+        self._last_pose = q.copy()
+        plan = self.planner.plan(q, self.approach)
         self.plan = plan
         mask = np.zeros(self.n_joints, dtype=bool)
         mask[list(plan.feedback_joints)] = True

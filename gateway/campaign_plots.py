@@ -32,6 +32,8 @@ CONDITION_LABELS = {
     "similarity": "Kriging only (error similarity)",
     "feedback_kriging": "gratings A1-A3 + Kriging",
     "feedback_kriging_6": "gratings A1-A6 + Kriging",
+    "similarity_approach": "Kriging + approach directions A1-A6",
+    "feedback_kriging_approach": "gratings A1-A3 + Kriging + approach A4-A6",
     "kriging": "Kriging on joint angles",
     "kriging_approach": "Kriging + approach directions",
     "calibration": "geometric calibration (LM)",

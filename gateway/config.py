@@ -71,6 +71,8 @@ CONTROL_OPTIONS: dict[str, Option] = {
     "tool_xyz_mm": Option(list, [0.0, 0.0, 0.0], "measurement point in the flange frame (tool0)"),
     "correction_joints": Option(list, [], "joints the error map corrects; [] = the grating joints "
                                 "(1-3 without gratings), as the paper"),
+    "approach_joints": Option(list, [], "joints whose approach direction is a model input after the "
+                              "six angles (a model fitted with the same columns); [] = angles only"),
 }
 
 TRACE_OPTIONS: dict[str, Option] = {
@@ -201,6 +203,7 @@ class ControlConfig:
     gains_cycle_ms: float
     tool_xyz_mm: tuple[float, ...]
     correction_joints: tuple[int, ...]
+    approach_joints: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -291,6 +294,11 @@ def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256
             or len(set(joints)) != len(joints):
         raise ConfigError("control.correction_joints", joints, "distinct joint numbers 1..6")
     control_values["correction_joints"] = tuple(joints)
+    approach = control_values["approach_joints"]
+    if not all(isinstance(j, int) and not isinstance(j, bool) and 1 <= j <= 6 for j in approach) \
+            or len(set(approach)) != len(approach):
+        raise ConfigError("control.approach_joints", approach, "distinct joint numbers 1..6")
+    control_values["approach_joints"] = tuple(approach)
     control = ControlConfig(**control_values)
     trace = TraceConfig(**_section(document, "trace", TRACE_OPTIONS))
     rt_values = _section(document, "rt", RT_OPTIONS)

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from typing import Callable
 
+import numpy as np
+
 from control.compensation import CompensationPlanner, Compensator
 from control.grating_cal import load_calibrations
 from control.joint_loop import JointLoopConfig
@@ -58,11 +60,18 @@ def build_compensator(config: CellConfig) -> Compensator:
             raise ConfigError("control.model", str(path), f"a readable Kriging model file ({exc})") from exc
     elif c.mode in _NEEDS_MODEL:
         raise ConfigError("control.model", "", f"a fitted Kriging model file: mode {c.mode!r} predicts the error")
+    if model is not None and c.mode in _NEEDS_MODEL:
+        n_inputs = int(np.shape(model.theta)[-1])
+        if n_inputs != 6 + len(c.approach_joints):
+            raise ConfigError("control.approach_joints", list(c.approach_joints),
+                              f"as many approach columns as the model {c.model} takes: it has {n_inputs} inputs "
+                              f"(6 joint angles + {n_inputs - 6} approach directions)")
     grating_joints = tuple(e.joint - 1 for e in config.encoders)
     if c.mode in _NEEDS_GRATINGS and not grating_joints:
         raise ConfigError("control.mode", c.mode, "gratings in [[encoders]] for a feedback mode")
     robot = kr210_r2700_extra(Placement(tuple(c.tool_xyz_mm)))  # type: ignore[arg-type]
     planner = CompensationPlanner(robot, mode=c.mode, error_model=model,
                                   feedback_joints=grating_joints if c.mode in _NEEDS_GRATINGS else (),
-                                  correction_joints=tuple(j - 1 for j in c.correction_joints) or None)
+                                  correction_joints=tuple(j - 1 for j in c.correction_joints) or None,
+                                  approach_joints=tuple(j - 1 for j in c.approach_joints))
     return Compensator(planner, loop_config(config))

@@ -58,6 +58,7 @@ class Controller(Protocol):
 
     def start(self, q_commanded_deg: Sequence[float], held_correction_deg: Sequence[float] | None = None) -> object: ...
     def reset(self) -> None: ...
+    # optional: begin(q_deg), the program pose at the start of an RSI session
     def step(self, grating_joint_deg: Sequence[float]) -> list[float]: ...
     @property
     def settled(self) -> bool: ...
@@ -160,6 +161,8 @@ class CycleLoop:
         self._still_cycles = 0
         self._last_step_deg = 0.0
         self.arrived = False
+        self._begin_pending = True
+        self._controller_begin = getattr(controller, "begin", None)
         self.settled = False
         self.robot_port: int | None = None
         self._last_valid_ns = 0
@@ -311,6 +314,7 @@ class CycleLoop:
         self.robot_port = None
         self._still_cycles = 0
         self.arrived = False
+        self._begin_pending = True
         if self.controller is not None:
             self.controller.reset()
 
@@ -332,6 +336,10 @@ class CycleLoop:
             if not (abs(value - previous[axis]) <= tolerance):  # also true for NaN
                 moved = True
             previous[axis] = program[axis] = value
+        if self._begin_pending:  # once per session: where the robot stood when it began
+            self._begin_pending = False
+            if self._controller_begin is not None:
+                self._controller_begin(program)
         if moved:
             self._still_cycles = 0
             self._leave_pose()

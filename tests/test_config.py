@@ -71,6 +71,7 @@ def test_nominal_angle_uses_zero_and_wraps_the_short_way():
         (minimal(encoders=[encoder(), encoder()]), "encoders[1].joint", "encoders[0] has it"),
         (minimal(encoders=[encoder(ma_clock="99")]), "encoders[0].ma_clock", "one of"),
         (minimal(rt={"cpu_affinity": [1, -1]}), "rt.cpu_affinity", "CPU numbers"),
+        (minimal(control={"approach_joints": [4, 4]}), "control.approach_joints", "distinct joint numbers"),
         (minimal(trace={"flush_ms": 1000.0}), "trace.flush_ms", "10.0..250.0"),
     ],
 )
@@ -89,3 +90,21 @@ def test_missing_file_and_bad_toml(tmp_path):
     bad.write_text("[rsi\nrobot_ip = 1\n")
     with pytest.raises(ConfigError, match="valid TOML"):
         load_config(bad)
+
+
+def test_a_model_with_approach_columns_needs_them_configured(tmp_path):
+    import numpy as np
+
+    from control.kriging import Kriging
+    from gateway.control_setup import build_compensator
+
+    rng = np.random.default_rng(0)
+    x = np.hstack([rng.uniform(-30, 30, (20, 6)), np.sign(rng.uniform(-1, 1, (20, 3)))])
+    Kriging(theta0=0.5).fit(x, rng.normal(size=(20, 3)) * 0.1, theta=0.5).save(tmp_path / "model.npz")
+    config = parse_config(minimal(control={"mode": "similarity", "model": str(tmp_path / "model.npz")}))
+    with pytest.raises(ConfigError) as caught:
+        build_compensator(config)
+    assert caught.value.key == "control.approach_joints" and "it has 9 inputs" in str(caught.value)
+    config = parse_config(minimal(control={"mode": "similarity", "model": str(tmp_path / "model.npz"),
+                                           "approach_joints": [4, 5, 6]}))
+    assert build_compensator(config).planner.approach_joints == (3, 4, 5)

@@ -154,3 +154,34 @@ def test_kriging_plus_error_map_removes_a_perturbed_robots_error(robot) -> None:
         after.append(np.linalg.norm(true_robot.fk(plan.target_deg)[0] - target))
     assert np.mean(before) > 0.2
     assert np.mean(after) < np.mean(before) / 5
+
+
+class _RecordingModel:
+    """Predicts a fixed error and keeps the inputs it was asked about."""
+
+    def __init__(self):
+        self.inputs = []
+
+    def predict(self, x):
+        self.inputs.append(np.asarray(x, dtype=float).copy())
+        return np.array([0.1, 0.0, 0.0])
+
+
+def test_approach_directions_follow_the_commanded_poses_as_the_fit_computes_them():
+    from control.campaign import approach_directions, kriging_inputs
+    from control.kinematics import kr210_r2700_extra
+
+    model = _RecordingModel()
+    planner = CompensationPlanner(kr210_r2700_extra(), mode="similarity", error_model=model, approach_joints=(3, 4, 5))
+    comp = Compensator(planner)
+    start = np.array([0.0, -90.0, 90.0, 0.0, 30.0, 0.0])
+    poses = np.array([[10.0, -80.0, 85.0, -5.0, 40.0, 5.0],
+                      [12.0, -82.0, 88.0, -5.0, 35.0, 8.0],   # A4 does not move: keeps -1
+                      [5.0, -85.0, 80.0, 3.0, 35.0, -2.0]])   # A5 does not move: keeps -1
+    comp.begin(start)
+    for q in poses:
+        comp.start(q)
+        comp.reset()  # the loop resets on every move away from a pose: the history must stay
+    expected = kriging_inputs(poses, approach_directions(poses, start), (3, 4, 5))
+    np.testing.assert_array_equal(np.array(model.inputs), expected)
+    assert expected[1, 6] == -1 and expected[2, 7] == -1

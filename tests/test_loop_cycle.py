@@ -268,3 +268,26 @@ def test_controller_exception_becomes_fault_not_crash():
         sen = reply(loop, 80 + k)
     assert sen.correction == (0.0,) * 6 and loop.state is GatewayState.FAULT
     assert loop.counters["internal_errors"] == 1
+
+
+class BeginningController(FakeController):
+    def __init__(self):
+        super().__init__()
+        self.begins = []
+
+    def begin(self, q):
+        self.begins.append(list(q))
+
+
+def test_the_controller_learns_the_start_pose_once_per_session():
+    controller = BeginningController()
+    loop, _ = make_loop(controller=controller)
+    loop.arm()
+    moved = [a + 1.0 for a in HOME]
+    for k in range(5):
+        reply(loop, 5000 + k)
+    for k in range(5):
+        reply(loop, 5005 + k, moved)
+    assert controller.begins == [HOME]  # the first packet's pose, not every pose
+    reply(loop, 100, moved)  # IPOC went back: the controller restarted, a new session
+    assert controller.begins[1:] == [moved]

@@ -66,8 +66,10 @@ def test_gratings_option_names_the_bad_value(text, problem):
 
 
 def test_too_few_samples_for_the_trend_are_refused_before_anything_runs(tmp_path):
-    with pytest.raises(ExperimentError, match="--samples 10: a linear Kriging on 6 joint angles needs at least 14"):
-        Experiment(ExperimentOptions(samples=10, out=str(tmp_path)))
+    with pytest.raises(ExperimentError, match="--samples 20: a linear Kriging on 12 inputs needs at least 26"):
+        Experiment(ExperimentOptions(samples=20, out=str(tmp_path)))
+    with pytest.raises(ExperimentError, match="--samples 10: a linear Kriging on 6 inputs needs at least 14"):
+        Experiment(ExperimentOptions(samples=10, approach=False, out=str(tmp_path)))
     with pytest.raises(ExperimentError, match="--cycle-ms 8"):
         Experiment(ExperimentOptions(cycle_ms=8, out=str(tmp_path)))
 
@@ -110,12 +112,13 @@ def test_lockstep_barrier_waits_for_two_fresh_readings_and_gives_up_on_a_silent_
 @pytest.mark.timeout(900)
 def test_a_reduced_experiment_runs_every_stage_through_the_real_stack(tmp_path, capsys):
     out = tmp_path / "exp"
-    code = hilgw(["sim", "experiment", "--samples", "14", "--validation", "3", "--registration", "3",
+    code = hilgw(["sim", "experiment", "--samples", "26", "--validation", "3", "--registration", "3",
                   "--calib-steps", "2", "--kriging-starts", "2", "--seed", "2", "--out", str(out)])
     printed = capsys.readouterr().out
     assert code == 0, printed
     results = json.loads((out / "results.json").read_text())
-    for key in ("none", "similarity", "feedback_kriging", "feedback_kriging_6"):
+    for key in ("none", "similarity", "similarity_approach", "feedback_kriging", "feedback_kriging_approach",
+                "feedback_kriging_6"):
         r = results[key]
         assert len(r["errors_mm"]) == 3 and all(math.isfinite(e) and e > 0 for e in r["errors_mm"])
         assert r["min_mm"] <= r["mean_mm"] <= r["max_mm"] and r["p95_mm"] <= r["max_mm"]
@@ -125,25 +128,30 @@ def test_a_reduced_experiment_runs_every_stage_through_the_real_stack(tmp_path, 
     assert 0.2 < results["none"]["mean_mm"] < 1.5
     assert results["feedback_kriging_6"]["mean_mm"] < 0.6 * results["none"]["mean_mm"]
     sessions = results["sessions"]
-    assert set(sessions) == {"open", "similarity", "calibration", "feedback_3", "fk_3", "feedback_6", "fk_6"}
+    assert set(sessions) == {"open", "similarity", "similarity_a", "calibration", "feedback_3", "fk_3", "fk_3a",
+                             "feedback_6", "fk_6"}
     for name, s in sessions.items():
         # Settled before the program's timeout: always without a grating loop; with one, a
         # starved machine can make a point or two time out (measured anyway, counted).
-        assert s["settled"] >= (s["points"] if name in ("open", "similarity", "calibration") else 0.75 * s["points"]), name
+        open_loop = name in ("open", "similarity", "similarity_a", "calibration")
+        assert s["settled"] >= (s["points"] if open_loop else 0.75 * s["points"]), name
         assert s["late"] == 0 and s["faulty"] == 0 and s["stop_reason"] == "stopped by user", name  # ended by us, not by RSI
         trace = list((tmp_path / "exp" / "sessions" / name / "traces").glob("*.csv"))
         assert trace, f"session {name} left no cycle trace"
         rows = (tmp_path / "exp" / "sessions" / name / "tracker.csv").read_text().splitlines()
         assert rows[0].startswith("Name,X,Y,Z") and len(rows) == s["points"] + 1
     # Grating calibration from the traced readings: counts per degree near the nominal
-    # radius / 50 nm (the twin's scale factor and arc errors are a few hundred ppm).
+    # radius / 50 nm (scale factor and arc errors: a few hundred ppm; over only 2 steps the
+    # transmission error and lost motion move the slope by up to about 1 %).
     three, six = load_calibrations(out / "gratings.json"), load_calibrations(out / "gratings_6.json")
     assert sorted(three) == [0, 1, 2] and sorted(six) == [0, 1, 2, 3, 4, 5]
     for joint, radius_mm in zip(range(6), (450.0, 400.0, 350.0, 150.0, 120.0, 100.0)):
         nominal = radius_mm * 1e6 / 50.0 * math.pi / 180.0
-        assert six[joint].counts_per_deg == pytest.approx(nominal, rel=5e-3)
-    for model in ("similarity", "feedback_kriging", "feedback_kriging_6"):
-        assert Kriging.load(out / f"model_{model}.npz").n_samples == 14
+        assert six[joint].counts_per_deg == pytest.approx(nominal, rel=2e-2)  # 2 steps: cyclic errors show
+    for model, n_inputs in (("similarity", 6), ("similarity_approach", 12), ("feedback_kriging", 6),
+                            ("feedback_kriging_approach", 9), ("feedback_kriging_6", 6)):
+        fitted = Kriging.load(out / f"model_{model}.npz")
+        assert fitted.n_samples == 26 and np.shape(fitted.theta)[-1] == n_inputs, model
     for figure in ("errors_per_point.png", "error_distribution.png", "joint_convergence.png"):
         assert (out / figure).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     table = (out / "table.md").read_text()

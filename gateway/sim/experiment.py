@@ -40,6 +40,7 @@ import numpy as np
 
 from control.campaign import (
     CalibratedErrorModel,
+    approach_directions,
     Registration,
     RigidTransform,
     fit_error_model,
@@ -52,7 +53,7 @@ from control.campaign import (
 from control.grating_cal import calibrate_grating, save_calibrations
 from gateway.campaign_files import SHIPPED_BUDGET, load_campaign_settings, plan_table, write_plan_csv
 from gateway.campaign_report import PAPER_TABLE, write_report
-from gateway.sim.experiment_session import SessionResult, SessionSpec, grating_counts_at, start_session_process
+from gateway.sim.experiment_session import HOME_DEG, SessionResult, SessionSpec, grating_counts_at, start_session_process
 from gateway.trace_read import read_trace
 
 #: Device path of each grating joint: "e201" puts every grating on an E201 over a pty (one
@@ -62,6 +63,12 @@ PATH_SETS = {
     "mixed": {1: "e201-pty", 2: "cia406", 3: "modbus", 4: "biss-can", 5: "e201-tcp", 6: "e201-tcp"},
 }
 ALL_JOINTS = (1, 2, 3, 4, 5, 6)
+#: Beyond the paper: the approach direction of joints as Kriging inputs (lost motion depends
+#: on it). Without gratings all six joints; with gratings on A1-A3 (which take out their own
+#: lost motion) the wrist joints.
+APPROACH_CONDITIONS = {"similarity_approach": ALL_JOINTS, "feedback_kriging_approach": (4, 5, 6)}
+CONDITION_ORDER = ("none", "similarity", "similarity_approach", "feedback_kriging", "feedback_kriging_approach",
+                   "feedback_kriging_6")
 
 
 @dataclass
@@ -81,6 +88,7 @@ class ExperimentOptions:
     out: str = "experiment-out"
     kriging_starts: int | None = None
     baselines: bool = True
+    approach: bool = True  # also the conditions with approach-direction inputs
 
 
 @dataclass
@@ -211,11 +219,12 @@ class Experiment:
 
             self.kriging = replace(self.kriging, n_starts=options.kriging_starts,
                                    n_screen=max(self.kriging.n_screen, options.kriging_starts))
-        n_terms = {"constant": 1, "linear": 7, "quadratic": 28}[self.kriging.trend]
+        n_inputs = 6 + (max(len(j) for j in APPROACH_CONDITIONS.values()) if options.approach else 0)
+        n_terms = {"constant": 1, "linear": 1 + n_inputs, "quadratic": (n_inputs + 1) * (n_inputs + 2) // 2}[self.kriging.trend]
         n_samples = options.samples or self.settings.protocol["n_samples"]
         if n_samples < 2 * n_terms:
-            raise ExperimentError(f"--samples {n_samples}: a {self.kriging.trend} Kriging on 6 joint angles needs at "
-                                  f"least {2 * n_terms} sample poses")
+            raise ExperimentError(f"--samples {n_samples}: a {self.kriging.trend} Kriging on {n_inputs} inputs needs at "
+                                  f"least {2 * n_terms} sample poses" + (" (--no-approach: 6 inputs)" if options.approach else ""))
         self.out_dir = Path(options.out)
         self.plans = _plans(options, self.settings, self.robot)
         self.grating_sets = {"": tuple(sorted(options.gratings))}
@@ -251,6 +260,13 @@ class Experiment:
                                   prepare=lambda: self._spec("similarity", ("validation",), ("validation",),
                                                              mode="similarity",
                                                              model_path=str(self.out_dir / "model_similarity.npz")))
+        if self.options.approach:
+            joints = APPROACH_CONDITIONS["similarity_approach"]
+            jobs["similarity_a"] = _Job(self._spec("similarity_a", ("validation",), ("validation",), mode="similarity"),
+                                        after=("open",), prepare=lambda: self._spec(
+                                            "similarity_a", ("validation",), ("validation",), mode="similarity",
+                                            model_path=str(self.out_dir / "model_similarity_approach.npz"),
+                                            approach_joints=joints))
         g = self.budget.gratings
         steps = self.options.calib_steps or g.calib_steps
         start = self.budget.compliance.mastering_pose_deg
@@ -277,6 +293,16 @@ class Experiment:
 
             jobs[f"feedback{tag}"] = _Job(feedback_spec(), after=("calibration",), prepare=feedback_spec)
             jobs[f"fk{tag}"] = _Job(fk_spec(), after=(f"feedback{tag}",), prepare=fk_spec)
+            if self.options.approach and not suffix:
+                joints_a = APPROACH_CONDITIONS["feedback_kriging_approach"]
+
+                def fka_spec(joints: tuple = joints, cal_file: str = cal_file) -> SessionSpec:
+                    return self._spec("fk_3a", ("validation",), ("validation",), mode="feedback+kriging",
+                                      grating_paths=self._paths(joints), calibration_path=cal_file,
+                                      model_path=str(self.out_dir / "model_feedback_kriging_approach.npz"),
+                                      approach_joints=joints_a)
+
+                jobs["fk_3a"] = _Job(fka_spec(), after=("feedback_3",), prepare=fka_spec)
         return jobs
 
     def _paths(self, joints: Sequence[int]) -> dict[int, str]:
@@ -377,9 +403,19 @@ class Experiment:
     def _set_errors(self, registration: Registration, measured: np.ndarray, set_name: str) -> np.ndarray:
         return measurement_errors(self.robot, self.plans[set_name].q_deg, registration.apply(measured))
 
-    def _fit(self, key: str, errors: np.ndarray, progress: _Progress) -> Path:
+    def _sample_approach(self) -> np.ndarray:
+        """Approach direction of every joint at each sample pose: the samples follow the
+        registration poses in the same session, which starts at HOME."""
+        q = np.vstack([self.plans["registration"].q_deg, self.plans["samples"].q_deg])
+        return approach_directions(q, HOME_DEG)[len(self.plans["registration"]):]
+
+    def _fit(self, key: str, errors: np.ndarray, progress: _Progress, approach_joints: tuple[int, ...] = ()) -> Path:
+        from dataclasses import replace
+
         t0 = time.perf_counter()
-        model = fit_error_model(self.plans["samples"].q_deg, errors, self.kriging)
+        settings = replace(self.kriging, approach_joints=tuple(j - 1 for j in approach_joints))
+        model = fit_error_model(self.plans["samples"].q_deg, errors, settings,
+                                approach=self._sample_approach() if approach_joints else None)
         path = self.out_dir / f"model_{key}.npz"
         model.save(path)
         self.fit_notes[key] = {"fit_s": round(time.perf_counter() - t0, 2), "theta": np.asarray(model.theta).tolist(),
@@ -398,12 +434,15 @@ class Experiment:
             self.errors["none"] = np.linalg.norm(self._set_errors(registration, measured[n_reg + n_samples:],
                                                                   "validation"), axis=1)
             self._fit("similarity", sample_errors, progress)
+            if self.options.approach:
+                self._fit("similarity_approach", sample_errors, progress, APPROACH_CONDITIONS["similarity_approach"])
             if self.options.baselines:
                 self._baselines(registration.apply(measured[n_reg:n_reg + n_samples]),
                                 self._set_errors(registration, measured[n_reg + n_samples:], "validation"), progress)
-        elif name == "similarity":
-            self.errors["similarity"] = np.linalg.norm(self._set_errors(self.frames["open"], self._measured(result),
-                                                                        "validation"), axis=1)
+        elif name in ("similarity", "similarity_a"):
+            key = "similarity" if name == "similarity" else "similarity_approach"
+            self.errors[key] = np.linalg.norm(self._set_errors(self.frames["open"], self._measured(result),
+                                                               "validation"), axis=1)
         elif name == "calibration":
             self._calibrate(name, job)
             progress.message("  grating calibration: " + ", ".join(
@@ -419,11 +458,13 @@ class Experiment:
                 "max_mm": float(np.linalg.norm(errors, axis=1).max()),
                 "note": "gratings only, no model, at the sample poses"}
             self._fit(f"feedback_kriging{'' if suffix == '_3' else suffix}", errors, progress)
+            if self.options.approach and suffix == "_3":
+                self._fit("feedback_kriging_approach", errors, progress, APPROACH_CONDITIONS["feedback_kriging_approach"])
         elif name.startswith("fk"):
-            suffix = name[len("fk"):]
-            key = "feedback_kriging" if suffix == "_3" else f"feedback_kriging{suffix}"
-            self.errors[key] = np.linalg.norm(self._set_errors(self.frames[f"feedback{suffix}"],
-                                                               self._measured(result), "validation"), axis=1)
+            key = {"fk_3": "feedback_kriging", "fk_3a": "feedback_kriging_approach"}.get(name, "feedback_kriging_6")
+            frame = "feedback_3" if name in ("fk_3", "fk_3a") else "feedback_6"
+            self.errors[key] = np.linalg.norm(self._set_errors(self.frames[frame], self._measured(result),
+                                                               "validation"), axis=1)
 
     def _calibrate(self, name: str, job: _Job) -> None:
         """Counts per degree and reference of every grating from the traced readings at the
@@ -474,7 +515,7 @@ class Experiment:
 
     # -- report ----------------------------------------------------------------------------
     def _finish(self, jobs: dict[str, _Job], runtime_s: float, progress: _Progress) -> dict[str, Any]:
-        order = [k for k in ("none", "similarity", "feedback_kriging", "feedback_kriging_6") if k in self.errors]
+        order = [k for k in CONDITION_ORDER if k in self.errors]
         errors = {k: self.errors[k] for k in order}
         sessions = {name: job.result for name, job in jobs.items() if job.result is not None}
         rsi = {"cycles": sum(r.cycles for r in sessions.values()), "late": sum(r.late for r in sessions.values()),
@@ -511,8 +552,11 @@ class Experiment:
                      progress: _Progress) -> None:
         lines = ["", "Position error at the validation points (mm): ours beside the paper's Table 1",
                  f"{'condition':<34} {'ours: range':>17} {'mean':>7} {'p95':>7}   {'paper: range':>17} {'mean':>7}"]
+        gratings = f"gratings A{',A'.join(map(str, self.grating_sets['']))}"
         labels = {"none": "no compensation", "similarity": "error similarity (Kriging only)",
-                  "feedback_kriging": f"gratings A{',A'.join(map(str, self.grating_sets['']))} + Kriging",
+                  "similarity_approach": "Kriging + approach A1-A6",
+                  "feedback_kriging": f"{gratings} + Kriging",
+                  "feedback_kriging_approach": f"{gratings} + Kriging + appr. A4-A6",
                   "feedback_kriging_6": "gratings A1-A6 + Kriging"}
         for key, label in labels.items():
             if key not in document:
@@ -600,15 +644,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jobs", type=_positive, default=2, help="sessions run at the same time (default 2)")
     parser.add_argument("--kriging-starts", type=_positive, help="Kriging optimiser starts (default: [kriging] n_starts)")
     parser.add_argument("--no-baselines", action="store_true", help="skip the LM calibration baselines")
+    parser.add_argument("--no-approach", action="store_true",
+                        help="skip the conditions beyond the paper with approach-direction inputs (similarity_approach: "
+                             "A1-A6, feedback_kriging_approach: A4-A6 with gratings on A1-A3)")
     parser.add_argument("--out", default="experiment-out", help="output directory (default ./experiment-out)")
 
 
 def run(args: argparse.Namespace) -> int:
+    import os
+
+    # The sessions' processes (spawned, so they read it) have no use for BLAS thread pools
+    # on a 2-core machine; the Kriging fits limit themselves anyway.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     options = ExperimentOptions(
         budget=args.budget, seed=args.seed, samples=args.samples, validation=args.validation,
         registration=args.registration, cycle_ms=args.cycle_ms, gratings=args.gratings, six=not args.no_six,
         paths=args.paths, realtime=args.realtime, jobs=args.jobs, calib_steps=args.calib_steps, out=args.out,
-        kriging_starts=args.kriging_starts, baselines=not args.no_baselines)
+        kriging_starts=args.kriging_starts, baselines=not args.no_baselines, approach=not args.no_approach)
     try:
         document = Experiment(options).run()
     except (ExperimentError, ValueError) as exc:

@@ -57,6 +57,7 @@ class SessionSpec:
     model_path: str = ""
     calibration_path: str = ""
     tool_xyz_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    approach_joints: tuple[int, ...] = ()  # 1-based: the model's approach-direction inputs
     cycle_ms: int = 12
     realtime: bool = False
     speed_fraction: float = 0.8
@@ -163,7 +164,8 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
         cell_file = out / "cell.toml"
         cell_file.write_text(cell.cell_toml(
             trace_dir=out / "traces", mode=spec.mode, model=spec.model_path, calibration=spec.calibration_path,
-            control={"tool_xyz_mm": list(spec.tool_xyz_mm)}), encoding="utf-8")
+            control={"tool_xyz_mm": list(spec.tool_xyz_mm), "approach_joints": list(spec.approach_joints)}),
+            encoding="utf-8")
         gateway = Gateway(str(cell_file), arm=True, log=lambda message: print(message, file=sys.stderr, flush=True))
         gateway.start()
         startup_s = time.monotonic() - started
