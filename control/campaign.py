@@ -25,9 +25,8 @@ the result (optionally plus Kriging on its residuals) into an error model.
 
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Literal, Sequence
 
 import numpy as np
@@ -37,7 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 from control.error_map import condition_number
 from control.kinematics import GeometryErrors, Robot, RobotDescription, perturbed_description
 from control.kriging import Kriging
-from control.rotations import abc_to_matrix, matrix_to_abc, rpy_to_matrix
+from control.rotations import matrix_to_abc, rpy_to_matrix
 
 Progress = Callable[[str], None]
 
