@@ -34,6 +34,8 @@ CONDITION_LABELS = {
     "feedback_kriging_6": "gratings A1-A6 + Kriging",
     "similarity_approach": "Kriging + approach directions A1-A6",
     "feedback_kriging_approach": "gratings A1-A3 + Kriging + approach A4-A6",
+    "lm_calibration": "LM calibration, 27 parameters (offline)",
+    "lm_kriging": "LM + Kriging on residuals (offline)",
     "kriging": "Kriging on joint angles",
     "kriging_approach": "Kriging + approach directions",
     "calibration": "geometric calibration (LM)",

@@ -67,6 +67,9 @@ class CellSpec:
     sensor_sync_reads: int = 2  # 1: the gateway may see the previous cycle's sample (cheaper)
     sensor_sync_timeout_s: float = 0.02
     e201_poll_hz: float | None = None  # the gateway's poll rate of E201 adapters (None: driver default)
+    # The gateway's E201 reply timeout (None: driver default). A real adapter answers within a
+    # millisecond; an emulated one on a starved machine can take longer than the default.
+    e201_reply_timeout_ms: float | None = None
 
 
 class EmulatedCell:
@@ -164,6 +167,8 @@ class EmulatedCell:
             entry.update(type="e201", url=device.address, position_bits=p.position_bits)
             if self.spec.e201_poll_hz is not None:
                 entry["poll_hz"] = float(self.spec.e201_poll_hz)
+            if self.spec.e201_reply_timeout_ms is not None:
+                entry["reply_timeout_ms"] = float(self.spec.e201_reply_timeout_ms)
         elif path == "cia406":
             channel = self._hub_address()
             node_id = 10 + joint

@@ -68,7 +68,7 @@ ALL_JOINTS = (1, 2, 3, 4, 5, 6)
 #: lost motion) the wrist joints.
 APPROACH_CONDITIONS = {"similarity_approach": ALL_JOINTS, "feedback_kriging_approach": (4, 5, 6)}
 CONDITION_ORDER = ("none", "similarity", "similarity_approach", "feedback_kriging", "feedback_kriging_approach",
-                   "feedback_kriging_6")
+                   "feedback_kriging_6", "lm_calibration", "lm_kriging")
 
 
 @dataclass
@@ -503,13 +503,17 @@ class Experiment:
         t0 = time.perf_counter()
         calibration = geometric_calibration(self.robot, q_samples, sample_base_mm)
         lm = CalibratedErrorModel(self.robot, calibration)
-        self.extra_rows["lm_calibration"] = {**validate(lm, q_val, validation_errors).stats,
-                                             "fit_s": round(time.perf_counter() - t0, 2),
-                                             "parameters": len(calibration.parameter_names)}
+        checked = validate(lm, q_val, validation_errors)
+        self.errors["lm_calibration"] = checked.residual_norm_mm
+        self.extra_rows["lm_calibration"] = {**checked.stats, "fit_s": round(time.perf_counter() - t0, 2),
+                                             "parameters": len(calibration.parameter_names),
+                                             "note": "offline: validation error minus the model's prediction"}
         residual_model = fit_error_model(q_samples, calibration.residual_mm, self.kriging)
         lm_k = CalibratedErrorModel(self.robot, calibration, residual_model)
-        self.extra_rows["lm_kriging"] = {**validate(lm_k, q_val, validation_errors).stats,
-                                         "fit_s": round(time.perf_counter() - t0, 2)}
+        checked = validate(lm_k, q_val, validation_errors)
+        self.errors["lm_kriging"] = checked.residual_norm_mm
+        self.extra_rows["lm_kriging"] = {**checked.stats, "fit_s": round(time.perf_counter() - t0, 2),
+                                         "note": "offline: validation error minus the model's prediction"}
         progress.message(f"  baselines: LM calibration ({len(calibration.parameter_names)} parameters) and LM + "
                          f"Kriging fitted in {time.perf_counter() - t0:.1f} s")
 
@@ -550,27 +554,23 @@ class Experiment:
 
     def _print_table(self, document: dict[str, Any], paths: dict[str, Path], runtime_s: float,
                      progress: _Progress) -> None:
-        lines = ["", "Position error at the validation points (mm): ours beside the paper's Table 1",
-                 f"{'condition':<34} {'ours: range':>17} {'mean':>7} {'p95':>7}   {'paper: range':>17} {'mean':>7}"]
         gratings = f"gratings A{',A'.join(map(str, self.grating_sets['']))}"
         labels = {"none": "no compensation", "similarity": "error similarity (Kriging only)",
                   "similarity_approach": "Kriging + approach A1-A6",
                   "feedback_kriging": f"{gratings} + Kriging",
-                  "feedback_kriging_approach": f"{gratings} + Kriging + appr. A4-A6",
-                  "feedback_kriging_6": "gratings A1-A6 + Kriging"}
-        for key, label in labels.items():
-            if key not in document:
-                continue
+                  "feedback_kriging_approach": f"{gratings} + Kriging + approach A4-A6",
+                  "feedback_kriging_6": "gratings A1-A6 + Kriging",
+                  "lm_calibration": "LM calibration (offline)", "lm_kriging": "LM + Kriging (offline)"}
+        shown = {key: label for key, label in labels.items() if key in document}
+        width = max(len(label) for label in shown.values()) if shown else 10
+        lines = ["", "Position error at the validation points (mm): ours beside the paper's Table 1",
+                 f"{'condition':<{width}}  {'ours: range':>16} {'mean':>6} {'p95':>6}   {'paper: range':>16} {'mean':>6}"]
+        for key, label in shown.items():
             r = document[key]
             paper = PAPER_TABLE.get(key)
-            paper_text = f"[{paper[0]:.3f}, {paper[1]:.3f}] {paper[2]:7.3f}" if paper else ""
-            lines.append(f"{label:<34} [{r['min_mm']:.3f}, {r['max_mm']:.3f}] {r['mean_mm']:7.3f} {r['p95_mm']:7.3f}   "
-                         f"{paper_text:>25}")
-        for key, label in (("lm_calibration", "LM calibration (offline)"), ("lm_kriging", "LM + Kriging (offline)")):
-            row = self.extra_rows.get(key)
-            if row:
-                lines.append(f"{label:<34} [{row['min_mm']:.3f}, {row['max_mm']:.3f}] {row['mean_mm']:7.3f} "
-                             f"{row['p95_mm']:7.3f}")
+            paper_text = f"[{paper[0]:.3f}, {paper[1]:.3f}] {paper[2]:6.3f}" if paper else ""
+            lines.append(f"{label:<{width}}  [{r['min_mm']:.3f}, {r['max_mm']:.3f}] {r['mean_mm']:6.3f} "
+                         f"{r['p95_mm']:6.3f}   {paper_text}")
         lines.append(f"RSI: {document['cycles']} cycles, {document['late']} late, {document['faulty']} faulty; "
                      f"runtime {runtime_s:.1f} s")
         lines.append(f"results: {paths['results']}  table: {paths['table']}")

@@ -153,8 +153,9 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
                          lockstep_min_period_s=0.0, program=program, paths=dict(spec.grating_paths),
                          start_deg=HOME_DEG, plant=plant, readhead_params=twin.readhead_params,
                          angle_source_factory=plant.angle_source_factory, sync_sensors=spec.sensor_sync_reads > 0,
-                         e201_poll_hz=spec.e201_poll_hz, sensor_sync_reads=spec.sensor_sync_reads,
-                         sensor_sync_timeout_s=0.1)  # virtual time waits for starved devices (< LOST)
+                         e201_poll_hz=spec.e201_poll_hz, e201_reply_timeout_ms=20.0,
+                         sensor_sync_reads=spec.sensor_sync_reads,
+                         sensor_sync_timeout_s=1.0)  # virtual time waits for starved devices
     started = time.monotonic()
     with EmulatedCell(cell_spec) as cell:
         controller = cell.controller
