@@ -532,6 +532,7 @@ class Experiment:
                                 "stop_reason": r.stop_reason, "wall_s": round(r.wall_s, 1),
                                 "robot_time_s": round(r.robot_time_s, 1), "points": len(r.point_names),
                                 "startup_s": round(r.startup_s, 1), "sensor_sync_timeouts": r.sensor_sync_timeouts,
+                                "fault_resets": r.fault_resets,
                                 "settled": int(sum(r.settled)),
                                 "settle_s_median": _median([s for s in r.settle_s if s is not None]),
                                 "gateway_counters": r.gateway_counters, "trace_dir": r.trace_dir}
@@ -571,7 +572,10 @@ class Experiment:
             paper_text = f"[{paper[0]:.3f}, {paper[1]:.3f}] {paper[2]:6.3f}" if paper else ""
             lines.append(f"{label:<{width}}  [{r['min_mm']:.3f}, {r['max_mm']:.3f}] {r['mean_mm']:6.3f} "
                          f"{r['p95_mm']:6.3f}   {paper_text}")
+        resets = sum(s["fault_resets"] for s in document["sessions"].values())
+        unsettled = sum(s["points"] - s["settled"] for s in document["sessions"].values())
         lines.append(f"RSI: {document['cycles']} cycles, {document['late']} late, {document['faulty']} faulty; "
+                     f"points that did not settle in time: {unsettled}; gateway FAULT resets: {resets}; "
                      f"runtime {runtime_s:.1f} s")
         lines.append(f"results: {paths['results']}  table: {paths['table']}")
         lines.append(f"figures: {paths['errors_per_point']}  {paths['error_distribution']}"

@@ -27,6 +27,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from gateway.states import GatewayState
+from gateway.status_block import Command
 from gateway.supervisor import Gateway
 from sim_devices.budget import load_budget
 from sim_devices.cell import CellSpec, EmulatedCell
@@ -103,6 +104,7 @@ class SessionResult:
     completed: bool
     sensor_sync_timeouts: int = 0
     startup_s: float = 0.0  # gateway start (processes spawned, drivers connected)
+    fault_resets: int = 0  # latched FAULTs reset during the session (0 on a healthy run)
 
     def save(self) -> Path:
         path = Path(self.out_dir) / "session.json"
@@ -170,6 +172,7 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
         gateway = Gateway(str(cell_file), arm=True, log=lambda message: print(message, file=sys.stderr, flush=True))
         gateway.start()
         startup_s = time.monotonic() - started
+        fault_resets = 0
         try:
             controller.start()
             while not program.done and not controller.stats.stopped and time.monotonic() - started < spec.max_wall_s:
@@ -178,6 +181,15 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
                 if problem:
                     print(f"session {spec.name}: {problem}", file=sys.stderr, flush=True)
                     break
+                status = gateway.read_status()
+                if status is not None and status.state == GatewayState.FAULT:
+                    # As the operator would: the latched fault is in the log and counted; the
+                    # points measured meanwhile say whether they settled.
+                    gateway.command(Command.RESET)
+                    fault_resets += 1
+                    print(f"session {spec.name}: gateway latched FAULT; RESET ({fault_resets})", file=sys.stderr,
+                          flush=True)
+                    time.sleep(0.2)
         finally:
             stats = controller.stop()
             status = gateway.read_status()
@@ -199,7 +211,7 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
         gateway_counters={k: int(v) for k, v in (status.counters if status else {}).items()},
         state_at_end=GatewayState(status.state).name if status else "unknown",
         completed=program.done and len(measurements.ipocs) == len(spec.points_deg),
-        sensor_sync_timeouts=cell.sensor_sync_timeouts, startup_s=startup_s)
+        sensor_sync_timeouts=cell.sensor_sync_timeouts, startup_s=startup_s, fault_resets=fault_resets)
 
 
 # --- in its own process ---------------------------------------------------------------------
