@@ -187,8 +187,10 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
                     # points measured meanwhile say whether they settled.
                     gateway.command(Command.RESET)
                     fault_resets += 1
-                    print(f"session {spec.name}: gateway latched FAULT; RESET ({fault_resets})", file=sys.stderr,
-                          flush=True)
+                    print(f"session {spec.name}: gateway latched FAULT; RESET and ARM ({fault_resets})",
+                          file=sys.stderr, flush=True)
+                    time.sleep(0.2)
+                    gateway.command(Command.ARM)  # a reset disarms
                     time.sleep(0.2)
         finally:
             stats = controller.stop()
