@@ -116,6 +116,16 @@ class SessionResult:
         return SessionResult(**json.loads(Path(path).read_text(encoding="utf-8")))
 
 
+def _wait_for(condition: Callable[[], bool], timeout_s: float = 2.0) -> bool:
+    """Poll a condition (a posted command is taken by the loop within a few cycles)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
 def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
@@ -189,9 +199,9 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
                     fault_resets += 1
                     print(f"session {spec.name}: gateway latched FAULT; RESET and ARM ({fault_resets})",
                           file=sys.stderr, flush=True)
-                    time.sleep(0.2)
+                    _wait_for(lambda: (gateway.read_status() or status).state != GatewayState.FAULT)
                     gateway.command(Command.ARM)  # a reset disarms
-                    time.sleep(0.2)
+                    _wait_for(lambda: bool((gateway.read_status() or status).armed))
         finally:
             stats = controller.stop()
             status = gateway.read_status()
