@@ -50,6 +50,8 @@ import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 from scipy.stats import qmc
 
+from control.kriging_likelihood import ConcentratedLikelihood
+
 FORMAT_NAME = "hilgw-kriging"
 FORMAT_VERSION = 1
 
@@ -165,22 +167,17 @@ class Kriging:
         ys = (y - self._y_mean) / self._y_std
         self._xs = xs
         self._f = regression_matrix(xs, self.regression)
-        # R is symmetric with a constant diagonal: work on the strict lower triangle only.
-        rows, cols = np.tril_indices(m, -1)
-        self._lower_flat = rows * m + cols  # (i, j), i > j, in a C-ordered m x m array
-        self._lower_flat_f = cols * m + rows  # the same elements in a Fortran-ordered one
-        diff = xs[rows] - xs[cols]
-        self._dist2_lower = np.ascontiguousarray((diff * diff).T)  # n x m(m-1)/2
         self._nugget = (10.0 + m) * _EPS
+        self._likelihood = ConcentratedLikelihood(xs, self._f, self._nugget)
         self.n_evaluations = 0
 
         groups = [np.arange(q)] if self.shared_theta else [np.array([k]) for k in range(q)]
-        thetas = self._fixed_thetas(theta, len(groups), n) if theta is not None else None
+        thetas = self._fixed_thetas(theta, len(groups), n) if theta is not None else self._optimise(ys, groups, n)
+        self.n_evaluations = self._likelihood.n_evaluations
         self._groups = []
         for g_index, outputs in enumerate(groups):
-            y_group = ys[:, outputs]
-            th = thetas[g_index] if thetas is not None else self._optimise(y_group, n)
-            fit = self._fit_at(th, y_group, outputs)
+            th = thetas[g_index]
+            fit = self._fit_at(th, ys[:, outputs], outputs)
             if fit is None:
                 raise KrigingInputError(
                     f"correlation matrix is not positive definite (or the trend is rank deficient) at theta={th.tolist()}: "
@@ -234,32 +231,27 @@ class Kriging:
             raise KrigingInputError(f"theta must be finite and > 0, got {th.tolist()}")
         return th
 
-    def _correlation_lower(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Strict lower triangle of R (row-major order of np.tril_indices)."""
-        return np.exp(-(theta @ self._dist2_lower))
-
-    def _correlation(self, theta: NDArray[np.float64], lower: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    def _correlation(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
         """R with its lower triangle and diagonal filled (what a lower Cholesky reads),
         Fortran-ordered so LAPACK works on it without a copy."""
         m = self._xs.shape[0]
-        buffer = np.zeros((m, m))
-        buffer.ravel()[self._lower_flat_f] = self._correlation_lower(theta) if lower is None else lower
-        buffer.ravel()[:: m + 1] = 1.0 + self._nugget
-        return buffer.T
+        buffer = np.zeros((m, m), order="F")
+        flat = buffer.reshape(-1, order="F")  # a view (Fortran order)
+        flat[self._likelihood.pair_j * m + self._likelihood.pair_i] = self._likelihood.correlation_lower(theta)
+        flat[:: m + 1] = 1.0 + self._nugget
+        return buffer
 
     def _fit_at(
         self,
         theta: NDArray[np.float64],
         y_group: NDArray[np.float64],
         outputs: NDArray[np.intp],
-        r: NDArray[np.float64] | None = None,
     ) -> _GroupFit | None:
         """DACE fit at one theta; None if R is not positive definite or rcond(G) is too small.
-        r (optional, from _correlation) is overwritten."""
+        The reference computation (scipy.linalg throughout); the search uses the faster
+        ConcentratedLikelihood, which agrees with it to rounding."""
         m = y_group.shape[0]
-        if r is None:
-            r = self._correlation(theta)
-        # r is a scratch matrix (Fortran order): factorised in place.
+        r = self._correlation(theta)  # scratch (Fortran order): factorised in place
         chol, info = scipy.linalg.lapack.dpotrf(r, lower=1, clean=1, overwrite_a=1)
         if info != 0:
             return None
@@ -281,65 +273,69 @@ class Kriging:
         if y_group is None:
             y_group = (self._y_raw - self._y_mean) / self._y_std
         with _single_thread_blas():
-            return self._log_psi_and_gradient(np.asarray(log_theta, dtype=float), y_group)
+            return self._objective(np.asarray(log_theta, dtype=float), np.asarray(y_group, dtype=float))
 
-    def _log_psi_and_gradient(self, log_theta: NDArray[np.float64], y_group: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
-        theta = np.exp(log_theta)
-        self.n_evaluations += 1
-        m = y_group.shape[0]
-        r_lower = self._correlation_lower(theta)
-        fit = self._fit_at(theta, y_group, np.arange(y_group.shape[1]), self._correlation(theta, r_lower))
-        if fit is None:
+    def _objective(self, log_theta: NDArray[np.float64], y_group: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
+        """log psi and gradient for L-BFGS-B: a huge flat value where the fit is refused."""
+        out = self._likelihood.log_psi_and_gradient(log_theta, y_group)
+        if out is None:
             return _PENALTY, np.zeros_like(log_theta)
-        sum_sigma2 = float(np.sum(fit.sigma2))
-        if not sum_sigma2 > 0:
-            return _PENALTY, np.zeros_like(log_theta)
-        # d log|R|/m = (1/m) tr(R^-1 dR);  d sum sigma2 = -(1/m) sum_k gamma_k^T dR gamma_k
-        # with dR/dtheta_j = -D_j o R  (envelope theorem: beta is optimal). Both are sums
-        # over symmetric matrices with D_jj = 0: twice the strict lower triangle.
-        r_inv, info = scipy.linalg.lapack.dpotri(fit.chol, lower=1)
-        if info != 0:
-            return _PENALTY, np.zeros_like(log_theta)
-        gg = fit.gamma @ fit.gamma.T
-        r_inv_lower = r_inv.ravel(order="F")[self._lower_flat_f] if r_inv.flags.f_contiguous else r_inv.ravel()[self._lower_flat]
-        weights = r_lower * (gg.ravel()[self._lower_flat] / sum_sigma2 - r_inv_lower)
-        grad_theta = (self._dist2_lower @ weights) * (2.0 / m)
-        return math.log(fit.psi), grad_theta * theta
+        return out
 
-    def _log_psi(self, log_theta: NDArray[np.float64], y_group: NDArray[np.float64]) -> float:
-        """log psi without the gradient (screening)."""
-        self.n_evaluations += 1
-        fit = self._fit_at(np.exp(log_theta), y_group, np.arange(y_group.shape[1]))
-        if fit is None or not fit.psi > 0:
-            return math.inf
-        return math.log(fit.psi)
-
-    def _optimise(self, y_group: NDArray[np.float64], n: int) -> NDArray[np.float64]:
+    def _optimise(self, ys: NDArray[np.float64], groups: list[NDArray[np.intp]], n: int) -> NDArray[np.float64]:
+        """Maximum-likelihood theta per group of outputs: groups x n."""
         lo, hi = math.log(self.theta_bounds[0]), math.log(self.theta_bounds[1])
         theta0 = np.broadcast_to(self.theta0, (n,)) if self.theta0.ndim == 0 else self.theta0
         if theta0.shape != (n,):
             raise KrigingInputError(f"theta0 must be a scalar or have {n} values, got shape {self.theta0.shape}")
-        starts = [np.clip(np.log(theta0), lo, hi)]
-        if self.n_starts > 1:
-            # psi is multimodal (optima with some theta at a bound are common on noisy data):
-            # screen a Latin hypercube in log theta on psi alone (one Cholesky each) and start
-            # from the best candidates that are at least min_start_separation apart (unit cube).
-            unit = qmc.LatinHypercube(d=n, seed=self.seed).random(max(self.n_screen, self.n_starts - 1))
-            values = np.array([self._log_psi(lo + (hi - lo) * u, y_group) for u in unit])
-            chosen: list[int] = []
-            for i in np.argsort(values, kind="stable"):
-                if all(np.linalg.norm(unit[i] - unit[j]) >= self.min_start_separation for j in chosen):
-                    chosen.append(int(i))
-                if len(chosen) == self.n_starts - 1:
-                    break
-            starts.extend(lo + (hi - lo) * unit[i] for i in chosen)
-        bounds = [(lo, hi)] * n
+        first_start = np.clip(np.log(theta0), lo, hi)
+        screened = self._screen(ys, groups, n, lo, hi) if self.n_starts > 1 else None
+        thetas = []
+        for g_index, outputs in enumerate(groups):
+            starts = [first_start]
+            if screened is not None:
+                unit, values = screened
+                starts.extend(lo + (hi - lo) * unit[i] for i in self._spread_best(unit, values[:, g_index]))
+            thetas.append(self._multistart(starts, ys[:, outputs], lo, hi))
+        return np.array(thetas)
+
+    def _screen(
+        self, ys: NDArray[np.float64], groups: list[NDArray[np.intp]], n: int, lo: float, hi: float
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """log psi of every group at n_screen Latin hypercube points in log theta (unit cube
+        coordinates, candidates x groups; inf where refused). The Cholesky does not depend
+        on the outputs, so one factorisation serves all groups."""
+        unit = qmc.LatinHypercube(d=n, seed=self.seed).random(max(self.n_screen, self.n_starts - 1))
+        values = np.full((len(unit), len(groups)), math.inf)
+        for c, u in enumerate(unit):
+            screened = self._likelihood.log_det_and_sigma2(lo + (hi - lo) * u, ys)
+            if screened is None:
+                continue
+            log_det_root, sigma2 = screened
+            for g_index, outputs in enumerate(groups):
+                total = float(np.sum(sigma2[outputs]))
+                if total > 0:
+                    values[c, g_index] = log_det_root + math.log(total)
+        return unit, values
+
+    def _spread_best(self, unit: NDArray[np.float64], values: NDArray[np.float64]) -> list[int]:
+        """The (n_starts - 1) best candidates at least min_start_separation apart."""
+        chosen: list[int] = []
+        for i in np.argsort(values, kind="stable"):
+            if all(np.linalg.norm(unit[i] - unit[j]) >= self.min_start_separation for j in chosen):
+                chosen.append(int(i))
+            if len(chosen) == self.n_starts - 1:
+                break
+        return chosen
+
+    def _multistart(self, starts: list[NDArray[np.float64]], y_group: NDArray[np.float64], lo: float, hi: float) -> NDArray[np.float64]:
+        bounds = [(lo, hi)] * len(starts[0])
         best_value, best_x = math.inf, starts[0]
         for start in starts:  # exploratory searches, loose tolerance
-            value, x = self._local_search(start, y_group, bounds, ftol=1e-7, gtol=1e-6)
+            value, x, _ = self._local_search(start, y_group, bounds, ftol=1e-7, gtol=1e-6)
             if value < best_value:
                 best_value, best_x = value, x
-        value, x = self._local_search(best_x, y_group, bounds, ftol=1e-13, gtol=1e-8)  # polish
+        value, x, _ = self._local_search(best_x, y_group, bounds, ftol=1e-13, gtol=1e-8)  # polish
         if value < best_value:
             best_value, best_x = value, x
         if not math.isfinite(best_value) or best_value >= math.log(_PENALTY):
@@ -347,18 +343,25 @@ class Kriging:
         return np.exp(np.clip(best_x, lo, hi))
 
     def _local_search(
-        self, start: NDArray[np.float64], y_group: NDArray[np.float64], bounds: list[tuple[float, float]], ftol: float, gtol: float
-    ) -> tuple[float, NDArray[np.float64]]:
+        self,
+        start: NDArray[np.float64],
+        y_group: NDArray[np.float64],
+        bounds: list[tuple[float, float]],
+        ftol: float,
+        gtol: float,
+        max_iterations: int | None = None,
+    ) -> tuple[float, NDArray[np.float64], bool]:
+        """L-BFGS-B from start: (log psi, log theta, converged)."""
         result = scipy.optimize.minimize(
-            self._log_psi_and_gradient,
+            self._objective,
             start,
             args=(y_group,),
             jac=True,
             method="L-BFGS-B",
             bounds=bounds,
-            options={"maxiter": self.max_iterations, "ftol": ftol, "gtol": gtol},
+            options={"maxiter": self.max_iterations if max_iterations is None else max_iterations, "ftol": ftol, "gtol": gtol},
         )
-        return float(result.fun), np.asarray(result.x, dtype=float)
+        return float(result.fun), np.asarray(result.x, dtype=float), result.status != 1
 
     # ------------------------------------------------------------------ prediction
     def _precompute_predictor(self) -> None:
