@@ -59,7 +59,8 @@ def per_call_us(fn: Callable[[], object], repeats: int = 5, number: int = 2000) 
     return best * 1e6
 
 
-def make_samples(n_total: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, Robot]:
+def make_samples(n_total: int, seed: int = 0, noise_mm: float = 0.010) -> tuple[np.ndarray, np.ndarray, Robot]:
+    """n_total poses (joint angles, deg) and position errors (mm) with noise_mm tracker noise."""
     nominal_desc = kr210_r2700_extra_description(x_normal_tool((100.0, 50.0, 300.0)))
     nominal = Robot(nominal_desc)
     errors = draw_geometry_errors(
@@ -79,7 +80,7 @@ def make_samples(n_total: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, R
         if result.success:
             qs.append(result.q_deg)
     q = np.array(qs)
-    err = true_robot.fk_batch(q)[0] - nominal.fk_batch(q)[0] + rng.normal(0.0, 0.010, (n_total, 3))
+    err = true_robot.fk_batch(q)[0] - nominal.fk_batch(q)[0] + rng.normal(0.0, noise_mm, (n_total, 3))
     return q, err, nominal
 
 

@@ -12,16 +12,31 @@ Computation (per group of outputs sharing one theta):
   diagonal 1 + (10 + m) eps;
 - C = chol(R), Ft = C^-1 F = Q G, beta = G^-1 Q^T C^-1 Y, rho = C^-1 Y - Ft beta,
   sigma2_k = |rho_k|^2 / m, gamma = C^-T rho;
-- psi(theta) = |R|^(1/m) * sum_k sigma2_k, minimised over log theta within the bounds by
-  L-BFGS-B with the analytic gradient of log psi, from theta0 plus the (n_starts - 1) best
-  of n_screen Latin hypercube candidates (screened on psi alone, one Cholesky each) that
-  are at least min_start_separation apart in the unit cube of log theta; the best result
-  is polished with tight tolerances. Deterministic given seed. psi is multimodal on noisy
-  data: fewer starts (e.g. n_starts=3, n_screen=40) are 3x faster and enough on smooth
-  error fields, not always on noisy ones.
-- BLAS threads: a 200 x 200 Cholesky is ~20x slower when OpenBLAS threads compete on a
-  small shared machine; fit() limits BLAS to one thread while it runs if threadpoolctl is
-  installed (otherwise set OPENBLAS_NUM_THREADS=1 in the process environment).
+- psi(theta) = |R|^(1/m) * sum_k sigma2_k, minimised over log theta within the bounds
+  (the optimiser below). Deterministic given seed.
+
+Optimiser (psi is multimodal on noisy data: optima with some theta at a bound are common):
+1. screening: n_screen Latin hypercube candidates in log theta, psi alone (one Cholesky
+   each; it does not depend on Y, so with a theta per output one factorisation screens
+   every output);
+2. starts: theta0 plus the (n_starts - 1) best candidates that are at least
+   min_start_separation apart in the unit cube of log theta;
+3. L-BFGS-B from every start, analytic gradient of log psi (control/kriging_likelihood.py,
+   which calls LAPACK directly), exploratory tolerances ftol 1e-7, gtol 1e-6. A search is
+   stopped as soon as an iterate comes within 0.5 (Euclidean, log theta) of the end of an
+   earlier search with a lower or equal psi: it is descending into a basin already searched;
+4. polish: the best end is polished (ftol 1e-13, gtol 1e-8).
+The settings live in Kriging.search (SearchSettings). SEARCH_EXHAUSTIVE is the previous
+optimiser: the same without the early stop (10-15 % more evaluations for the same optima
+on bench/bench_kriging_robustness.py's data sets). Looser exploratory tolerances are not
+safe: searches stopped on a flat stretch miss basins that the tight ones reach (psi 1 %
+worse on tests/test_control_kriging.py's noisy field).
+Fewer starts (e.g. n_starts=3, n_screen=40) are faster again and enough on smooth error
+fields, not always on noisy ones.
+
+BLAS threads: a 200 x 200 Cholesky is ~20x slower when OpenBLAS threads compete on a
+small shared machine; fit() limits BLAS to one thread while it runs if threadpoolctl is
+installed (otherwise set OPENBLAS_NUM_THREADS=1 in the process environment).
 
 shared_theta=True fits one theta for all outputs (DACE); False fits one theta per output.
 Attributes after fit: theta ((n,) shared or (q, n)), psi (float shared or (q,)),
@@ -95,6 +110,30 @@ def n_regression_terms(regression: str, n_inputs: int) -> int:
     return {"constant": 1, "linear": 1 + n_inputs, "quadratic": 1 + n_inputs + n_inputs * (n_inputs + 1) // 2}[regression]
 
 
+@dataclass(frozen=True)
+class SearchSettings:
+    """How the local searches of the theta optimiser run (module docstring, "Optimiser").
+
+    explore_ftol, explore_gtol: L-BFGS-B tolerances of the search from every start;
+    join_radius: stop a search whose iterate comes this close (Euclidean, log theta) to the
+    end of an earlier one with a value no worse (0: never stop early); n_polished: how many
+    of the best search ends, at least polish_separation apart, are polished with
+    polish_ftol, polish_gtol."""
+
+    explore_ftol: float
+    explore_gtol: float
+    join_radius: float
+    n_polished: int
+    polish_separation: float
+    polish_ftol: float = 1e-13
+    polish_gtol: float = 1e-8
+
+
+# The optimiser's default, and the one before it (no early stop). Kriging.search selects one.
+SEARCH_DEFAULT = SearchSettings(explore_ftol=1e-7, explore_gtol=1e-6, join_radius=0.5, n_polished=1, polish_separation=0.0)
+SEARCH_EXHAUSTIVE = SearchSettings(explore_ftol=1e-7, explore_gtol=1e-6, join_radius=0.0, n_polished=1, polish_separation=0.0)
+
+
 @dataclass
 class _GroupFit:
     """Fit of the outputs `outputs` at one theta (standardised space)."""
@@ -145,6 +184,7 @@ class Kriging:
         self.min_start_separation = float(min_start_separation)
         self.seed = int(seed)
         self.max_iterations = int(max_iterations)
+        self.search: SearchSettings = SEARCH_DEFAULT
         self._groups: list[_GroupFit] = []
         self.n_evaluations = 0
 
@@ -329,15 +369,29 @@ class Kriging:
         return chosen
 
     def _multistart(self, starts: list[NDArray[np.float64]], y_group: NDArray[np.float64], lo: float, hi: float) -> NDArray[np.float64]:
+        """Exploratory searches from every start, then the best distinct ends polished."""
+        search = self.search
         bounds = [(lo, hi)] * len(starts[0])
+        basins: list[tuple[float, NDArray[np.float64]]] = []  # ends of the searches that were not stopped early
         best_value, best_x = math.inf, starts[0]
-        for start in starts:  # exploratory searches, loose tolerance
-            value, x, _ = self._local_search(start, y_group, bounds, ftol=1e-7, gtol=1e-6)
+        for start in starts:
+            value, x, joined = self._local_search(
+                start, y_group, bounds, search.explore_ftol, search.explore_gtol, basins if search.join_radius > 0 else None
+            )
+            if not joined:
+                basins.append((value, x))
             if value < best_value:
                 best_value, best_x = value, x
-        value, x, _ = self._local_search(best_x, y_group, bounds, ftol=1e-13, gtol=1e-8)  # polish
-        if value < best_value:
-            best_value, best_x = value, x
+        polished: list[NDArray[np.float64]] = []
+        for _, x in sorted(basins, key=lambda basin: basin[0]):
+            if len(polished) == search.n_polished:
+                break
+            if all(np.linalg.norm(x - other) >= search.polish_separation for other in polished):
+                polished.append(x)
+        for x in polished:
+            value, x, _ = self._local_search(x, y_group, bounds, search.polish_ftol, search.polish_gtol)
+            if value < best_value:
+                best_value, best_x = value, x
         if not math.isfinite(best_value) or best_value >= math.log(_PENALTY):
             raise KrigingInputError("no theta within theta_bounds gives a positive definite correlation matrix")
         return np.exp(np.clip(best_x, lo, hi))
@@ -349,9 +403,21 @@ class Kriging:
         bounds: list[tuple[float, float]],
         ftol: float,
         gtol: float,
-        max_iterations: int | None = None,
+        basins: list[tuple[float, NDArray[np.float64]]] | None = None,
     ) -> tuple[float, NDArray[np.float64], bool]:
-        """L-BFGS-B from start: (log psi, log theta, converged)."""
+        """L-BFGS-B from start: (log psi, log theta, joined). Given basins, the search stops
+        (joined = True) as soon as an iterate is within search.join_radius of a basin end
+        that is no worse than the iterate: it is descending into a basin already searched."""
+        joined = False
+        radius = self.search.join_radius
+
+        def stop_if_joined(intermediate_result: scipy.optimize.OptimizeResult) -> None:
+            nonlocal joined
+            for value, x in basins or ():
+                if intermediate_result.fun >= value and np.linalg.norm(intermediate_result.x - x) < radius:
+                    joined = True
+                    raise StopIteration
+
         result = scipy.optimize.minimize(
             self._objective,
             start,
@@ -359,9 +425,10 @@ class Kriging:
             jac=True,
             method="L-BFGS-B",
             bounds=bounds,
-            options={"maxiter": self.max_iterations if max_iterations is None else max_iterations, "ftol": ftol, "gtol": gtol},
+            callback=stop_if_joined if basins else None,
+            options={"maxiter": self.max_iterations, "ftol": ftol, "gtol": gtol},
         )
-        return float(result.fun), np.asarray(result.x, dtype=float), result.status != 1
+        return float(result.fun), np.asarray(result.x, dtype=float), joined
 
     # ------------------------------------------------------------------ prediction
     def _precompute_predictor(self) -> None:

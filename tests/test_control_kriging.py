@@ -214,3 +214,100 @@ def test_agrees_with_smt_at_equal_theta() -> None:
     np.testing.assert_allclose(ours.predict(probe)[:, 0], smt_model.predict_values(probe)[:, 0], atol=1e-8)
     psi_smt = 10 ** (-float(smt_model.optimal_rlf_value) / 30)
     assert ours.psi == pytest.approx(psi_smt, rel=1e-6)
+
+
+# ---------------------------------------------------------------- optimiser internals (issue 5)
+from control.kriging import SEARCH_DEFAULT, SEARCH_EXHAUSTIVE  # noqa: E402
+from control.kriging_likelihood import ConcentratedLikelihood, inverse_from_cholesky  # noqa: E402
+
+
+def noisy_samples(m: int = 80, seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """The smooth field plus noise of about a third of its spread (psi is multimodal)."""
+    x, y = samples(m=m, seed=seed)
+    return x, y + np.random.default_rng(seed + 100).normal(0.0, 0.3 * y.std(axis=0), y.shape)
+
+
+@pytest.mark.parametrize("m", [40, 64, 65, 131, 200])
+def test_inverse_from_cholesky_is_the_inverse(m: int) -> None:
+    # sizes below, at and above the recursion leaf (64), odd splits included
+    rng = np.random.default_rng(m)
+    a = rng.normal(size=(m, m))
+    r = a @ a.T / m + np.eye(m)
+    chol = np.linalg.cholesky(r)
+    stale = np.asfortranarray(chol + np.triu(rng.normal(size=(m, m)), 1))  # upper part must not be read
+    r_inv = inverse_from_cholesky(stale)
+    np.testing.assert_allclose(np.tril(r_inv), np.tril(np.linalg.inv(r)), rtol=0, atol=1e-11 * np.abs(np.linalg.inv(r)).max())
+
+
+def test_likelihood_matches_the_reference_fit_for_one_and_several_outputs() -> None:
+    x, y = samples(m=50)
+    model = Kriging(shared_theta=False).fit(x, y, theta=0.7)
+    likelihood = ConcentratedLikelihood(model._xs, model._f, model._nugget)
+    ys = (y - y.mean(0)) / y.std(0, ddof=1)
+    log_theta = np.log(np.linspace(0.3, 2.0, 6))
+    naive_all = Naive(x, y, np.exp(log_theta), "linear")
+    value, _ = likelihood.log_psi_and_gradient(log_theta, ys)
+    assert value == pytest.approx(np.log(naive_all.psi), abs=1e-10)
+    log_det_root, sigma2 = likelihood.log_det_and_sigma2(log_theta, ys)
+    np.testing.assert_allclose(sigma2, naive_all.sigma2, rtol=1e-9)
+    for k in range(3):
+        single = Naive(x, y[:, k : k + 1], np.exp(log_theta), "linear")
+        assert log_det_root + np.log(sigma2[k]) == pytest.approx(np.log(single.psi), abs=1e-10)
+        assert likelihood.log_psi_and_gradient(log_theta, ys[:, k : k + 1])[0] == pytest.approx(np.log(single.psi), abs=1e-10)
+    # extreme theta: accepted or refused exactly as the reference fit does, same value
+    for theta in (1e-9, 1e-6, 1e3):
+        reference = model._fit_at(np.full(6, theta), ys, np.arange(3))
+        found = likelihood.log_psi_and_gradient(np.full(6, np.log(theta)), ys)
+        assert (found is None) == (reference is None)
+        if reference is not None:
+            assert found[0] == pytest.approx(np.log(reference.psi), abs=1e-9)
+    # a constant input makes the linear trend rank deficient (rcond(G) = 0): refused
+    x_flat = x.copy()
+    x_flat[:, 2] = 5.0
+    xs_flat = (x_flat - x_flat.mean(0)) / np.where(x_flat.std(0, ddof=1) > 0, x_flat.std(0, ddof=1), 1.0)
+    refusing = ConcentratedLikelihood(xs_flat, regression_matrix(xs_flat, "linear"), model._nugget)
+    assert refusing.log_psi_and_gradient(log_theta, ys) is None
+    assert refusing.log_det_and_sigma2(log_theta, ys) is None
+
+
+def test_screening_one_cholesky_scores_every_output() -> None:
+    x, y = samples(m=40)
+    model = Kriging(shared_theta=False, n_screen=12).fit(x, y, theta=1.0)
+    ys = (y - y.mean(0)) / y.std(0, ddof=1)
+    lo, hi = np.log(model.theta_bounds)
+    before = model._likelihood.n_evaluations
+    unit, values = model._screen(ys, [np.array([k]) for k in range(3)], 6, lo, hi)
+    assert model._likelihood.n_evaluations - before == 12  # not 3 x 12
+    for c in (0, 5, 11):
+        theta = np.exp(lo + (hi - lo) * unit[c])
+        for k in range(3):
+            assert values[c, k] == pytest.approx(np.log(Kriging().fit(x, y[:, k], theta=theta).psi), abs=1e-9)
+
+
+def test_search_stops_when_it_joins_a_searched_basin() -> None:
+    x, y = noisy_samples(m=60)
+    model = Kriging().fit(x, y[:, 0], theta=1.0)
+    ys = ((y - y.mean(0)) / y.std(0, ddof=1))[:, :1]
+    bounds = [tuple(np.log(model.theta_bounds))] * 6
+    end_value, end_x, joined = model._local_search(np.full(6, np.log(0.1)), ys, bounds, 1e-7, 1e-6)
+    assert not joined
+    start = end_x + 0.8 * np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0]) / np.sqrt(6)
+    n0 = model._likelihood.n_evaluations
+    free_value, free_x, _ = model._local_search(start, ys, bounds, 1e-7, 1e-6)
+    n_free = model._likelihood.n_evaluations - n0
+    assert np.linalg.norm(free_x - end_x) < 0.05  # same basin
+    n0 = model._likelihood.n_evaluations
+    value, x_stop, joined = model._local_search(start, ys, bounds, 1e-7, 1e-6, basins=[(end_value, end_x)])
+    assert joined and model._likelihood.n_evaluations - n0 < n_free
+    assert np.linalg.norm(x_stop - end_x) < SEARCH_DEFAULT.join_radius and value >= end_value
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_default_search_is_no_worse_than_the_exhaustive_one_with_fewer_evaluations(shared: bool) -> None:
+    x, y = noisy_samples(m=80)
+    fast = Kriging(shared_theta=shared, n_starts=6, n_screen=40).fit(x, y)
+    exhaustive = Kriging(shared_theta=shared, n_starts=6, n_screen=40)
+    exhaustive.search = SEARCH_EXHAUSTIVE
+    exhaustive.fit(x, y)
+    assert np.all(np.atleast_1d(fast.psi) <= np.atleast_1d(exhaustive.psi) * (1 + 1e-9))
+    assert fast.n_evaluations < exhaustive.n_evaluations
