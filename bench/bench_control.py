@@ -48,9 +48,14 @@ SEED_Q_DEG = (0.0, -70.0, 100.0, 0.0, 60.0, 0.0)
 THETA_BOUNDS = (1e-3, 20.0)
 
 
+QUICK = False  # --quick: fewer timing repetitions, no n_starts=3 variant
+
+
 def per_call_us(fn: Callable[[], object], repeats: int = 5, number: int = 2000) -> float:
     """Best of `repeats` mean times of `number` calls, microseconds."""
     best = math.inf
+    if QUICK:
+        repeats, number = 2, max(1, number // 10)
     for _ in range(repeats):
         t0 = time.perf_counter()
         for _ in range(number):
@@ -87,7 +92,8 @@ def make_samples(n_total: int, seed: int = 0, noise_mm: float = 0.010) -> tuple[
 def bench_kriging(x: np.ndarray, y: np.ndarray, x_val: np.ndarray, y_val: np.ndarray, use_smt: bool) -> dict:
     m = x.shape[0]
     out: dict = {}
-    for label, settings in (("ours_per_output", {}), ("ours_per_output_fast", {"n_starts": 3, "n_screen": 40})):
+    variants = (("ours_per_output", {}), ("ours_per_output_fast", {"n_starts": 3, "n_screen": 40}))
+    for label, settings in variants[:1] if QUICK else variants:
         t0 = time.perf_counter()
         model = Kriging(shared_theta=False, theta_bounds=THETA_BOUNDS, **settings).fit(x, y)
         fit_s = time.perf_counter() - t0
@@ -160,12 +166,23 @@ def bench_kriging(x: np.ndarray, y: np.ndarray, x_val: np.ndarray, y_val: np.nda
     }
     out["comparison"] = {"max_abs_prediction_difference_at_equal_theta_mm": max(agreement)}
     for label in ("ours_per_output", "ours_per_output_fast"):
+        if label not in out:
+            continue
         psi = np.array(out[label]["psi"])
         out["comparison"][label] = {
             "psi_ours_over_smt": (psi / np.array(smt_psi)).tolist(),
             "psi_no_worse_on_every_output": bool(np.all(psi <= np.array(smt_psi) * (1 + 1e-9))),
             "fit_speedup_smt_over_ours": smt_time / out[label]["fit_s_all_outputs"],
         }
+    out["comparison"]["ours_shared"] = {
+        "fit_speedup_smt_over_ours": smt_time / out["ours_shared"]["fit_s"],
+        "note": "one theta for all outputs: psi not comparable output by output with SMT's per-output fits",
+    }
+    # issue 5's goal: each output its own theta (as SMT), psi no worse on every output, >= 50x faster
+    per_output = out["comparison"]["ours_per_output"]
+    out["comparison"]["goal_per_output_psi_no_worse_and_50x"] = bool(
+        per_output["psi_no_worse_on_every_output"] and per_output["fit_speedup_smt_over_ours"] >= 50.0
+    )
     return out
 
 
@@ -209,11 +226,14 @@ def bench_joint_loop() -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--no-smt", action="store_true", help="skip the SMT comparison")
+    parser.add_argument("--quick", action="store_true", help="fewer timing repetitions, no n_starts=3 variant")
     parser.add_argument("--output", type=Path, default=RESULTS, help=f"JSON result file (default {RESULTS})")
     parser.add_argument(
         "--default-blas-threads", action="store_true", help="leave OpenBLAS threading alone (default: one thread)"
     )
     args = parser.parse_args(argv)
+    global QUICK
+    QUICK = args.quick
 
     q, err, nominal = make_samples(300)
     x, y, x_val, y_val = q[:200], err[:200], q[200:], err[200:]
@@ -236,18 +256,21 @@ def main(argv: list[str] | None = None) -> int:
     kr = results["kriging"]
     print(f"control benchmark ({results['data']['n_train']} x 6 samples, 3 outputs)  -> {args.output}")
     print(f"  BLAS threads: OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
-    for label, name in (("ours_per_output", "Kriging fit, theta per output"), ("ours_per_output_fast", "  same, n_starts=3 n_screen=40")):
-        print(f"  {name:40s} {kr[label]['fit_s_all_outputs']:9.3f} s   psi {np.round(kr[label]['psi'], 6).tolist()}")
-    print(f"  {'Kriging fit, shared theta':40s} {kr['ours_shared']['fit_s']:9.3f} s   psi {kr['ours_shared']['psi']:.6f}")
-    if "comparison" in kr:
-        c = kr["comparison"]
-        print(f"  {'SMT KRG fit, 3 outputs':40s} {kr['smt']['fit_s_all_outputs']:9.3f} s   psi {np.round(kr['smt']['psi'], 6).tolist()}")
-        for label in ("ours_per_output", "ours_per_output_fast"):
-            cc = c[label]
-            print(
-                f"  {label + ': psi / SMT':40s} {np.round(cc['psi_ours_over_smt'], 6).tolist()} "
-                f"(no worse on every output: {cc['psi_no_worse_on_every_output']}), {cc['fit_speedup_smt_over_ours']:.1f}x faster"
-            )
+    c = kr.get("comparison")
+    smt_s = kr["smt"].get("fit_s_all_outputs")
+    print(f"  {'Kriging fit (200 x 6, 3 outputs)':40s} {'fit s':>9s} {'x SMT':>8s}   psi per output (psi / SMT)")
+    rows = [("ours_per_output", "ours, theta per output"), ("ours_per_output_fast", "ours, per output, n_starts=3 n_screen=40")]
+    for label, name in rows:
+        if label not in kr:
+            continue
+        speed = f"{c[label]['fit_speedup_smt_over_ours']:7.1f}x" if c else f"{'-':>8s}"
+        ratio = f" ({np.round(c[label]['psi_ours_over_smt'], 9).tolist()}, no worse: {c[label]['psi_no_worse_on_every_output']})" if c else ""
+        print(f"  {name:40s} {kr[label]['fit_s_all_outputs']:9.3f} {speed}   {np.round(kr[label]['psi'], 6).tolist()}{ratio}")
+    speed = f"{c['ours_shared']['fit_speedup_smt_over_ours']:7.1f}x" if c else f"{'-':>8s}"
+    print(f"  {'ours, one shared theta':40s} {kr['ours_shared']['fit_s']:9.3f} {speed}   psi {kr['ours_shared']['psi']:.6f} (sum over outputs, one theta)")
+    if c:
+        print(f"  {'SMT KRG, theta per output':40s} {smt_s:9.3f} {'1.0x':>8s}   {np.round(kr['smt']['psi'], 6).tolist()}")
+        print(f"  {'goal: per output, psi <= SMT, >= 50x':40s} {'met' if c['goal_per_output_psi_no_worse_and_50x'] else 'NOT met'}")
         print(f"  {'max |ours - SMT| at equal theta':40s} {c['max_abs_prediction_difference_at_equal_theta_mm']:9.2e} mm")
     else:
         print(f"  SMT comparison skipped: {kr['smt']['skipped']}")

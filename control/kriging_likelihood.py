@@ -50,13 +50,13 @@ class ConcentratedLikelihood:
         self._f = np.asfortranarray(f, dtype=float)
         self._r_flat = np.empty(m * m)
         self._r = self._r_flat.reshape((m, m), order="F")  # view: LAPACK factorises it in place
+        self._g_strict_lower = np.tril_indices(self.p, -1)
         self.n_evaluations = 0  # Cholesky factorisations done
 
     # ------------------------------------------------------------------ pieces
     def correlation_lower(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
         """R's strict lower triangle in pair order (pair_i, pair_j)."""
-        r_lower = theta @ self.dist2
-        np.negative(r_lower, out=r_lower)
+        r_lower = (-theta) @ self.dist2
         return np.exp(r_lower, out=r_lower)
 
     def _cholesky(self, r_lower: NDArray[np.float64]) -> NDArray[np.float64] | None:
@@ -84,7 +84,8 @@ class ConcentratedLikelihood:
         qr, _, _, info = lapack.dgeqrf(solved)
         if info != 0:
             return None
-        g = np.triu(qr[:p, :p])
+        g = qr[:p, :p].copy(order="F")
+        g[self._g_strict_lower] = 0.0  # below the diagonal: Householder vectors
         g_inv, info = lapack.dtrtri(g, lower=0)
         if info != 0:
             return None
