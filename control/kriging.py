@@ -150,7 +150,11 @@ class _GroupFit:
 
 
 class Kriging:
-    """DACE-equivalent universal Kriging with a Gaussian correlation (see module docstring)."""
+    """DACE-equivalent universal Kriging with a Gaussian correlation (see module docstring).
+
+    The optimiser's settings are the attribute `search` (SEARCH_DEFAULT; assign
+    SEARCH_EXHAUSTIVE before fit() for the previous optimiser). They are not saved: a
+    loaded model is refitted at its stored theta, without a search."""
 
     def __init__(
         self,

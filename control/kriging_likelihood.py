@@ -9,10 +9,15 @@ instead of going through scipy.linalg's checking wrappers:
   order, so scattering it into (and gathering R^-1 from) a Fortran m x m buffer walks
   contiguous runs of memory;
 - C = chol(R) (dpotrf, in place), [Ft | Yt] = C^-1 [F | Y] in one dtrtrs, G and Q^T Yt
-  from one dgeqrf of [Ft | Yt], rcond(G) in the 1-norm from G and its 7 x 7 inverse (as the reference fit does);
+  from one dgeqrf of [Ft | Yt]; rcond(G) exactly in the 1-norm from G and its p x p
+  inverse, as the reference fit computes it, so both refuse the same theta;
 - the gradient needs R^-1: the triangular inverse C^-1 is built by 2 x 2 block recursion
-  (dtrtri on the leaves, two dtrmm per level), which on one thread is about twice as fast
-  as OpenBLAS's dtrtri at m = 200, then R^-1 = C^-T C^-1 by dlauum (what dpotri does).
+  (dtrtri on the leaves, two dtrmm per level), about twice as fast on one thread as
+  OpenBLAS's dtrtri at m = 200, then R^-1 = C^-T C^-1 by dlauum (what dpotri does, in
+  0.27 ms instead of 0.47 ms), and gamma gamma^T / sum sigma2 is folded in by one dsyrk.
+Measured at m = 200, n = 6, one BLAS thread, loaded machine: about 0.7 ms per value and
+gradient (1.3 ms through scipy.linalg before), 0.3 ms per value of three outputs sharing
+one Cholesky (screening).
 
 The reference fit (Kriging._fit_at) stays on scipy.linalg; both agree to rounding.
 """
