@@ -116,22 +116,19 @@ class SearchSettings:
 
     explore_ftol, explore_gtol: L-BFGS-B tolerances of the search from every start;
     join_radius: stop a search whose iterate comes this close (Euclidean, log theta) to the
-    end of an earlier one with a value no worse (0: never stop early); n_polished: how many
-    of the best search ends, at least polish_separation apart, are polished with
-    polish_ftol, polish_gtol."""
+    end of an earlier one with a value no worse (0: never stop early); polish_ftol,
+    polish_gtol: tolerances of the final search from the best end."""
 
     explore_ftol: float
     explore_gtol: float
     join_radius: float
-    n_polished: int
-    polish_separation: float
     polish_ftol: float = 1e-13
     polish_gtol: float = 1e-8
 
 
 # The optimiser's default, and the one before it (no early stop). Kriging.search selects one.
-SEARCH_DEFAULT = SearchSettings(explore_ftol=1e-7, explore_gtol=1e-6, join_radius=0.5, n_polished=1, polish_separation=0.0)
-SEARCH_EXHAUSTIVE = SearchSettings(explore_ftol=1e-7, explore_gtol=1e-6, join_radius=0.0, n_polished=1, polish_separation=0.0)
+SEARCH_DEFAULT = SearchSettings(explore_ftol=1e-7, explore_gtol=1e-6, join_radius=0.5)
+SEARCH_EXHAUSTIVE = SearchSettings(explore_ftol=1e-7, explore_gtol=1e-6, join_radius=0.0)
 
 
 @dataclass
@@ -373,10 +370,10 @@ class Kriging:
         return chosen
 
     def _multistart(self, starts: list[NDArray[np.float64]], y_group: NDArray[np.float64], lo: float, hi: float) -> NDArray[np.float64]:
-        """Exploratory searches from every start, then the best distinct ends polished."""
+        """Exploratory searches from every start, then the best end polished."""
         search = self.search
         bounds = [(lo, hi)] * len(starts[0])
-        basins: list[tuple[float, NDArray[np.float64]]] = []  # ends of the searches that were not stopped early
+        basins: list[tuple[float, NDArray[np.float64]]] = []  # ends of the searches not stopped early
         best_value, best_x = math.inf, starts[0]
         for start in starts:
             value, x, joined = self._local_search(
@@ -386,16 +383,9 @@ class Kriging:
                 basins.append((value, x))
             if value < best_value:
                 best_value, best_x = value, x
-        polished: list[NDArray[np.float64]] = []
-        for _, x in sorted(basins, key=lambda basin: basin[0]):
-            if len(polished) == search.n_polished:
-                break
-            if all(np.linalg.norm(x - other) >= search.polish_separation for other in polished):
-                polished.append(x)
-        for x in polished:
-            value, x, _ = self._local_search(x, y_group, bounds, search.polish_ftol, search.polish_gtol)
-            if value < best_value:
-                best_value, best_x = value, x
+        value, x, _ = self._local_search(best_x, y_group, bounds, search.polish_ftol, search.polish_gtol)
+        if value < best_value:
+            best_value, best_x = value, x
         if not math.isfinite(best_value) or best_value >= math.log(_PENALTY):
             raise KrigingInputError("no theta within theta_bounds gives a positive definite correlation matrix")
         return np.exp(np.clip(best_x, lo, hi))
