@@ -14,7 +14,7 @@ Pass criterion: on every fit, psi_default <= psi_exhaustive * (1 + tolerance) wi
 tolerance = max(1e-6, resolution), where resolution is how much log psi itself moves
 under 1e-9 perturbations of log theta at the exhaustive optimum (rounding noise: on a
 noise-free, very smooth field R's condition number reaches 1e13 and psi is only known to a
-few 1e-6; elsewhere it is ~1e-13).
+few 1e-6; on the other data sets here it is below 2e-10).
 
 Data sets: the KR210 error field of bench.bench_control (several seeds, 0 / 10 / 50 /
 200 um tracker noise, 100 and 200 samples), an exactly linear field plus 1 um noise (the
