@@ -12,16 +12,31 @@ Computation (per group of outputs sharing one theta):
   diagonal 1 + (10 + m) eps;
 - C = chol(R), Ft = C^-1 F = Q G, beta = G^-1 Q^T C^-1 Y, rho = C^-1 Y - Ft beta,
   sigma2_k = |rho_k|^2 / m, gamma = C^-T rho;
-- psi(theta) = |R|^(1/m) * sum_k sigma2_k, minimised over log theta within the bounds by
-  L-BFGS-B with the analytic gradient of log psi, from theta0 plus the (n_starts - 1) best
-  of n_screen Latin hypercube candidates (screened on psi alone, one Cholesky each) that
-  are at least min_start_separation apart in the unit cube of log theta; the best result
-  is polished with tight tolerances. Deterministic given seed. psi is multimodal on noisy
-  data: fewer starts (e.g. n_starts=3, n_screen=40) are 3x faster and enough on smooth
-  error fields, not always on noisy ones.
-- BLAS threads: a 200 x 200 Cholesky is ~20x slower when OpenBLAS threads compete on a
-  small shared machine; fit() limits BLAS to one thread while it runs if threadpoolctl is
-  installed (otherwise set OPENBLAS_NUM_THREADS=1 in the process environment).
+- psi(theta) = |R|^(1/m) * sum_k sigma2_k, minimised over log theta within the bounds
+  (the optimiser below). Deterministic given seed.
+
+Optimiser (psi is multimodal on noisy data: optima with some theta at a bound are common):
+1. screening: n_screen Latin hypercube candidates in log theta, psi alone (one Cholesky
+   each; it does not depend on Y, so with a theta per output one factorisation screens
+   every output);
+2. starts: theta0 plus the (n_starts - 1) best candidates that are at least
+   min_start_separation apart in the unit cube of log theta;
+3. L-BFGS-B from every start, analytic gradient of log psi (control/kriging_likelihood.py,
+   which calls LAPACK directly), exploratory tolerances ftol 1e-7, gtol 1e-6. A search is
+   stopped as soon as an iterate comes within 0.5 (Euclidean, log theta) of the end of an
+   earlier search with a lower or equal psi: it is descending into a basin already searched;
+4. polish: the best end is polished (ftol 1e-13, gtol 1e-8).
+The settings live in Kriging.search (SearchSettings). SEARCH_EXHAUSTIVE is the previous
+optimiser: the same without the early stop (10-15 % more evaluations for the same optima
+on bench/bench_kriging_robustness.py's data sets). Looser exploratory tolerances are not
+safe: searches stopped on a flat stretch miss basins that the tight ones reach (psi 1 %
+worse on tests/test_control_kriging.py's noisy field).
+Fewer starts (e.g. n_starts=3, n_screen=40) are faster again and enough on smooth error
+fields, not always on noisy ones.
+
+BLAS threads: a 200 x 200 Cholesky is ~20x slower when OpenBLAS threads compete on a
+small shared machine; fit() limits BLAS to one thread while it runs if threadpoolctl is
+installed (otherwise set OPENBLAS_NUM_THREADS=1 in the process environment).
 
 shared_theta=True fits one theta for all outputs (DACE); False fits one theta per output.
 Attributes after fit: theta ((n,) shared or (q, n)), psi (float shared or (q,)),
@@ -49,6 +64,8 @@ import scipy.linalg
 import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 from scipy.stats import qmc
+
+from control.kriging_likelihood import ConcentratedLikelihood
 
 FORMAT_NAME = "hilgw-kriging"
 FORMAT_VERSION = 1
@@ -93,6 +110,27 @@ def n_regression_terms(regression: str, n_inputs: int) -> int:
     return {"constant": 1, "linear": 1 + n_inputs, "quadratic": 1 + n_inputs + n_inputs * (n_inputs + 1) // 2}[regression]
 
 
+@dataclass(frozen=True)
+class SearchSettings:
+    """How the local searches of the theta optimiser run (module docstring, "Optimiser").
+
+    explore_ftol, explore_gtol: L-BFGS-B tolerances of the search from every start;
+    join_radius: stop a search whose iterate comes this close (Euclidean, log theta) to the
+    end of an earlier one with a value no worse (0: never stop early); polish_ftol,
+    polish_gtol: tolerances of the final search from the best end."""
+
+    explore_ftol: float
+    explore_gtol: float
+    join_radius: float
+    polish_ftol: float = 1e-13
+    polish_gtol: float = 1e-8
+
+
+# The optimiser's default, and the one before it (no early stop). Kriging.search selects one.
+SEARCH_DEFAULT = SearchSettings(explore_ftol=1e-7, explore_gtol=1e-6, join_radius=0.5)
+SEARCH_EXHAUSTIVE = SearchSettings(explore_ftol=1e-7, explore_gtol=1e-6, join_radius=0.0)
+
+
 @dataclass
 class _GroupFit:
     """Fit of the outputs `outputs` at one theta (standardised space)."""
@@ -109,7 +147,11 @@ class _GroupFit:
 
 
 class Kriging:
-    """DACE-equivalent universal Kriging with a Gaussian correlation (see module docstring)."""
+    """DACE-equivalent universal Kriging with a Gaussian correlation (see module docstring).
+
+    The optimiser's settings are the attribute `search` (SEARCH_DEFAULT; assign
+    SEARCH_EXHAUSTIVE before fit() for the previous optimiser). They are not saved: a
+    loaded model is refitted at its stored theta, without a search."""
 
     def __init__(
         self,
@@ -143,6 +185,7 @@ class Kriging:
         self.min_start_separation = float(min_start_separation)
         self.seed = int(seed)
         self.max_iterations = int(max_iterations)
+        self.search: SearchSettings = SEARCH_DEFAULT
         self._groups: list[_GroupFit] = []
         self.n_evaluations = 0
 
@@ -165,22 +208,17 @@ class Kriging:
         ys = (y - self._y_mean) / self._y_std
         self._xs = xs
         self._f = regression_matrix(xs, self.regression)
-        # R is symmetric with a constant diagonal: work on the strict lower triangle only.
-        rows, cols = np.tril_indices(m, -1)
-        self._lower_flat = rows * m + cols  # (i, j), i > j, in a C-ordered m x m array
-        self._lower_flat_f = cols * m + rows  # the same elements in a Fortran-ordered one
-        diff = xs[rows] - xs[cols]
-        self._dist2_lower = np.ascontiguousarray((diff * diff).T)  # n x m(m-1)/2
         self._nugget = (10.0 + m) * _EPS
+        self._likelihood = ConcentratedLikelihood(xs, self._f, self._nugget)
         self.n_evaluations = 0
 
         groups = [np.arange(q)] if self.shared_theta else [np.array([k]) for k in range(q)]
-        thetas = self._fixed_thetas(theta, len(groups), n) if theta is not None else None
+        thetas = self._fixed_thetas(theta, len(groups), n) if theta is not None else self._optimise(ys, groups, n)
+        self.n_evaluations = self._likelihood.n_evaluations
         self._groups = []
         for g_index, outputs in enumerate(groups):
-            y_group = ys[:, outputs]
-            th = thetas[g_index] if thetas is not None else self._optimise(y_group, n)
-            fit = self._fit_at(th, y_group, outputs)
+            th = thetas[g_index]
+            fit = self._fit_at(th, ys[:, outputs], outputs)
             if fit is None:
                 raise KrigingInputError(
                     f"correlation matrix is not positive definite (or the trend is rank deficient) at theta={th.tolist()}: "
@@ -234,32 +272,27 @@ class Kriging:
             raise KrigingInputError(f"theta must be finite and > 0, got {th.tolist()}")
         return th
 
-    def _correlation_lower(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Strict lower triangle of R (row-major order of np.tril_indices)."""
-        return np.exp(-(theta @ self._dist2_lower))
-
-    def _correlation(self, theta: NDArray[np.float64], lower: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    def _correlation(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
         """R with its lower triangle and diagonal filled (what a lower Cholesky reads),
         Fortran-ordered so LAPACK works on it without a copy."""
         m = self._xs.shape[0]
-        buffer = np.zeros((m, m))
-        buffer.ravel()[self._lower_flat_f] = self._correlation_lower(theta) if lower is None else lower
-        buffer.ravel()[:: m + 1] = 1.0 + self._nugget
-        return buffer.T
+        buffer = np.zeros((m, m), order="F")
+        flat = buffer.reshape(-1, order="F")  # a view (Fortran order)
+        flat[self._likelihood.pair_j * m + self._likelihood.pair_i] = self._likelihood.correlation_lower(theta)
+        flat[:: m + 1] = 1.0 + self._nugget
+        return buffer
 
     def _fit_at(
         self,
         theta: NDArray[np.float64],
         y_group: NDArray[np.float64],
         outputs: NDArray[np.intp],
-        r: NDArray[np.float64] | None = None,
     ) -> _GroupFit | None:
         """DACE fit at one theta; None if R is not positive definite or rcond(G) is too small.
-        r (optional, from _correlation) is overwritten."""
+        The reference computation (scipy.linalg throughout); the search uses the faster
+        ConcentratedLikelihood, which agrees with it to rounding."""
         m = y_group.shape[0]
-        if r is None:
-            r = self._correlation(theta)
-        # r is a scratch matrix (Fortran order): factorised in place.
+        r = self._correlation(theta)  # scratch (Fortran order): factorised in place
         chol, info = scipy.linalg.lapack.dpotrf(r, lower=1, clean=1, overwrite_a=1)
         if info != 0:
             return None
@@ -281,65 +314,76 @@ class Kriging:
         if y_group is None:
             y_group = (self._y_raw - self._y_mean) / self._y_std
         with _single_thread_blas():
-            return self._log_psi_and_gradient(np.asarray(log_theta, dtype=float), y_group)
+            return self._objective(np.asarray(log_theta, dtype=float), np.asarray(y_group, dtype=float))
 
-    def _log_psi_and_gradient(self, log_theta: NDArray[np.float64], y_group: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
-        theta = np.exp(log_theta)
-        self.n_evaluations += 1
-        m = y_group.shape[0]
-        r_lower = self._correlation_lower(theta)
-        fit = self._fit_at(theta, y_group, np.arange(y_group.shape[1]), self._correlation(theta, r_lower))
-        if fit is None:
+    def _objective(self, log_theta: NDArray[np.float64], y_group: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
+        """log psi and gradient for L-BFGS-B: a huge flat value where the fit is refused."""
+        out = self._likelihood.log_psi_and_gradient(log_theta, y_group)
+        if out is None:
             return _PENALTY, np.zeros_like(log_theta)
-        sum_sigma2 = float(np.sum(fit.sigma2))
-        if not sum_sigma2 > 0:
-            return _PENALTY, np.zeros_like(log_theta)
-        # d log|R|/m = (1/m) tr(R^-1 dR);  d sum sigma2 = -(1/m) sum_k gamma_k^T dR gamma_k
-        # with dR/dtheta_j = -D_j o R  (envelope theorem: beta is optimal). Both are sums
-        # over symmetric matrices with D_jj = 0: twice the strict lower triangle.
-        r_inv, info = scipy.linalg.lapack.dpotri(fit.chol, lower=1)
-        if info != 0:
-            return _PENALTY, np.zeros_like(log_theta)
-        gg = fit.gamma @ fit.gamma.T
-        r_inv_lower = r_inv.ravel(order="F")[self._lower_flat_f] if r_inv.flags.f_contiguous else r_inv.ravel()[self._lower_flat]
-        weights = r_lower * (gg.ravel()[self._lower_flat] / sum_sigma2 - r_inv_lower)
-        grad_theta = (self._dist2_lower @ weights) * (2.0 / m)
-        return math.log(fit.psi), grad_theta * theta
+        return out
 
-    def _log_psi(self, log_theta: NDArray[np.float64], y_group: NDArray[np.float64]) -> float:
-        """log psi without the gradient (screening)."""
-        self.n_evaluations += 1
-        fit = self._fit_at(np.exp(log_theta), y_group, np.arange(y_group.shape[1]))
-        if fit is None or not fit.psi > 0:
-            return math.inf
-        return math.log(fit.psi)
-
-    def _optimise(self, y_group: NDArray[np.float64], n: int) -> NDArray[np.float64]:
+    def _optimise(self, ys: NDArray[np.float64], groups: list[NDArray[np.intp]], n: int) -> NDArray[np.float64]:
+        """Maximum-likelihood theta per group of outputs: groups x n."""
         lo, hi = math.log(self.theta_bounds[0]), math.log(self.theta_bounds[1])
         theta0 = np.broadcast_to(self.theta0, (n,)) if self.theta0.ndim == 0 else self.theta0
         if theta0.shape != (n,):
             raise KrigingInputError(f"theta0 must be a scalar or have {n} values, got shape {self.theta0.shape}")
-        starts = [np.clip(np.log(theta0), lo, hi)]
-        if self.n_starts > 1:
-            # psi is multimodal (optima with some theta at a bound are common on noisy data):
-            # screen a Latin hypercube in log theta on psi alone (one Cholesky each) and start
-            # from the best candidates that are at least min_start_separation apart (unit cube).
-            unit = qmc.LatinHypercube(d=n, seed=self.seed).random(max(self.n_screen, self.n_starts - 1))
-            values = np.array([self._log_psi(lo + (hi - lo) * u, y_group) for u in unit])
-            chosen: list[int] = []
-            for i in np.argsort(values, kind="stable"):
-                if all(np.linalg.norm(unit[i] - unit[j]) >= self.min_start_separation for j in chosen):
-                    chosen.append(int(i))
-                if len(chosen) == self.n_starts - 1:
-                    break
-            starts.extend(lo + (hi - lo) * unit[i] for i in chosen)
-        bounds = [(lo, hi)] * n
+        first_start = np.clip(np.log(theta0), lo, hi)
+        screened = self._screen(ys, groups, n, lo, hi) if self.n_starts > 1 else None
+        thetas = []
+        for g_index, outputs in enumerate(groups):
+            starts = [first_start]
+            if screened is not None:
+                unit, values = screened
+                starts.extend(lo + (hi - lo) * unit[i] for i in self._spread_best(unit, values[:, g_index]))
+            thetas.append(self._multistart(starts, ys[:, outputs], lo, hi))
+        return np.array(thetas)
+
+    def _screen(
+        self, ys: NDArray[np.float64], groups: list[NDArray[np.intp]], n: int, lo: float, hi: float
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """log psi of every group at n_screen Latin hypercube points in log theta (unit cube
+        coordinates, candidates x groups; inf where refused). The Cholesky does not depend
+        on the outputs, so one factorisation serves all groups."""
+        unit = qmc.LatinHypercube(d=n, seed=self.seed).random(max(self.n_screen, self.n_starts - 1))
+        values = np.full((len(unit), len(groups)), math.inf)
+        for c, u in enumerate(unit):
+            screened = self._likelihood.log_det_and_sigma2(lo + (hi - lo) * u, ys)
+            if screened is None:
+                continue
+            log_det_root, sigma2 = screened
+            for g_index, outputs in enumerate(groups):
+                total = float(np.sum(sigma2[outputs]))
+                if total > 0:
+                    values[c, g_index] = log_det_root + math.log(total)
+        return unit, values
+
+    def _spread_best(self, unit: NDArray[np.float64], values: NDArray[np.float64]) -> list[int]:
+        """The (n_starts - 1) best candidates at least min_start_separation apart."""
+        chosen: list[int] = []
+        for i in np.argsort(values, kind="stable"):
+            if all(np.linalg.norm(unit[i] - unit[j]) >= self.min_start_separation for j in chosen):
+                chosen.append(int(i))
+            if len(chosen) == self.n_starts - 1:
+                break
+        return chosen
+
+    def _multistart(self, starts: list[NDArray[np.float64]], y_group: NDArray[np.float64], lo: float, hi: float) -> NDArray[np.float64]:
+        """Exploratory searches from every start, then the best end polished."""
+        search = self.search
+        bounds = [(lo, hi)] * len(starts[0])
+        basins: list[tuple[float, NDArray[np.float64]]] = []  # ends of the searches not stopped early
         best_value, best_x = math.inf, starts[0]
-        for start in starts:  # exploratory searches, loose tolerance
-            value, x = self._local_search(start, y_group, bounds, ftol=1e-7, gtol=1e-6)
+        for start in starts:
+            value, x, joined = self._local_search(
+                start, y_group, bounds, search.explore_ftol, search.explore_gtol, basins if search.join_radius > 0 else None
+            )
+            if not joined:
+                basins.append((value, x))
             if value < best_value:
                 best_value, best_x = value, x
-        value, x = self._local_search(best_x, y_group, bounds, ftol=1e-13, gtol=1e-8)  # polish
+        value, x, _ = self._local_search(best_x, y_group, bounds, search.polish_ftol, search.polish_gtol)
         if value < best_value:
             best_value, best_x = value, x
         if not math.isfinite(best_value) or best_value >= math.log(_PENALTY):
@@ -347,18 +391,38 @@ class Kriging:
         return np.exp(np.clip(best_x, lo, hi))
 
     def _local_search(
-        self, start: NDArray[np.float64], y_group: NDArray[np.float64], bounds: list[tuple[float, float]], ftol: float, gtol: float
-    ) -> tuple[float, NDArray[np.float64]]:
+        self,
+        start: NDArray[np.float64],
+        y_group: NDArray[np.float64],
+        bounds: list[tuple[float, float]],
+        ftol: float,
+        gtol: float,
+        basins: list[tuple[float, NDArray[np.float64]]] | None = None,
+    ) -> tuple[float, NDArray[np.float64], bool]:
+        """L-BFGS-B from start: (log psi, log theta, joined). Given basins, the search stops
+        (joined = True) as soon as an iterate is within search.join_radius of a basin end
+        that is no worse than the iterate: it is descending into a basin already searched."""
+        joined = False
+        radius = self.search.join_radius
+
+        def stop_if_joined(intermediate_result: scipy.optimize.OptimizeResult) -> None:
+            nonlocal joined
+            for value, x in basins or ():
+                if intermediate_result.fun >= value and np.linalg.norm(intermediate_result.x - x) < radius:
+                    joined = True
+                    raise StopIteration
+
         result = scipy.optimize.minimize(
-            self._log_psi_and_gradient,
+            self._objective,
             start,
             args=(y_group,),
             jac=True,
             method="L-BFGS-B",
             bounds=bounds,
+            callback=stop_if_joined if basins else None,
             options={"maxiter": self.max_iterations, "ftol": ftol, "gtol": gtol},
         )
-        return float(result.fun), np.asarray(result.x, dtype=float)
+        return float(result.fun), np.asarray(result.x, dtype=float), joined
 
     # ------------------------------------------------------------------ prediction
     def _precompute_predictor(self) -> None:
