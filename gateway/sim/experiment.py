@@ -60,6 +60,7 @@ from gateway.trace_read import read_trace
 #: USB-serial adapter per readhead); "mixed" spreads them over every path the product reads.
 PATH_SETS = {
     "e201": {j: "e201-pty" for j in range(1, 7)},
+    "e201-tcp": {j: "e201-tcp" for j in range(1, 7)},  # E201 behind a serial device server
     "mixed": {1: "e201-pty", 2: "cia406", 3: "modbus", 4: "biss-can", 5: "e201-tcp", 6: "e201-tcp"},
 }
 ALL_JOINTS = (1, 2, 3, 4, 5, 6)
@@ -89,6 +90,8 @@ class ExperimentOptions:
     kriging_starts: int | None = None
     baselines: bool = True
     approach: bool = True  # also the conditions with approach-direction inputs
+    poll_hz: float = 2000.0  # the gateway's E201 poll rate
+    sensor_sync_reads: int = 2  # lockstep: fresh device reads awaited per cycle (0: none)
 
 
 @dataclass
@@ -249,7 +252,8 @@ class Experiment:
         return SessionSpec(name=name, out_dir=str(self.out_dir / "sessions" / name), budget_path=self.budget_path,
                            seed=o.seed, points_deg=tuple(tuple(p) for p in points), point_names=tuple(names),
                            run_kinds=tuple(kinds), tool_xyz_mm=self.settings.smr_mm, cycle_ms=o.cycle_ms,
-                           realtime=o.realtime, **kwargs)
+                           realtime=o.realtime, e201_poll_hz=o.poll_hz, sensor_sync_reads=o.sensor_sync_reads,
+                           **kwargs)
 
     def _jobs(self) -> dict[str, _Job]:
         jobs: dict[str, _Job] = {}
@@ -641,10 +645,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="joints with gratings for feedback_kriging (default 1,2,3, as the paper)")
     parser.add_argument("--no-six", action="store_true", help="skip the run with gratings on all six joints")
     parser.add_argument("--paths", choices=sorted(PATH_SETS), default="e201",
-                        help="device path of the gratings: e201 (E201 over a pty each, default) or mixed "
-                             "(E201 pty, CiA 406, Modbus TCP, BiSS over CAN, E201 TCP)")
+                        help="device path of the gratings: e201 (E201 over a pty each, default), e201-tcp "
+                             "(E201 over TCP, a serial device server) or mixed (A1 E201 pty, A2 CiA 406, A3 "
+                             "Modbus TCP, A4 BiSS over CAN, A5-A6 E201 TCP)")
     parser.add_argument("--realtime", action="store_true",
                         help="wall-clock RSI cycles (default: lockstep, each cycle as soon as the gateway answered)")
+    parser.add_argument("--poll-hz", type=float, default=2000.0, help="the gateway's E201 poll rate (default 2000)")
+    parser.add_argument("--sensor-sync-reads", type=int, choices=(0, 1, 2), default=2,
+                        help="lockstep: fresh reads of every readhead awaited after each cycle (default 2: the "
+                             "gateway sees the cycle's state; 1: up to a cycle old, faster; 0: no wait, virtual "
+                             "time outruns the devices)")
     parser.add_argument("--jobs", type=_positive, default=2, help="sessions run at the same time (default 2)")
     parser.add_argument("--kriging-starts", type=_positive, help="Kriging optimiser starts (default: [kriging] n_starts)")
     parser.add_argument("--no-baselines", action="store_true", help="skip the LM calibration baselines")
@@ -664,7 +674,8 @@ def run(args: argparse.Namespace) -> int:
         budget=args.budget, seed=args.seed, samples=args.samples, validation=args.validation,
         registration=args.registration, cycle_ms=args.cycle_ms, gratings=args.gratings, six=not args.no_six,
         paths=args.paths, realtime=args.realtime, jobs=args.jobs, calib_steps=args.calib_steps, out=args.out,
-        kriging_starts=args.kriging_starts, baselines=not args.no_baselines, approach=not args.no_approach)
+        kriging_starts=args.kriging_starts, baselines=not args.no_baselines, approach=not args.no_approach,
+        poll_hz=args.poll_hz, sensor_sync_reads=args.sensor_sync_reads)
     try:
         document = Experiment(options).run()
     except (ExperimentError, ValueError) as exc:
