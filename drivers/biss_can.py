@@ -6,6 +6,20 @@ Flags: CRC mismatch -> CRC_ERROR; wrong length or adapter frame error -> CRC_ERR
 (`malformed`); adapter readhead-timeout bit, or no frame for `silence_ms` -> TIMEOUT; nE ->
 ERROR; nW -> WARNING. Missing sequence numbers count as `seq_gaps`; a repeated sequence
 number (an adapter resending a stale frame) is not a new sample, so its age keeps growing.
+
+Sample time. The adapter acquires on its own clock, one frame per `frame_period_ms`, and
+numbers the acquisitions (byte 6). With `frame_period_ms` set, frame n of the stream was
+acquired at t0 + n P, so arrival - n P is t0 plus that frame's transport delay; its smallest
+value seen is the time base. A frame's time is base + n P: a frame that spent longer than
+the least-delayed one on its way (a buffering USB-CAN adapter, the CAN hub on a starved
+machine, a backlog in this process) is that much older, which stamping on reception (all
+python-can does on slcan) hides. The constant part of the delay (that of the quickest frame)
+stays invisible: a stream nobody asks for carries no request to measure it from. The base
+may rise by `BASE_DRIFT` (500 ppm) of the elapsed time, so a slow adapter clock does not
+make the stream look ever older. Until `TIMEBASE_FRAMES` frames in a row have confirmed the
+base (after start, a silence, or a base that dropped by more than a quarter period, as when
+a buffered burst is drained) samples are flagged STALE. `frame_period_ms = 0`: stamped on
+reception.
 """
 
 from __future__ import annotations
@@ -20,10 +34,16 @@ from drivers.base import EncoderDriver
 from drivers.biss import CrcSpec, decode, frame_bits
 from drivers.biss_can_protocol import BissCanFrameError, missed_frames, unpack_frame
 from drivers.can_bus import BUS_ERRORS, bitrate_check, check_interface_bitrate, open_bus, shutdown_quietly
-from drivers.options import ConfigError, Option, in_range, positive
+from drivers.options import ConfigError, Option, in_range, non_negative, positive
 from drivers.sample import SampleFlags
 
 BusFactory = Callable[[], can.BusABC]
+
+
+#: How fast the time base may rise, as a fraction of elapsed time (adapter clock tolerance).
+BASE_DRIFT = 5e-4
+#: Frames in a row that must agree with the time base before samples are used.
+TIMEBASE_FRAMES = 10
 
 
 def _fits_payload(bits: int) -> str | None:
@@ -46,6 +66,8 @@ class BissCanDriver(EncoderDriver):
         "crc_poly": Option(int, 0x43, "BiSS CRC polynomial including the top term"),
         "crc_inverted": Option(bool, True, "the CRC is sent inverted (RESOLUTE)"),
         "reconnect_max_s": Option(float, 2.0, "longest back-off between bus re-opens", check=positive),
+        "frame_period_ms": Option(float, 0.0, "the adapter's acquisition period: age frames by their sequence "
+                                  "number (0 = stamp on reception)", check=non_negative),
     }
 
     def __init__(
@@ -62,6 +84,7 @@ class BissCanDriver(EncoderDriver):
         crc_inverted: bool = True,
         reconnect_min_s: float = 0.05,
         reconnect_max_s: float = 2.0,
+        frame_period_ms: float = 0.0,
         bus_factory: BusFactory | None = None,
         **kwargs: Any,
     ) -> None:
@@ -87,6 +110,8 @@ class BissCanDriver(EncoderDriver):
         self._silent = False
         self.duplicates = 0  # frames that repeated the previous sequence number
         self.link_up = False
+        self.frame_period_ns = int(frame_period_ms * 1e6)
+        self._timebase = SequenceTimebase(self.frame_period_ns) if self.frame_period_ns else None
 
     # --- lifecycle ------------------------------------------------------------------------
     def _configure(self) -> None:
@@ -135,14 +160,18 @@ class BissCanDriver(EncoderDriver):
             self.link_up = True
             self._last_frame_ns = time.monotonic_ns()
             self._last_seq = None
+            if self._timebase is not None:
+                self._timebase.reset()
             try:
                 while not self._stopping.is_set():
                     message = bus.recv(wait_s)
                     now = time.monotonic_ns()
                     if message is not None and self._ours(message):
-                        self._on_frame(bytes(message.data), now)
+                        self._on_frame(bytes(message.data), _received_ns(message.timestamp, now))
                     elif now - self._last_frame_ns > self.silence_ns and not self._silent:
                         self._silent = True
+                        if self._timebase is not None:
+                            self._timebase.reset()  # frames after a silence may be a buffered burst
                         self._failure(SampleFlags.TIMEOUT, f"no frame on {self.can_id:#x} for "
                                                            f"{self.silence_ns / 1e6:.0f} ms")
             except BUS_ERRORS as exc:
@@ -179,6 +208,9 @@ class BissCanDriver(EncoderDriver):
                 return
             counters.seq_gaps += missed_frames(self._last_seq, frame.seq)
         self._last_seq = frame.seq
+        confirmed = True
+        if self._timebase is not None:
+            now_ns, confirmed = self._timebase.frame(frame.seq, now_ns)
         if frame.readhead_timeout:
             self._failure(SampleFlags.TIMEOUT, "adapter: readhead did not answer")
             return
@@ -200,4 +232,62 @@ class BissCanDriver(EncoderDriver):
         if reading.warning:
             counters.warning_bits += 1
             flags |= SampleFlags.WARNING
+        if not confirmed:
+            flags |= SampleFlags.STALE
+            self.last_problem = "sequence time base not confirmed yet: the frame's age is unknown"
         self._publish(reading.position, flags, now_ns)
+
+
+class SequenceTimebase:
+    """Acquisition times of a numbered stream with a fixed period, from arrival times (ns).
+
+    `frame(seq, arrival_ns)` returns (time of that acquisition, whether the base is
+    confirmed). The sequence counter wraps at 256; the whole-period count between two frames
+    is the one of the right residue closest to the arrival gap.
+    """
+
+    def __init__(self, period_ns: int) -> None:
+        self.period_ns = period_ns
+        self.restarts = -1  # times the base had to be found again (start excluded)
+        self.reset()
+
+    def reset(self) -> None:
+        self.restarts += 1
+        self.frames_confirmed = 0
+        self._index = 0
+        self._last_seq: int | None = None
+        self._last_arrival_ns = 0
+        self._base_ns = 0.0
+        self._base_at_ns = 0
+
+    def frame(self, seq: int, arrival_ns: int) -> tuple[int, bool]:
+        period = self.period_ns
+        if self._last_seq is None:
+            self._index = 0
+            self._base_ns, self._base_at_ns = float(arrival_ns), arrival_ns
+            self.frames_confirmed = 0
+        else:
+            residue = (seq - self._last_seq) % 256
+            periods = (arrival_ns - self._last_arrival_ns) / period
+            wraps = max(0, round((periods - residue) / 256))
+            self._index += residue + 256 * wraps
+            offset = arrival_ns - self._index * period
+            drifted = self._base_ns + BASE_DRIFT * (arrival_ns - self._base_at_ns)
+            if offset < drifted - period / 4:
+                self.frames_confirmed = 0  # less delayed than the base said: it was too late
+                self.restarts += 1
+            if offset < drifted:
+                drifted = offset
+            self._base_ns, self._base_at_ns = drifted, arrival_ns
+        self._last_seq, self._last_arrival_ns = seq, arrival_ns
+        self.frames_confirmed += 1
+        acquired_ns = min(arrival_ns, int(self._base_ns + self._index * period))
+        return acquired_ns, self.frames_confirmed > TIMEBASE_FRAMES
+
+
+def _received_ns(bus_timestamp_s: float | None, now_ns: int) -> int:
+    """python-can's receive stamp (wall clock) on the monotonic clock; a future stamp is now."""
+    if not bus_timestamp_s:
+        return now_ns
+    behind_ns = int((time.time() - bus_timestamp_s) * 1e9)
+    return now_ns - behind_ns if behind_ns > 0 else now_ns

@@ -10,10 +10,26 @@ Flags: an alarm bit or an active EMCY (until the device sends EMCY 0000h) -> ERR
 warning bit -> WARNING; no heartbeat within the consumer time -> TIMEOUT once, then STALE on
 every sample until it returns; a sample older than `stale_after_ms` -> STALE (base class).
 Missed PDOs (SYNCs without an answer, or cyclic gaps) count as `seq_gaps`.
+
+Sample time. When this driver produces the SYNC (tpdo_mode "sync"), a TPDO carries the
+position the device latched when the SYNC reached it, so its time is the SYNC's send time,
+not the moment the frame was read: a delay anywhere between the device and this process (a
+buffering USB-CAN adapter, the CAN hub on a starved machine, a backlog in the receive thread)
+then shows as age. The device answers each SYNC with at most one TPDO, in order, so the n-th
+TPDO answers the n-th SYNC or a later one: matching TPDOs to SYNCs first-in first-out gives
+every sample a time no later than its true one. A lost TPDO would leave its SYNC unanswered in
+the queue and age every later sample by one period; when the oldest unanswered SYNC is older
+than `resync_after_ms` the driver holds its SYNCs and reads 1000h by SDO: the device answers
+in bus order, so once that answer is in, every TPDO for an earlier SYNC has arrived or never
+will, and the unanswered ones are lost (`seq_gaps`). A TPDO with no SYNC left to answer (a
+second SYNC producer, a device that sends more than it was asked) is flagged STALE. In cyclic
+mode, or with another SYNC producer, the time is the bus timestamp: honest on socketcan
+(kernel receive time), blind to delays before python-can on slcan.
 """
 
 from __future__ import annotations
 
+import collections
 import math
 import struct
 import threading
@@ -74,6 +90,8 @@ class Cia406Driver(EncoderDriver):
         "check_resolution": Option(bool, True, "require 6005h:01 (or 6501h) to equal resolution_nm"),
         "sdo_timeout_ms": Option(float, 300.0, "time to wait for each SDO answer", check=positive),
         "reconnect_max_s": Option(float, 2.0, "longest back-off between set-up attempts", check=positive),
+        "resync_after_ms": Option(float, 0.0, "re-align TPDOs with SYNCs (SDO barrier) when a SYNC is unanswered "
+                                  "this long; 0 = max(4 SYNC periods, stale_after_ms / 2)", check=non_negative),
     }
 
     def __init__(
@@ -95,6 +113,7 @@ class Cia406Driver(EncoderDriver):
         sdo_timeout_ms: float = 300.0,
         reconnect_min_s: float = 0.05,
         reconnect_max_s: float = 2.0,
+        resync_after_ms: float = 0.0,
         bus_factory: BusFactory | None = None,
         **kwargs: Any,
     ) -> None:
@@ -122,11 +141,17 @@ class Cia406Driver(EncoderDriver):
         self.reconnect_max_s = reconnect_max_s
         self._bus_factory = bus_factory
         self._payload_len = sum(bits for _, _, bits in self.mapping) // 8
+        # SYNC-relative sample times: only when this driver produces the SYNC its TPDOs answer.
+        self.sync_aged = self.tpdo_mode == "sync" and self.sync_period_ns > 0
+        self.resync_after_ns = int(resync_after_ms * 1e6) or max(SYNCS_IN_FLIGHT * self.sync_period_ns,
+                                                                  self.stale_after_ns // 2)
         # Diagnostics beyond the shared counters.
         self.emcy_received = 0
         self.last_emcy_code: int | None = None
         self.heartbeat_losses = 0
         self.syncs_sent = 0
+        self.resyncs = 0  # SDO barriers that re-aligned TPDOs with SYNCs
+        self.unmatched_pdos = 0  # TPDOs with no unanswered SYNC left: flagged STALE
         self.device_step_nm: int | None = None
         self.link_up = False
         # Run-time state.
@@ -143,6 +168,7 @@ class Cia406Driver(EncoderDriver):
         self._pdos_seen = 0
         self._gaps_counted = 0
         self._last_pdo_ns = 0
+        self._unanswered_sync_ns: collections.deque[int] = collections.deque()  # send times, oldest first
 
     # --- lifecycle ----------------------------------------------------------------------
     def _configure(self) -> None:
@@ -230,6 +256,7 @@ class Cia406Driver(EncoderDriver):
             self._last_heartbeat_ns = now
             self._syncs_seen = self._pdos_seen = self._gaps_counted = 0
             self._last_pdo_ns = 0
+            self._unanswered_sync_ns.clear()  # a new bus: nothing from before can still arrive
         node.nmt.state = "OPERATIONAL"
 
     def _check_device(self, node: canopen.RemoteNode) -> None:
@@ -256,10 +283,14 @@ class Cia406Driver(EncoderDriver):
         tick_ns = self.sync_period_ns or 5_000_000
         next_ns = time.monotonic_ns()
         while not self._stopping.is_set():
+            if self.sync_aged and self._oldest_unanswered_age_ns() > self.resync_after_ns:
+                self._resync(node)
             if self.sync_period_ns:
+                if self.sync_aged:
+                    self._sync_sent(time.monotonic_ns())  # before it is sent: its answer may come at once
                 network.send_message(profile.SYNC_COB_ID, b"")
                 self.syncs_sent += 1
-                if self.tpdo_mode == "sync":
+                if self.tpdo_mode == "sync" and not self.sync_aged:
                     self._count_sync()
             now = time.monotonic_ns()
             if network.notifier is not None and network.notifier.exception is not None:
@@ -273,6 +304,33 @@ class Cia406Driver(EncoderDriver):
                 self._stopping.wait(delay_ns / 1e9)
             elif delay_ns < -10 * tick_ns:
                 next_ns = time.monotonic_ns()  # fell far behind: do not burst SYNCs to catch up
+
+    def _sync_sent(self, sent_ns: int) -> None:
+        with self._lock:
+            self._unanswered_sync_ns.append(sent_ns)
+
+    def _oldest_unanswered_age_ns(self) -> int:
+        with self._lock:
+            queue = self._unanswered_sync_ns
+            return time.monotonic_ns() - queue[0] if queue else 0
+
+    def _resync(self, node: canopen.RemoteNode) -> None:
+        """SDO barrier: no SYNC goes out while 1000h is read; once the device has answered, every
+        TPDO for an earlier SYNC has arrived (the device answers in bus order, and canopen
+        dispatches received frames in order), so SYNCs still unanswered were lost.
+
+        An SDO timeout raises: a late answer could be taken for a later barrier's, so the link
+        is set up again on a new bus instead.
+        """
+        try:
+            node.sdo.upload(profile.DEVICE_TYPE, 0)
+        except SdoError as exc:
+            raise OSError(f"node {self.node_id} did not answer the SYNC re-alignment (1000h): {exc}") from exc
+        with self._lock:
+            lost = len(self._unanswered_sync_ns)
+            self._unanswered_sync_ns.clear()
+            self.counters.seq_gaps += lost
+            self.resyncs += 1
 
     def _watch_heartbeat(self, now_ns: int) -> None:
         if not self.heartbeat_ms:
@@ -313,6 +371,13 @@ class Cia406Driver(EncoderDriver):
         received_ns = _received_ns(getattr(pdo_map, "timestamp", None), now)
         data = bytes(pdo_map.data)
         with self._lock:
+            unmatched = False
+            if self.sync_aged:
+                if self._unanswered_sync_ns:
+                    received_ns = min(received_ns, self._unanswered_sync_ns.popleft())
+                else:
+                    unmatched = True
+                    self.unmatched_pdos += 1
             counters = self.counters
             if len(data) != self._payload_len:
                 counters.malformed += 1
@@ -321,7 +386,7 @@ class Cia406Driver(EncoderDriver):
                 return
             counters.frames += 1
             self._pdos_seen += 1
-            if self.tpdo_mode == "sync" and self._gaps_counted and \
+            if self.tpdo_mode == "sync" and not self.sync_aged and self._gaps_counted and \
                     self._pdos_seen + self._gaps_counted > self._syncs_seen:
                 self._gaps_counted -= 1  # the PDO was late, not lost
                 self.counters.seq_gaps -= 1
@@ -344,6 +409,9 @@ class Cia406Driver(EncoderDriver):
                 counters.warning_bits += 1
             if not self._heartbeat_ok:
                 flags |= SampleFlags.STALE
+            if unmatched:
+                flags |= SampleFlags.STALE
+                self.last_problem = "TPDO without an unanswered SYNC: its age is unknown"
             self._publish(position & self.position_mask, flags, received_ns)
 
     def _count_cyclic_gap(self, now_ns: int) -> None:
@@ -355,7 +423,7 @@ class Cia406Driver(EncoderDriver):
 
     def _on_sync_seen(self, can_id: int, data: bytes, timestamp: float) -> None:
         """A SYNC from another producer (our own SYNCs are not received back)."""
-        if self.tpdo_mode == "sync":
+        if self.tpdo_mode == "sync" and not self.sync_aged:
             self._count_sync()
 
     def _count_sync(self) -> None:

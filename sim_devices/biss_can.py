@@ -4,6 +4,8 @@ Frames follow `drivers.biss_can_protocol` (canonical word little-endian, sequenc
 status byte) on a python-can bus of any interface. Faults (`BissCanFaults`, change at any
 time): corrupted CRCs, dropped frames (sequence gaps), adapter readhead-timeout and
 frame-error bits, short frames, silence, and a frozen adapter that resends its last frame.
+Acquisitions keep to an absolute schedule and the sequence counter numbers its slots, so
+frame n is acquired at (or, in a starved process, after) start + n periods.
 """
 
 from __future__ import annotations
@@ -145,7 +147,13 @@ class BissCanEmulator:
             if delay_ns > 0:
                 self._stop.wait(delay_ns / 1e9)
             elif delay_ns < -10 * self.period_ns:
-                next_ns = time.monotonic_ns()
+                # Far behind (this process was starved): skip the missed acquisition slots
+                # instead of bursting, and count them, as an adapter acquiring on a hardware
+                # timer would. The counter keeps numbering slots of the adapter's clock.
+                missed = -delay_ns // self.period_ns
+                next_ns += missed * self.period_ns
+                self._seq = (self._seq + missed) & 0xFF
+                self.frames_dropped += missed
 
 
 # --- CLI ------------------------------------------------------------------------------------

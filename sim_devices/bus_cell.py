@@ -77,6 +77,7 @@ class BusCell:
                                             rate_hz=self.biss_can_rate_hz).start()
             self.encoders.append({"type": "biss-can", "joint": self.joints["biss-can"], "name": "BiSS over CAN",
                                   "interface": "slcan", "channel": self.hub.address, "can_id": 0x1A0,
+                                  "frame_period_ms": 1000.0 / self.biss_can_rate_hz,
                                   "position_bits": readhead.params.position_bits,
                                   "resolution_nm": readhead.params.resolution_nm, **scale})
         if "modbus" in self.joints:

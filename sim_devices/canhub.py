@@ -16,6 +16,8 @@ channel, the empty line and a repeated open all answer OK.
 from __future__ import annotations
 
 import argparse
+import heapq
+import itertools
 import selectors
 import socket
 import struct
@@ -169,6 +171,12 @@ class CanHub:
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, *, bridge_channel: str | None = None,
                  ack_transmit: bool = True) -> None:
+        #: Fault injection: hold every forwarded frame this long before it goes to the other
+        #: clients (a buffering adapter, a starved host). Order is kept. Change at any time.
+        self.forward_delay_s = 0.0
+        self._delayed: list[tuple[int, int, _Client, bytes]] = []  # (due ns, tie-break, client, line)
+        self._delay_order = itertools.count()
+        self._last_due_ns = 0
         self._bind = (host, port)
         self.bridge_channel = bridge_channel
         self.ack_transmit = ack_transmit
@@ -268,7 +276,11 @@ class CanHub:
                 self._kick.clear()
                 for client in list(self._clients.values()):
                     self._drop(client)
-            for key, events in self._selector.select(timeout=0.5):
+            self._release_delayed()
+            timeout_s = 0.5
+            if self._delayed:
+                timeout_s = min(timeout_s, max(0.0, (self._delayed[0][0] - time.monotonic_ns()) / 1e9))
+            for key, events in self._selector.select(timeout=timeout_s):
                 if key.data == "listener":
                     self._accept()
                 elif key.data == "wake":
@@ -284,6 +296,14 @@ class CanHub:
                         self._read_client(client)
                     if events & selectors.EVENT_WRITE and client.sock in self._clients:
                         self._flush(client)
+
+    def _release_delayed(self) -> None:
+        now = time.monotonic_ns()
+        delayed = self._delayed
+        while delayed and delayed[0][0] <= now:
+            _, _, client, line = heapq.heappop(delayed)
+            if client.sock in self._clients and self._queue(client, line):
+                self._flush(client)
 
     def _accept(self) -> None:
         assert self._listener is not None
@@ -348,7 +368,11 @@ class CanHub:
                 line = stamped
             else:
                 line = plain
-            if self._queue(client, line):
+            if self.forward_delay_s > 0 or self._delayed:  # while frames wait, later ones queue behind
+                due_ns = max(time.monotonic_ns() + int(self.forward_delay_s * 1e9), self._last_due_ns)
+                self._last_due_ns = due_ns
+                heapq.heappush(self._delayed, (due_ns, next(self._delay_order), client, line))
+            elif self._queue(client, line):
                 self._flush(client)
         if source is not None and self._bridge is not None:
             try:

@@ -147,7 +147,7 @@ class EmulatedCell:
             can_id = 0x1A0 + joint
             device = BissCanEmulator(readhead, can_id=can_id, interface="slcan", channel=channel).start()
             entry.update(type="biss-can", interface="slcan", channel=channel, can_id=can_id,
-                         position_bits=p.position_bits)
+                         frame_period_ms=device.period_ns / 1e6, position_bits=p.position_bits)
         else:
             device = ModbusEmulator(readhead, tcp=("127.0.0.1", 0)).start()
             entry.update(type="modbus", url=device.url, position_bits=p.position_bits, poll_ms=2.0)

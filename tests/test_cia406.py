@@ -89,6 +89,17 @@ def _scripted_driver(script, **options) -> tuple[Cia406Driver, ScriptedBus]:
     return driver, bus
 
 
+def _syncs_sent(bus: ScriptedBus) -> int:
+    return sum(1 for sent in bus.sent if sent == (0x080, b""))
+
+
+def _answer_next_sync(bus: ScriptedBus, can_id: int, hex_data: str) -> None:
+    """Inject a TPDO once the driver has sent another SYNC: the answer the device would give."""
+    syncs = _syncs_sent(bus)
+    wait_for(lambda: _syncs_sent(bus) > syncs, what="the next SYNC")
+    bus.inject(can_id, hex_data)
+
+
 def test_sync_mode_setup_and_pdo_are_byte_exact() -> None:
     script = SETUP_SYNC + [("tx", 0x080, ""), ("rx", 0x185, "0403020100000010")]
     driver, bus = _scripted_driver(script, sync_period_ms=50.0, heartbeat_ms=100)
@@ -104,17 +115,17 @@ def test_sync_mode_setup_and_pdo_are_byte_exact() -> None:
 
         bus.inject(0x085, "00ff810100000000")  # EMCY FF00h: position error
         wait_for(lambda: driver.emcy_received == 1, what="EMCY")
-        bus.inject(0x185, "0503020100000000")
+        _answer_next_sync(bus, 0x185, "0503020100000000")
         wait_for(lambda: driver.counters.frames == 2, what="2nd TPDO")
         assert driver.latest().flags == SampleFlags.ERROR and driver.last_emcy_code == 0xFF00
         bus.inject(0x085, "0000000000000000")  # EMCY 0000h: error reset
-        bus.inject(0x185, "0603020101000000")  # alarm bit 0 in 6503h
+        _answer_next_sync(bus, 0x185, "0603020101000000")  # alarm bit 0 in 6503h
         wait_for(lambda: driver.counters.frames == 3, what="3rd TPDO")
         assert driver.latest().flags == SampleFlags.ERROR and driver.counters.error_bits == 2
-        bus.inject(0x185, "07030201000000")  # 7 bytes: not our mapping
+        _answer_next_sync(bus, 0x185, "07030201000000")  # 7 bytes: not our mapping
         wait_for(lambda: driver.counters.malformed == 1, what="short TPDO")
         assert driver.latest().flags == SampleFlags.CRC_ERROR and driver.latest().raw_counts == 0x01020306
-        bus.inject(0x185, "0803020100000000")
+        _answer_next_sync(bus, 0x185, "0803020100000000")
         wait_for(lambda: driver.counters.frames == 4, what="4th TPDO")
         assert driver.latest().flags == SampleFlags.NONE and driver.latest().raw_counts == 0x01020308
 
