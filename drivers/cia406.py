@@ -18,11 +18,13 @@ buffering USB-CAN adapter, the CAN hub on a starved machine, a backlog in the re
 then shows as age. The device answers each SYNC with at most one TPDO, in order, so the n-th
 TPDO answers the n-th SYNC or a later one: matching TPDOs to SYNCs first-in first-out gives
 every sample a time no later than its true one. A lost TPDO would leave its SYNC unanswered in
-the queue and age every later sample by one period; when the oldest unanswered SYNC is older
-than `resync_after_ms` the driver holds its SYNCs and reads 1000h by SDO: the device answers
-in bus order, so once that answer is in, every TPDO for an earlier SYNC has arrived or never
-will, and the unanswered ones are lost (`seq_gaps`). A TPDO with no SYNC left to answer (a
-second SYNC producer, a device that sends more than it was asked) is flagged STALE. In cyclic
+the queue and age every later sample by one period (a slow path looks the same: only a
+barrier tells them apart). So when RESYNC_AFTER_STALE TPDOs in a row came out older than the
+stale limit, or no SYNC was answered for `resync_after_ms`, the driver holds its SYNCs and
+reads a mandatory object (1000h, 1001h in turn) by SDO: the device answers in bus order, so
+once that answer is in, every TPDO for an earlier SYNC has arrived or never will, and the
+unanswered ones are lost (`seq_gaps`). A TPDO with no SYNC left to answer (a second SYNC
+producer, a device that sends more than it was asked) is flagged STALE. In cyclic
 mode, or with another SYNC producer, the time is the bus timestamp: honest on socketcan
 (kernel receive time), blind to delays before python-can on slcan.
 """
@@ -58,6 +60,14 @@ BusFactory = Callable[[], can.BusABC]
 #: SYNCs that may be unanswered before a missing PDO counts as lost.
 SYNCS_IN_FLIGHT = 4
 
+#: TPDOs in a row older than the stale limit on arrival that call for a SYNC re-alignment.
+RESYNC_AFTER_STALE = 3
+#: Objects every CANopen device has (CiA 301), read in turn as re-alignment barriers: a late
+#: answer to one barrier then fails the next one's index check instead of passing for it.
+BARRIER_OBJECTS = ((0x1000, 0), (0x1001, 0))
+#: Failed barriers in a row (no SDO answer) before the link is set up again.
+BARRIER_FAILURES_TO_RECONNECT = 5
+
 
 #: Receive-thread wake-up period: bounds how long stopping the driver waits for it.
 NOTIFIER_CYCLE_S = 0.05
@@ -90,8 +100,8 @@ class Cia406Driver(EncoderDriver):
         "check_resolution": Option(bool, True, "require 6005h:01 (or 6501h) to equal resolution_nm"),
         "sdo_timeout_ms": Option(float, 300.0, "time to wait for each SDO answer", check=positive),
         "reconnect_max_s": Option(float, 2.0, "longest back-off between set-up attempts", check=positive),
-        "resync_after_ms": Option(float, 0.0, "re-align TPDOs with SYNCs (SDO barrier) when a SYNC is unanswered "
-                                  "this long; 0 = max(4 SYNC periods, stale_after_ms / 2)", check=non_negative),
+        "resync_after_ms": Option(float, 0.0, "re-align TPDOs with SYNCs (SDO barrier) when no SYNC was answered "
+                                  "this long; 0 = max(4 SYNC periods, 5 x stale_after_ms)", check=non_negative),
     }
 
     def __init__(
@@ -144,13 +154,14 @@ class Cia406Driver(EncoderDriver):
         # SYNC-relative sample times: only when this driver produces the SYNC its TPDOs answer.
         self.sync_aged = self.tpdo_mode == "sync" and self.sync_period_ns > 0
         self.resync_after_ns = int(resync_after_ms * 1e6) or max(SYNCS_IN_FLIGHT * self.sync_period_ns,
-                                                                  self.stale_after_ns // 2)
+                                                                  5 * self.stale_after_ns)
         # Diagnostics beyond the shared counters.
         self.emcy_received = 0
         self.last_emcy_code: int | None = None
         self.heartbeat_losses = 0
         self.syncs_sent = 0
         self.resyncs = 0  # SDO barriers that re-aligned TPDOs with SYNCs
+        self.resync_failures = 0  # barriers the device did not answer in time
         self.unmatched_pdos = 0  # TPDOs with no unanswered SYNC left: flagged STALE
         self.device_step_nm: int | None = None
         self.link_up = False
@@ -169,6 +180,10 @@ class Cia406Driver(EncoderDriver):
         self._gaps_counted = 0
         self._last_pdo_ns = 0
         self._unanswered_sync_ns: collections.deque[int] = collections.deque()  # send times, oldest first
+        self._stale_on_arrival = 0  # TPDOs in a row whose SYNC was older than the stale limit
+        self._barrier_turn = 0
+        self._barrier_failures = 0
+        self._next_barrier_ns = 0
 
     # --- lifecycle ----------------------------------------------------------------------
     def _configure(self) -> None:
@@ -257,6 +272,7 @@ class Cia406Driver(EncoderDriver):
             self._syncs_seen = self._pdos_seen = self._gaps_counted = 0
             self._last_pdo_ns = 0
             self._unanswered_sync_ns.clear()  # a new bus: nothing from before can still arrive
+            self._stale_on_arrival = self._barrier_failures = 0
         node.nmt.state = "OPERATIONAL"
 
     def _check_device(self, node: canopen.RemoteNode) -> None:
@@ -283,7 +299,7 @@ class Cia406Driver(EncoderDriver):
         tick_ns = self.sync_period_ns or 5_000_000
         next_ns = time.monotonic_ns()
         while not self._stopping.is_set():
-            if self.sync_aged and self._oldest_unanswered_age_ns() > self.resync_after_ns:
+            if self.sync_aged and self._resync_due():
                 self._resync(node)
             if self.sync_period_ns:
                 if self.sync_aged:
@@ -309,26 +325,45 @@ class Cia406Driver(EncoderDriver):
         with self._lock:
             self._unanswered_sync_ns.append(sent_ns)
 
+    def _resync_due(self) -> bool:
+        if time.monotonic_ns() < self._next_barrier_ns:
+            return False
+        with self._lock:
+            if self._stale_on_arrival >= RESYNC_AFTER_STALE:
+                return True
+        return self._oldest_unanswered_age_ns() > self.resync_after_ns
+
     def _oldest_unanswered_age_ns(self) -> int:
         with self._lock:
             queue = self._unanswered_sync_ns
             return time.monotonic_ns() - queue[0] if queue else 0
 
     def _resync(self, node: canopen.RemoteNode) -> None:
-        """SDO barrier: no SYNC goes out while 1000h is read; once the device has answered, every
-        TPDO for an earlier SYNC has arrived (the device answers in bus order, and canopen
-        dispatches received frames in order), so SYNCs still unanswered were lost.
+        """SDO barrier: no SYNC goes out while a mandatory object is read; once the device has
+        answered, every TPDO for an earlier SYNC has arrived (the device answers in bus order,
+        and canopen dispatches received frames in order), so SYNCs still unanswered were lost.
 
-        An SDO timeout raises: a late answer could be taken for a later barrier's, so the link
-        is set up again on a new bus instead.
+        Without an answer nothing is cleared (the matching stays on the safe side), the next
+        barrier waits at least a second and reads the other object, so a late answer to this
+        one fails its index check; after BARRIER_FAILURES_TO_RECONNECT in a row the link is
+        set up again.
         """
+        index, subindex = BARRIER_OBJECTS[self._barrier_turn % len(BARRIER_OBJECTS)]
+        self._barrier_turn += 1
         try:
-            node.sdo.upload(profile.DEVICE_TYPE, 0)
+            node.sdo.upload(index, subindex)
         except SdoError as exc:
-            raise OSError(f"node {self.node_id} did not answer the SYNC re-alignment (1000h): {exc}") from exc
+            self.resync_failures += 1
+            self._barrier_failures += 1
+            self._next_barrier_ns = time.monotonic_ns() + max(1_000_000_000, int(3e9 * self.sdo_timeout_s))
+            self.last_problem = f"node {self.node_id} did not answer the SYNC re-alignment ({index:04X}h): {exc}"
+            if self._barrier_failures >= BARRIER_FAILURES_TO_RECONNECT:
+                raise OSError(self.last_problem) from exc
+            return
         with self._lock:
             lost = len(self._unanswered_sync_ns)
             self._unanswered_sync_ns.clear()
+            self._stale_on_arrival = self._barrier_failures = 0
             self.counters.seq_gaps += lost
             self.resyncs += 1
 
@@ -374,7 +409,10 @@ class Cia406Driver(EncoderDriver):
             unmatched = False
             if self.sync_aged:
                 if self._unanswered_sync_ns:
-                    received_ns = min(received_ns, self._unanswered_sync_ns.popleft())
+                    sync_ns = self._unanswered_sync_ns.popleft()
+                    stale = received_ns - sync_ns > self.stale_after_ns
+                    self._stale_on_arrival = self._stale_on_arrival + 1 if stale else 0
+                    received_ns = min(received_ns, sync_ns)
                 else:
                     unmatched = True
                     self.unmatched_pdos += 1

@@ -14,7 +14,7 @@ from canopen.sdo.exceptions import SdoCommunicationError
 
 from drivers import cia406_profile as profile
 from drivers.biss_can import TIMEBASE_FRAMES, SequenceTimebase
-from drivers.cia406 import Cia406Driver
+from drivers.cia406 import BARRIER_FAILURES_TO_RECONNECT, Cia406Driver
 from drivers.registry import open_encoder
 from drivers.sample import SampleFlags
 from sim_devices.biss_can import BissCanEmulator
@@ -95,28 +95,41 @@ def test_resync_counts_unanswered_syncs_as_lost_and_starts_matching_afresh() -> 
     for k in range(3):
         driver._sync_sent(now - (30 - 4 * k) * MS)
     _tpdo(network, 1)  # answers the first; the other two answers were lost
-    assert driver._oldest_unanswered_age_ns() >= 26 * MS > driver.resync_after_ns
+    assert not driver._resync_due()
+    for k in range(2):  # two more come out stale on arrival: the third in a row calls for a barrier
+        driver._sync_sent(now - (18 - 4 * k) * MS)
+        _tpdo(network, 10 + k)
+    assert driver._resync_due()
     node = _Node()
     driver._resync(node)  # type: ignore[arg-type]
     assert node.sdo.uploads == [(profile.DEVICE_TYPE, 0)]
     assert driver.counters.seq_gaps == 2 and driver.resyncs == 1 and driver._oldest_unanswered_age_ns() == 0
+    assert not driver._resync_due()
     fresh = time.monotonic_ns()
     driver._sync_sent(fresh)
     _tpdo(network, 2)
     assert driver.latest().time_ns == fresh and driver.latest().ok
 
 
-def test_a_resync_without_an_answer_drops_the_link() -> None:
+def test_an_unanswered_resync_clears_nothing_and_the_next_reads_another_object() -> None:
     driver, _ = _sync_driver()
-    driver._sync_sent(time.monotonic_ns() - 40 * MS)
+    driver._sync_sent(time.monotonic_ns() - 200 * MS)  # no answer for longer than resync_after
+    assert driver._resync_due()
+    node = _Node(fail=True)
+    driver._resync(node)  # type: ignore[arg-type]
+    assert driver.counters.seq_gaps == 0 and driver.resync_failures == 1  # nothing is known to be lost
+    assert driver._oldest_unanswered_age_ns() >= 200 * MS and not driver._resync_due()  # backs off
+    driver._next_barrier_ns = 0
+    for _ in range(BARRIER_FAILURES_TO_RECONNECT - 2):
+        driver._resync(node)  # type: ignore[arg-type]
     with pytest.raises(OSError, match="re-alignment"):
-        driver._resync(_Node(fail=True))  # type: ignore[arg-type]
-    assert driver.counters.seq_gaps == 0  # nothing is known to be lost
+        driver._resync(node)  # type: ignore[arg-type]
+    assert node.sdo.uploads[:2] == [(0x1000, 0), (0x1001, 0)]
 
 
 def test_resync_threshold_defaults() -> None:
-    assert Cia406Driver(node_id=1, resolution_nm=1.0, sync_period_ms=4.0).resync_after_ns == 16 * MS
-    assert Cia406Driver(node_id=1, resolution_nm=1.0, sync_period_ms=1.0).resync_after_ns == 10 * MS
+    assert Cia406Driver(node_id=1, resolution_nm=1.0, sync_period_ms=4.0).resync_after_ns == 100 * MS
+    assert Cia406Driver(node_id=1, resolution_nm=1.0, sync_period_ms=50.0).resync_after_ns == 200 * MS
     cyclic = Cia406Driver(node_id=1, resolution_nm=1.0, tpdo_mode="cyclic")
     assert not cyclic.sync_aged
 
