@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 from drivers.registry import open_encoder
-from gateway.procutil import die_with_parent
+from gateway.procutil import die_with_parent, without_main_import
 from gateway.sample_board import CounterBoard, SampleBoard
 from gateway.stop_flag import StopFlag
 
@@ -83,7 +83,8 @@ def start_host(name: str, board: SampleBoard, counters: CounterBoard, encoders: 
     process = context.Process(target=host_main, name=f"hilgw-drivers-{name}",
                               args=(board.name, counters.name, [dict(e) for e in encoders], stop, ready),
                               daemon=True)
-    process.start()
+    with without_main_import():  # a restart must not wait for the parent's main module to import
+        process.start()
     deadline = time.monotonic() + ready_timeout_s
     while not ready.is_set():
         time.sleep(0.02)

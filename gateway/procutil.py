@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import multiprocessing
 import os
 import signal
+import sys
+import types
+from typing import Iterator
 
 _PR_SET_PDEATHSIG = 1
 
@@ -28,3 +32,23 @@ def die_with_parent(signum: int = signal.SIGTERM) -> None:
         return
     if os.getppid() != parent:  # the parent died before the request took effect
         os.kill(os.getpid(), signum)
+
+
+@contextlib.contextmanager
+def without_main_import() -> Iterator[None]:
+    """Start spawned children inside this block without re-importing the parent's `__main__`.
+
+    A "spawn" child first imports the parent's main module (as `__mp_main__`) before it runs
+    its target. The gateway's targets live in small importable modules and need nothing from
+    it, but a heavy main (a bench or test runner importing numpy, scipy and the control stack)
+    made every driver-host restart cost seconds, during which the gateway held. Only the
+    preparation data of `Process.start()` reads `sys.modules["__main__"]`, so a bare stand-in
+    for the duration of the start makes the child skip that import.
+    """
+    main = sys.modules.get("__main__")
+    sys.modules["__main__"] = types.ModuleType("__main__")
+    try:
+        yield
+    finally:
+        if main is not None:
+            sys.modules["__main__"] = main

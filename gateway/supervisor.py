@@ -113,7 +113,9 @@ class Gateway:
                 self.log(f"driver host {host.name} died (code {host.process.exitcode}); restarting it")
                 self.host_restarts += 1
                 assert self.board is not None and self.counters is not None
+                started = time.monotonic()
                 self.hosts[index] = start_host(host.name, self.board, self.counters, host.encoders)
+                self.log(f"driver host {host.name} restarted in {time.monotonic() - started:.2f} s")
         for name in restart_dead(self.helpers):
             self.log(f"{name} died; restarted it")
         if self.writer is not None and not self.writer.is_alive() and self.ring is not None:
