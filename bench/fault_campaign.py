@@ -95,10 +95,15 @@ class Truth:
         self.times.append(time.monotonic_ns())
         self.angles.append(np.asarray(plant.actual_deg, float) + offsets)
 
-    def deviation_deg(self, joint: int, sample_ns: int, angle_deg: float) -> float:
-        """Distance of `angle_deg` from the range the true angle took in the stale window."""
+    def deviation_deg(self, joint: int, sample_ns: int, angle_deg: float, used_ns: int = 0) -> float:
+        """Distance of `angle_deg` from the range the true angle took in the stale window.
+
+        The window ends at `used_ns` (the cycle that used the sample) when that is later than
+        the sample time + 1 ms: a driver may date a sample earlier than it was taken (CiA 406
+        dates a TPDO by its SYNC; the device latched it when the SYNC arrived), never later.
+        """
         lo = bisect.bisect_left(self.times, sample_ns - STALE_NS) - 1
-        hi = bisect.bisect_right(self.times, sample_ns + 1_000_000)
+        hi = bisect.bisect_right(self.times, max(sample_ns + 1_000_000, used_ns))
         window = [a[joint - 1] for a in self.angles[max(lo, 0):max(hi, 1)]]
         low, high = min(window), max(window)
         if low <= angle_deg <= high:
@@ -227,6 +232,12 @@ def _hub_restart(run: CellRun) -> None:
     run.cell._hub = new_hub
 
 
+def _hub_delay(delay_s: float) -> Callable[[Any], None]:
+    def action(run):
+        run.cell._hub.forward_delay_s = delay_s  # a buffering adapter / starved hub: every frame late
+    return action
+
+
 def _trace_disk_full(run: CellRun) -> None:
     """RLIMIT_FSIZE on the writer process: its writes fail with EFBIG as on a full disk."""
     pid = run.gateway.writer.pid
@@ -314,6 +325,8 @@ def faults() -> list[Fault]:
         Fault("BiSS-CAN J4: adapter frozen (resends)", "encoder", _set(faults_of(bisscan), "frozen", True),
               _set(faults_of(bisscan), "frozen", False)),
         Fault("CAN hub restart", "encoder", _hub_restart, hold_cycles=0),
+        Fault("CAN hub holds frames 30 ms", "encoder", _hub_delay(0.03), _hub_delay(0.0),
+              note="J2 and J4 samples must come out older than the stale limit, not fresh"),
         Fault("trace disk full (RLIMIT_FSIZE)", "trace", _trace_disk_full, _trace_disk_ok, hold_cycles=400),
         Fault("SIGKILL driver host (E201)", "process", _kill("driver_host:e201"), hold_cycles=0),
         Fault("SIGKILL driver host (CAN)", "process", _kill("driver_host:slcan"), hold_cycles=0),
@@ -358,6 +371,13 @@ def _healthy(run: CellRun) -> bool:
     return (status is not None and status.state == GatewayState.ARMED and not status.hold_reason & _UNHEALTHY)
 
 
+def _replaced(run: CellRun) -> bool:
+    """A killed process counts as recovered only once its successor runs (its old samples may
+    still be fresh for a moment after the kill)."""
+    killed = run.row_extra.get("killed_pid")
+    return killed is None or killed not in run.pids().values()
+
+
 def run_fault(fault: Fault, rng: random.Random, lockstep: bool) -> dict[str, Any]:
     program = LoopingProgram(POINTS_DEG, HOME_DEG, settle_timeout_s=3.0, min_dwell_s=0.1)
     run = CellRun(cycle_ms=4, lockstep=lockstep, paths=PATHS, program=program, timeout_count=ROBOT_TIMEOUT,
@@ -398,7 +418,9 @@ def run_fault(fault: Fault, rng: random.Random, lockstep: bool) -> dict[str, Any
                 run.gateway.command(Command.RESET)  # as an operator would, again if it latches again
                 reset_sent = True
                 next_reset = time.monotonic() + 1.0
-            if _healthy(run) and not run.controller.stats.stopped:
+            elif status is not None and status.state == GatewayState.PASSIVE and reset_sent:
+                run.gateway.command(Command.ARM)  # a reset disarms: the operator arms again
+            if _healthy(run) and not run.controller.stats.stopped and _replaced(run):
                 recovered_ns = time.monotonic_ns()
                 break
             time.sleep(0.005)
@@ -458,7 +480,7 @@ def analyse_trace(trace_dir: Path, truth: Truth, fault_ns: int) -> dict[str, Any
             elif age > STALE_NS or age < -STALE_NS:
                 reasons.append(f"j{j} age {age / 1e6:.1f} ms")
             else:
-                deviation = truth.deviation_deg(j, int(recv[k]) - age, angle)
+                deviation = truth.deviation_deg(j, int(recv[k]) - age, angle, int(recv[k]))
                 worst_deviation = max(worst_deviation, deviation)
                 if deviation > BAD_DEVIATION_DEG:
                     reasons.append(f"j{j} {deviation:.4f} deg off the truth")
@@ -491,7 +513,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         c = r["controller"]
         recovery = "n/a" if r["recovery_s"] is None else f"{r['recovery_s']:.2f}"
         if r["reset_needed"]:
-            recovery += " (after RESET)"
+            recovery += " (after RESET + ARM)"
         t = r["trace"]
         trace = "intact" if t["intact"] and not t["missing"] else (
             f"{t['missing']} missing ({t['dropped']} dropped, {t['lost_to_write_errors']} write errors, counted)"

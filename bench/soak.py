@@ -64,6 +64,8 @@ def soak(minutes: float, sample_s: float, timeout_count: int, auto_reset: bool =
             if auto_reset and samples[-1]["state"] == GatewayState.FAULT:
                 run.gateway.command(Command.RESET)  # as an operator would, so compensation goes on
                 resets += 1
+            elif auto_reset and resets and samples[-1]["state"] == GatewayState.PASSIVE:
+                run.gateway.command(Command.ARM)  # a reset disarms: the operator arms again
             samples[-1]["resets"] = resets
             print(f"soak t={samples[-1]['t_s']:.0f}s late={samples[-1]['late']} "
                   f"rss={samples[-1]['rss_kib']} trace={samples[-1]['trace_bytes']}", flush=True)
