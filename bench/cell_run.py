@@ -95,6 +95,9 @@ class CellRun:
     # CiA 406 SYNC period: one SYNC per RSI cycle (the cell file's default of 1 ms makes this
     # 2-core machine's Python CAN host fall behind and deliver old PDOs as fresh ones).
     can_sync_ms: float | None = 4.0
+    # BiSS-over-CAN adapter rate: one frame per RSI cycle, for the same reason (every frame is
+    # parsed in Python by every CAN client, the emulated CiA 406 device included).
+    biss_can_rate_hz: float = 250.0
 
     def __post_init__(self) -> None:
         self._tmp = tempfile.TemporaryDirectory(prefix="hilgw-run-")
@@ -111,7 +114,8 @@ class CellRun:
             self.program = LoopingProgram(POINTS_DEG, HOME_DEG)
         self.spec = CellSpec(gateway_port=robot_target_port, cycle_ms=self.cycle_ms, lockstep=self.lockstep,
                              program=self.program, paths=dict(self.paths), output_offset_deg=OFFSETS_DEG,
-                             timeout_count=self.timeout_count, noise_counts=self.noise_counts)
+                             timeout_count=self.timeout_count, noise_counts=self.noise_counts,
+                             biss_can_rate_hz=self.biss_can_rate_hz)
         self.cell = EmulatedCell(self.spec)
         self.gateway: Gateway | None = None
         self.messages: list[str] = []

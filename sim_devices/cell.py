@@ -57,6 +57,10 @@ class CellSpec:
     # (joint, default params) -> the readhead's params, e.g. KR210Twin.readhead_params (the
     # gateway's encoder entries keep the nominal radius: calibration finds the true scale).
     readhead_params: Callable[[int, ReadheadParams], ReadheadParams] | None = None
+    # Acquisitions per second of an emulated BiSS-over-CAN adapter. Every CAN client here parses
+    # every frame in Python (a real node filters in its CAN controller), so 1 kHz costs the
+    # cell's own process, and the CiA 406 device in it, a good part of a loaded CPU.
+    biss_can_rate_hz: float = 1000.0
 
 
 class EmulatedCell:
@@ -145,7 +149,8 @@ class EmulatedCell:
         elif path == "biss-can":
             channel = self._hub_address()
             can_id = 0x1A0 + joint
-            device = BissCanEmulator(readhead, can_id=can_id, interface="slcan", channel=channel).start()
+            device = BissCanEmulator(readhead, can_id=can_id, interface="slcan", channel=channel,
+                                     rate_hz=self.spec.biss_can_rate_hz).start()
             entry.update(type="biss-can", interface="slcan", channel=channel, can_id=can_id,
                          frame_period_ms=device.period_ns / 1e6, position_bits=p.position_bits)
         else:
