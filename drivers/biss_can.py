@@ -15,8 +15,8 @@ the least-delayed one on its way (a buffering USB-CAN adapter, the CAN hub on a 
 machine, a backlog in this process) is that much older, which stamping on reception (all
 python-can does on slcan) hides. The constant part of the delay (that of the quickest frame)
 stays invisible: a stream nobody asks for carries no request to measure it from. The base
-may rise by `BASE_DRIFT` (500 ppm) of the elapsed time, so a slow adapter clock does not
-make the stream look ever older. Until `TIMEBASE_FRAMES` frames in a row have confirmed the
+may rise by `drivers.sequence_time.BASE_DRIFT` (500 ppm) of the elapsed time, so a slow adapter clock does not
+make the stream look ever older. Until `TIMEBASE_FRAMES` (10) frames in a row have confirmed the
 base (after start, a silence, or a base that dropped by more than a quarter period, as when
 a buffered burst is drained) samples are flagged STALE. `frame_period_ms = 0`: stamped on
 reception.
@@ -36,14 +36,9 @@ from drivers.biss_can_protocol import BissCanFrameError, missed_frames, unpack_f
 from drivers.can_bus import BUS_ERRORS, bitrate_check, check_interface_bitrate, open_bus, shutdown_quietly
 from drivers.options import ConfigError, Option, in_range, non_negative, positive
 from drivers.sample import SampleFlags
+from drivers.sequence_time import SequenceTimebase
 
 BusFactory = Callable[[], can.BusABC]
-
-
-#: How fast the time base may rise, as a fraction of elapsed time (adapter clock tolerance).
-BASE_DRIFT = 5e-4
-#: Frames in a row that must agree with the time base before samples are used.
-TIMEBASE_FRAMES = 10
 
 
 def _fits_payload(bits: int) -> str | None:
@@ -236,53 +231,6 @@ class BissCanDriver(EncoderDriver):
             flags |= SampleFlags.STALE
             self.last_problem = "sequence time base not confirmed yet: the frame's age is unknown"
         self._publish(reading.position, flags, now_ns)
-
-
-class SequenceTimebase:
-    """Acquisition times of a numbered stream with a fixed period, from arrival times (ns).
-
-    `frame(seq, arrival_ns)` returns (time of that acquisition, whether the base is
-    confirmed). The sequence counter wraps at 256; the whole-period count between two frames
-    is the one of the right residue closest to the arrival gap.
-    """
-
-    def __init__(self, period_ns: int) -> None:
-        self.period_ns = period_ns
-        self.restarts = -1  # times the base had to be found again (start excluded)
-        self.reset()
-
-    def reset(self) -> None:
-        self.restarts += 1
-        self.frames_confirmed = 0
-        self._index = 0
-        self._last_seq: int | None = None
-        self._last_arrival_ns = 0
-        self._base_ns = 0.0
-        self._base_at_ns = 0
-
-    def frame(self, seq: int, arrival_ns: int) -> tuple[int, bool]:
-        period = self.period_ns
-        if self._last_seq is None:
-            self._index = 0
-            self._base_ns, self._base_at_ns = float(arrival_ns), arrival_ns
-            self.frames_confirmed = 0
-        else:
-            residue = (seq - self._last_seq) % 256
-            periods = (arrival_ns - self._last_arrival_ns) / period
-            wraps = max(0, round((periods - residue) / 256))
-            self._index += residue + 256 * wraps
-            offset = arrival_ns - self._index * period
-            drifted = self._base_ns + BASE_DRIFT * (arrival_ns - self._base_at_ns)
-            if offset < drifted - period / 4:
-                self.frames_confirmed = 0  # less delayed than the base said: it was too late
-                self.restarts += 1
-            if offset < drifted:
-                drifted = offset
-            self._base_ns, self._base_at_ns = drifted, arrival_ns
-        self._last_seq, self._last_arrival_ns = seq, arrival_ns
-        self.frames_confirmed += 1
-        acquired_ns = min(arrival_ns, int(self._base_ns + self._index * period))
-        return acquired_ns, self.frames_confirmed > TIMEBASE_FRAMES
 
 
 def _received_ns(bus_timestamp_s: float | None, now_ns: int) -> int:

@@ -10,6 +10,13 @@ CRC_ERROR (`malformed`); status bit2 -> CRC_ERROR (`crc_errors`), bit3 -> TIMEOU
 ERROR, bit1 -> WARNING. An unchanged sequence counter means the module has not acquired a
 new frame since the previous poll: no new sample is published, so a frozen module goes
 STALE by age instead of passing old positions off as fresh.
+
+Sample time. With `update_period_ms` (the module's acquisition period) a reading is dated
+from its sequence counter on the module's clock (`drivers.sequence_time`), not at the
+answer: a module or link that held a reading back (a stalled gateway, a buffering RS-485
+converter) makes it that much older, where the answer's arrival would make it look fresh.
+Samples are flagged STALE until the time base is confirmed (after connecting, after a
+timeout). Without it the time is the answer's arrival.
 """
 
 from __future__ import annotations
@@ -25,8 +32,9 @@ from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOEx
 
 from drivers import modbus_map as regmap
 from drivers.base import LinkSilent, PollingDriver
-from drivers.options import ConfigError, Option, in_range, positive
+from drivers.options import ConfigError, Option, in_range, non_negative, positive
 from drivers.sample import SampleFlags
+from drivers.sequence_time import SequenceTimebase
 
 #: Exception codes of the Modbus application protocol, for readable problems.
 EXCEPTION_NAMES = {
@@ -86,6 +94,8 @@ class ModbusDriver(PollingDriver):
         "reopen_after_timeouts": Option(int, 20, "re-open the link after this many unanswered polls",
                                         check=positive),
         "reconnect_max_s": Option(float, 2.0, "longest back-off between re-opens", check=positive),
+        "update_period_ms": Option(float, 0.0, "the module's acquisition period: date readings by IR 5 "
+                                   "(0 = at the answer)", check=non_negative),
     }
 
     def __init__(
@@ -101,6 +111,7 @@ class ModbusDriver(PollingDriver):
         word_order: str = "msw_first",
         check_registers: bool = True,
         reopen_after_timeouts: int = 20,
+        update_period_ms: float = 0.0,
         **kwargs: Any,
     ) -> None:
         super().__init__(poll_hz=1000.0 / poll_ms, **kwargs)
@@ -118,6 +129,7 @@ class ModbusDriver(PollingDriver):
         self._client: ModbusTcpClient | ModbusSerialClient | None = None
         self._silent_polls = 0
         self._last_sequence: int | None = None
+        self._timebase = SequenceTimebase(int(update_period_ms * 1e6), modulus=1 << 16) if update_period_ms else None
         # Diagnostics: what the module itself reports, and polls that found no new frame.
         self.module_frames = 0
         self.module_crc_errors = 0
@@ -138,6 +150,8 @@ class ModbusDriver(PollingDriver):
             raise OSError(f"cannot connect to {self.url}")
         self._silent_polls = 0
         self._last_sequence = None
+        if self._timebase is not None:
+            self._timebase.reset()
         if self.check_registers:
             try:
                 self._check_holding_registers(client)
@@ -188,6 +202,8 @@ class ModbusDriver(PollingDriver):
         now_ns = time.monotonic_ns()
         counters = self.counters
         if response is None:
+            if self._timebase is not None:
+                self._timebase.reset()  # what comes next may have waited somewhere
             counters.timeouts += 1
             self._silent_polls += 1
             self._publish_failure(SampleFlags.TIMEOUT, now_ns,
@@ -214,9 +230,12 @@ class ModbusDriver(PollingDriver):
             self.unchanged_polls += 1
             return
         self._last_sequence = reading.sequence
-        self._accept(reading, now_ns)
+        confirmed = True
+        if self._timebase is not None:
+            now_ns, confirmed = self._timebase.frame(reading.sequence, now_ns)
+        self._accept(reading, now_ns, confirmed)
 
-    def _accept(self, reading: regmap.ModuleReading, now_ns: int) -> None:
+    def _accept(self, reading: regmap.ModuleReading, now_ns: int, confirmed: bool = True) -> None:
         counters = self.counters
         if reading.readhead_timeout:
             counters.timeouts += 1
@@ -240,4 +259,7 @@ class ModbusDriver(PollingDriver):
         if reading.warning:
             counters.warning_bits += 1
             flags |= SampleFlags.WARNING
+        if not confirmed:
+            flags |= SampleFlags.STALE
+            self.last_problem = "sequence time base not confirmed yet: the reading's age is unknown"
         self._publish(reading.position, flags, now_ns)

@@ -155,7 +155,8 @@ class EmulatedCell:
                          frame_period_ms=device.period_ns / 1e6, position_bits=p.position_bits)
         else:
             device = ModbusEmulator(readhead, tcp=("127.0.0.1", 0)).start()
-            entry.update(type="modbus", url=device.url, position_bits=p.position_bits, poll_ms=2.0)
+            entry.update(type="modbus", url=device.url, position_bits=p.position_bits, poll_ms=2.0,
+                         update_period_ms=device.update_period_s * 1e3)
         self._devices.append(device)
         return entry
 

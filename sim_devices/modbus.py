@@ -167,7 +167,13 @@ class ModbusEmulator:
             next_s += self.update_period_s
             delay_s = next_s - time.monotonic()
             if delay_s < -10 * self.update_period_s:
-                next_s = time.monotonic()
+                # Far behind (this process was starved): skip the missed acquisition slots and
+                # let IR 5 count them, as a module acquiring on a hardware timer would, so the
+                # sequence keeps numbering slots of the module's clock.
+                missed = int(-delay_s // self.update_period_s)
+                next_s += missed * self.update_period_s
+                self.sequence = (self.sequence + missed) & 0xFFFF
+                delay_s = next_s - time.monotonic()
             await asyncio.sleep(max(delay_s, 0.0))
 
     async def _main(self) -> None:

@@ -13,7 +13,7 @@ import pytest
 from canopen.sdo.exceptions import SdoCommunicationError
 
 from drivers import cia406_profile as profile
-from drivers.biss_can import TIMEBASE_FRAMES, SequenceTimebase
+from drivers.sequence_time import TIMEBASE_FRAMES, SequenceTimebase
 from drivers.cia406 import BARRIER_FAILURES_TO_RECONNECT, Cia406Driver
 from drivers.registry import open_encoder
 from drivers.sample import SampleFlags
