@@ -469,7 +469,10 @@ def analyse_trace(trace_dir: Path, truth: Truth, fault_ns: int) -> dict[str, Any
     recv = trace["recv_ns"]
     bad = []
     worst_deviation = 0.0
+    holds = trace["hold_reason"].astype(int)
     for k in np.flatnonzero(steps > 1e-12) + 1:
+        if holds[k] & HoldReason.NEW_SESSION and not np.any(corr[k]):
+            continue  # the correction back to zero with the robot's new RSI session: no data in it
         reasons = []
         for j in joints:
             flags = int(trace[f"j{j}.sample_flags"][k])
