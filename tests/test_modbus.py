@@ -7,6 +7,7 @@ import select
 import socket
 import struct
 import threading
+import time
 
 import pytest
 
@@ -329,3 +330,23 @@ def test_rtu_silence_and_exceptions_on_a_pty_pair_recover() -> None:
             wait_for(lambda: driver.counters.timeouts >= 6, what="re-open after silent polls")
             _recovers(emulator, driver)
             assert driver.counters.reconnects >= 1
+
+
+def test_readings_dated_by_the_module_sequence_are_withheld_until_the_time_base_is_confirmed() -> None:
+    """With update_period_ms the first readings after connecting carry STALE (their age is not
+    known yet); then they are usable and dated on the module's clock (never after arrival)."""
+    published: list = []
+    emulator = ModbusEmulator(_readhead(), tcp=("127.0.0.1", 0), update_hz=1000.0).start()
+    driver = open_encoder({"type": "modbus", "joint": 6, "url": emulator.url, "position_bits": 36,
+                           "radius_mm": 400.0, "poll_ms": 2.0, "stale_after_ms": 40.0, "update_period_ms": 1.0},
+                          sink=lambda s: published.append((time.monotonic_ns(), s)))
+    try:
+        driver.start()
+        wait_for(lambda: driver.latest().ok, what="a confirmed reading")
+    finally:
+        driver.stop()
+        emulator.close()
+    readings = [(t, s) for t, s in published if s.raw_counts]
+    assert readings[0][1].flags & SampleFlags.STALE and not readings[0][1].ok
+    assert all(s.time_ns <= t for t, s in readings)
+    assert any(s.ok for _, s in readings) and readings[-1][1].raw_counts == emulator.readhead.counts_at(12.0)
