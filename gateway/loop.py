@@ -239,6 +239,7 @@ class CycleLoop:
             self.robot_delay = frame.delay_count
         hold |= self._update_program_pose(frame.aspos_deg)
         healthy = self._read_gratings(recv_ns)
+        self._track_counts(frame.aipos_deg)
         if healthy and not hold & HoldReason.MOVING:
             healthy = self._plausible(frame.aipos_deg)
         if not healthy:
@@ -384,6 +385,25 @@ class CycleLoop:
                 angles[joint - 1] = self.to_angle_deg[joint](sample[_RAW])
         return healthy
 
+    def _track_counts(self, aipos: Sequence[float] | None) -> None:
+        """Every cycle, moving or not: remember AIPos whenever a grating's count changes.
+
+        The frozen check compares against it at standstill. Tracked only there, a count that
+        froze during a move looked like a count that had changed when the robot arrived, and
+        the loop corrected from a mid-move position (found by the fault campaign).
+        """
+        if self.settings.frozen_motion_deg is None or aipos is None or len(aipos) < 6:
+            return
+        references = self._count_reference
+        for joint in self.settings.grating_joints:
+            index = joint - 1
+            sample = self._samples[index]
+            if sample is None:
+                continue
+            reference = references[index]
+            if reference is None or sample[_RAW] != reference[0]:
+                references[index] = (sample[_RAW], aipos[index])
+
     def _plausible(self, aipos: Sequence[float] | None) -> bool:
         """Fresh, unflagged gratings that contradict the robot's own axis feedback are not used.
 
@@ -407,10 +427,9 @@ class CycleLoop:
             if limit is not None and not abs(angle - axis) <= limit:
                 problem = f"reads {angle:.4f} deg, the robot's A{joint} is at {axis:.4f} deg"
             if frozen_limit is not None and sample is not None:
-                reference = self._count_reference[index]
-                if reference is None or sample[_RAW] != reference[0]:
-                    self._count_reference[index] = (sample[_RAW], axis)
-                elif abs(axis - reference[1]) > frozen_limit:
+                reference = self._count_reference[index]  # kept up to date by _track_counts
+                if reference is not None and sample[_RAW] == reference[0] and \
+                        abs(axis - reference[1]) > frozen_limit:
                     problem = (f"count {sample[_RAW]} unchanged while A{joint} moved "
                                f"{axis - reference[1]:+.4f} deg: frozen")
             if problem is not None:

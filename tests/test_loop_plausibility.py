@@ -114,6 +114,34 @@ def test_a_frozen_grating_stops_the_correction_after_a_small_motion():
     assert totals[-1] == totals[-2]
 
 
+def test_a_grating_that_froze_during_a_move_is_not_used_on_arrival():
+    """The count stops changing mid-move; at the next standstill it differs from the last
+    standstill's count (so it "changed") but not since it froze: the axis moved 0.3 deg since."""
+    loop, cell = make(frozen_motion_deg=0.05)
+    program = list(HOME)
+
+    def move_cycle(ipoc):
+        for axis in range(6):
+            cell.actual[axis] = program[axis] + loop.total_deg[axis]
+        data = ROB.build(ipoc, rist_mm_deg=[0] * 6, aipos_deg=cell.actual, aspos_deg=cell.actual, delay_count=0)
+        assert loop.handle(data, ROBOT, 1000) is not None
+
+    for k in range(20):
+        move_cycle(100 + k)
+    assert loop.state is GatewayState.ARMED and loop.arrived
+    before = list(loop.total_deg)
+    for k in range(40):  # a 0.4 deg move of A1; the readhead sticks after 0.1 deg
+        program[0] += 0.01
+        if k == 10:
+            cell.frozen[1] = cell.counts(1)
+        move_cycle(200 + k)
+    for k in range(60):
+        move_cycle(300 + k)
+    assert loop.arrived and loop.hold_reason & HoldReason.SAMPLE_UNUSABLE
+    assert math.isnan(loop._angles[0])
+    assert loop.total_deg[0] == before[0]  # no correction from the mid-move position
+
+
 def test_checks_are_off_when_not_configured():
     loop, cell = make(max_disagreement_deg=None, frozen_motion_deg=None)
     assert loop.settings.max_disagreement_deg is None
