@@ -466,6 +466,10 @@ def analyse_trace(trace_dir: Path, truth: Truth, fault_ns: int) -> dict[str, Any
     joints = sorted(PATHS)
     corr = np.stack([trace[f"corr.a{a}_deg"] for a in range(1, 7)], axis=1)
     steps = np.abs(np.diff(corr, axis=0)).max(axis=1) if len(corr) > 1 else np.zeros(0)
+    # Records missing from the trace (write errors, a killed writer) join cycles that were not
+    # consecutive: a change across such a gap happened in cycles the trace does not show.
+    consecutive = np.diff(trace["seq"].astype(np.int64)) == 1 if len(corr) > 1 else np.zeros(0, bool)
+    steps = np.where(consecutive, steps, 0.0)
     recv = trace["recv_ns"]
     bad = []
     worst_deviation = 0.0
