@@ -17,8 +17,8 @@ python-can does on slcan) hides. The constant part of the delay (that of the qui
 stays invisible: a stream nobody asks for carries no request to measure it from. The base
 may rise by `drivers.sequence_time.BASE_DRIFT` (500 ppm) of the elapsed time, so a slow adapter clock does not
 make the stream look ever older. Until `TIMEBASE_FRAMES` (10) frames in a row have confirmed the
-base (after start, a silence, or a base that dropped by more than a quarter period, as when
-a buffered burst is drained) samples are flagged STALE. `frame_period_ms = 0`: stamped on
+base (after start, a silence, a repeated sequence number, or a base that dropped by more than
+a quarter period, as when a buffered burst is drained) samples are flagged STALE. `frame_period_ms = 0`: stamped on
 reception.
 """
 
@@ -200,6 +200,8 @@ class BissCanDriver(EncoderDriver):
             if frame.seq == self._last_seq:
                 self.duplicates += 1
                 self.last_problem = f"adapter repeated sequence number {frame.seq}"
+                if self._timebase is not None:
+                    self._timebase.reset()  # it stopped numbering its clock's slots: find the base again
                 return
             counters.seq_gaps += missed_frames(self._last_seq, frame.seq)
         self._last_seq = frame.seq

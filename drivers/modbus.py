@@ -16,7 +16,8 @@ from its sequence counter on the module's clock (`drivers.sequence_time`), not a
 answer: a module or link that held a reading back (a stalled gateway, a buffering RS-485
 converter) makes it that much older, where the answer's arrival would make it look fresh.
 Samples are flagged STALE until the time base is confirmed (after connecting, after a
-timeout). Without it the time is the answer's arrival.
+timeout, after the module stopped acquiring for UNCHANGED_POLLS_TO_REBASE polls). Without
+it the time is the answer's arrival.
 """
 
 from __future__ import annotations
@@ -35,6 +36,10 @@ from drivers.base import LinkSilent, PollingDriver
 from drivers.options import ConfigError, Option, in_range, non_negative, positive
 from drivers.sample import SampleFlags
 from drivers.sequence_time import SequenceTimebase
+
+#: Polls in a row with the same sequence after which the module is taken to have stopped
+#: acquiring: its sequence no longer numbers slots of its clock, the time base is found again.
+UNCHANGED_POLLS_TO_REBASE = 10
 
 #: Exception codes of the Modbus application protocol, for readable problems.
 EXCEPTION_NAMES = {
@@ -129,6 +134,7 @@ class ModbusDriver(PollingDriver):
         self._client: ModbusTcpClient | ModbusSerialClient | None = None
         self._silent_polls = 0
         self._last_sequence: int | None = None
+        self._unchanged_in_a_row = 0
         self._timebase = SequenceTimebase(int(update_period_ms * 1e6), modulus=1 << 16) if update_period_ms else None
         # Diagnostics: what the module itself reports, and polls that found no new frame.
         self.module_frames = 0
@@ -228,7 +234,11 @@ class ModbusDriver(PollingDriver):
         self.module_frames, self.module_crc_errors = reading.good_frames, reading.crc_errors
         if reading.sequence == self._last_sequence:
             self.unchanged_polls += 1
+            self._unchanged_in_a_row += 1
+            if self._timebase is not None and self._unchanged_in_a_row >= UNCHANGED_POLLS_TO_REBASE:
+                self._timebase.reset()  # the module stopped acquiring: its numbering lost its clock
             return
+        self._unchanged_in_a_row = 0
         self._last_sequence = reading.sequence
         confirmed = True
         if self._timebase is not None:

@@ -178,6 +178,34 @@ def test_timebase_that_was_too_late_is_confirmed_again() -> None:
     assert confirmed
 
 
+def test_biss_can_adapter_that_resent_its_frame_is_re_based_not_taken_for_a_delay() -> None:
+    """A frozen adapter repeats one sequence number; when it numbers again its counter has lost
+    the slots of the pause, so the time base is found again (flagged until confirmed) instead
+    of every later frame looking as old as the pause."""
+    from drivers.biss import encode
+    from drivers.biss_can import BissCanDriver
+    from drivers.biss_can_protocol import pack_frame
+
+    driver = BissCanDriver(can_id=0x1A4, position_bits=26, frame_period_ms=4.0, resolution_nm=50.0, joint=4,
+                           stale_after_ms=20.0)
+    word = encode(1234, 26)
+    t0 = time.monotonic_ns() - 2_000 * MS
+    for k in range(15):
+        driver._on_frame(pack_frame(word, k + 1), t0 + 4 * k * MS)
+    assert driver.latest(t0 + 56 * MS).ok
+    for k in range(15, 115):  # 0.4 s of resends of frame 15
+        driver._on_frame(pack_frame(word, 15), t0 + 4 * k * MS)
+    assert driver.duplicates == 100
+    resumed = t0 + 4 * 115 * MS
+    driver._on_frame(pack_frame(word, 16), resumed)
+    sample = driver.latest(resumed)
+    assert sample.flags & SampleFlags.STALE and sample.time_ns == resumed  # unconfirmed, not 0.4 s old
+    for k in range(1, 12):
+        driver._on_frame(pack_frame(word, 16 + k), resumed + 4 * k * MS)
+    sample = driver.latest(resumed + 44 * MS)
+    assert sample.ok and sample.time_ns == resumed + 44 * MS
+
+
 # --- through a CAN hub that holds frames back ------------------------------------------------
 class _Recorder:
     """A driver sink: every published sample with the moment it was published."""
