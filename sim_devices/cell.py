@@ -57,10 +57,13 @@ class CellSpec:
     # (joint, default params) -> the readhead's params, e.g. KR210Twin.readhead_params (the
     # gateway's encoder entries keep the nominal radius: calibration finds the true scale).
     readhead_params: Callable[[int, ReadheadParams], ReadheadParams] | None = None
-    # Acquisitions per second of an emulated BiSS-over-CAN adapter. Every CAN client here parses
-    # every frame in Python (a real node filters in its CAN controller), so 1 kHz costs the
-    # cell's own process, and the CiA 406 device in it, a good part of a loaded CPU.
-    biss_can_rate_hz: float = 1000.0
+    # Acquisitions per second of an emulated BiSS-over-CAN adapter, and the CiA 406 SYNC period
+    # the cell file asks for: one per 4 ms RSI cycle. Every CAN client here parses every frame
+    # in Python (a real node filters in its CAN controller), so 1 kHz of BiSS frames or SYNCs
+    # starves the cell's own process and the emulated CiA 406 device in it, whose (honestly
+    # dated) samples then come out tens to hundreds of ms old.
+    biss_can_rate_hz: float = 250.0
+    cia406_sync_ms: float = 4.0
 
 
 class EmulatedCell:
@@ -145,7 +148,8 @@ class EmulatedCell:
             channel = self._hub_address()
             node_id = 10 + joint
             device = Cia406Emulator(readhead, node_id=node_id, interface="slcan", channel=channel).start()
-            entry.update(type="cia406", interface="slcan", channel=channel, node_id=node_id, sync_period_ms=1.0)
+            entry.update(type="cia406", interface="slcan", channel=channel, node_id=node_id,
+                         sync_period_ms=self.spec.cia406_sync_ms)
         elif path == "biss-can":
             channel = self._hub_address()
             can_id = 0x1A0 + joint
