@@ -6,6 +6,20 @@ Flags: CRC mismatch -> CRC_ERROR; wrong length or adapter frame error -> CRC_ERR
 (`malformed`); adapter readhead-timeout bit, or no frame for `silence_ms` -> TIMEOUT; nE ->
 ERROR; nW -> WARNING. Missing sequence numbers count as `seq_gaps`; a repeated sequence
 number (an adapter resending a stale frame) is not a new sample, so its age keeps growing.
+
+Sample time. The adapter acquires on its own clock, one frame per `frame_period_ms`, and
+numbers the acquisitions (byte 6). With `frame_period_ms` set, frame n of the stream was
+acquired at t0 + n P, so arrival - n P is t0 plus that frame's transport delay; its smallest
+value seen is the time base. A frame's time is base + n P: a frame that spent longer than
+the least-delayed one on its way (a buffering USB-CAN adapter, the CAN hub on a starved
+machine, a backlog in this process) is that much older, which stamping on reception (all
+python-can does on slcan) hides. The constant part of the delay (that of the quickest frame)
+stays invisible: a stream nobody asks for carries no request to measure it from. The base
+may rise by `drivers.sequence_time.BASE_DRIFT` (500 ppm) of the elapsed time, so a slow adapter clock does not
+make the stream look ever older. Until `TIMEBASE_FRAMES` (10) frames in a row have confirmed the
+base (after start, a silence, a repeated sequence number, or a base that dropped by more than
+a quarter period, as when a buffered burst is drained) samples are flagged STALE. `frame_period_ms = 0`: stamped on
+reception.
 """
 
 from __future__ import annotations
@@ -20,8 +34,9 @@ from drivers.base import EncoderDriver
 from drivers.biss import CrcSpec, decode, frame_bits
 from drivers.biss_can_protocol import BissCanFrameError, missed_frames, unpack_frame
 from drivers.can_bus import BUS_ERRORS, bitrate_check, check_interface_bitrate, open_bus, shutdown_quietly
-from drivers.options import ConfigError, Option, in_range, positive
+from drivers.options import ConfigError, Option, in_range, non_negative, positive
 from drivers.sample import SampleFlags
+from drivers.sequence_time import SequenceTimebase
 
 BusFactory = Callable[[], can.BusABC]
 
@@ -46,6 +61,8 @@ class BissCanDriver(EncoderDriver):
         "crc_poly": Option(int, 0x43, "BiSS CRC polynomial including the top term"),
         "crc_inverted": Option(bool, True, "the CRC is sent inverted (RESOLUTE)"),
         "reconnect_max_s": Option(float, 2.0, "longest back-off between bus re-opens", check=positive),
+        "frame_period_ms": Option(float, 0.0, "the adapter's acquisition period: age frames by their sequence "
+                                  "number (0 = stamp on reception)", check=non_negative),
     }
 
     def __init__(
@@ -62,6 +79,7 @@ class BissCanDriver(EncoderDriver):
         crc_inverted: bool = True,
         reconnect_min_s: float = 0.05,
         reconnect_max_s: float = 2.0,
+        frame_period_ms: float = 0.0,
         bus_factory: BusFactory | None = None,
         **kwargs: Any,
     ) -> None:
@@ -87,6 +105,8 @@ class BissCanDriver(EncoderDriver):
         self._silent = False
         self.duplicates = 0  # frames that repeated the previous sequence number
         self.link_up = False
+        self.frame_period_ns = int(frame_period_ms * 1e6)
+        self._timebase = SequenceTimebase(self.frame_period_ns) if self.frame_period_ns else None
 
     # --- lifecycle ------------------------------------------------------------------------
     def _configure(self) -> None:
@@ -135,14 +155,18 @@ class BissCanDriver(EncoderDriver):
             self.link_up = True
             self._last_frame_ns = time.monotonic_ns()
             self._last_seq = None
+            if self._timebase is not None:
+                self._timebase.reset()
             try:
                 while not self._stopping.is_set():
                     message = bus.recv(wait_s)
                     now = time.monotonic_ns()
                     if message is not None and self._ours(message):
-                        self._on_frame(bytes(message.data), now)
+                        self._on_frame(bytes(message.data), _received_ns(message.timestamp, now))
                     elif now - self._last_frame_ns > self.silence_ns and not self._silent:
                         self._silent = True
+                        if self._timebase is not None:
+                            self._timebase.reset()  # frames after a silence may be a buffered burst
                         self._failure(SampleFlags.TIMEOUT, f"no frame on {self.can_id:#x} for "
                                                            f"{self.silence_ns / 1e6:.0f} ms")
             except BUS_ERRORS as exc:
@@ -176,9 +200,14 @@ class BissCanDriver(EncoderDriver):
             if frame.seq == self._last_seq:
                 self.duplicates += 1
                 self.last_problem = f"adapter repeated sequence number {frame.seq}"
+                if self._timebase is not None:
+                    self._timebase.reset()  # it stopped numbering its clock's slots: find the base again
                 return
             counters.seq_gaps += missed_frames(self._last_seq, frame.seq)
         self._last_seq = frame.seq
+        confirmed = True
+        if self._timebase is not None:
+            now_ns, confirmed = self._timebase.frame(frame.seq, now_ns)
         if frame.readhead_timeout:
             self._failure(SampleFlags.TIMEOUT, "adapter: readhead did not answer")
             return
@@ -200,4 +229,15 @@ class BissCanDriver(EncoderDriver):
         if reading.warning:
             counters.warning_bits += 1
             flags |= SampleFlags.WARNING
+        if not confirmed:
+            flags |= SampleFlags.STALE
+            self.last_problem = "sequence time base not confirmed yet: the frame's age is unknown"
         self._publish(reading.position, flags, now_ns)
+
+
+def _received_ns(bus_timestamp_s: float | None, now_ns: int) -> int:
+    """python-can's receive stamp (wall clock) on the monotonic clock; a future stamp is now."""
+    if not bus_timestamp_s:
+        return now_ns
+    behind_ns = int((time.time() - bus_timestamp_s) * 1e9)
+    return now_ns - behind_ns if behind_ns > 0 else now_ns

@@ -10,10 +10,28 @@ Flags: an alarm bit or an active EMCY (until the device sends EMCY 0000h) -> ERR
 warning bit -> WARNING; no heartbeat within the consumer time -> TIMEOUT once, then STALE on
 every sample until it returns; a sample older than `stale_after_ms` -> STALE (base class).
 Missed PDOs (SYNCs without an answer, or cyclic gaps) count as `seq_gaps`.
+
+Sample time. When this driver produces the SYNC (tpdo_mode "sync"), a TPDO carries the
+position the device latched when the SYNC reached it, so its time is the SYNC's send time,
+not the moment the frame was read: a delay anywhere between the device and this process (a
+buffering USB-CAN adapter, the CAN hub on a starved machine, a backlog in the receive thread)
+then shows as age. The device answers each SYNC with at most one TPDO, in order, so the n-th
+TPDO answers the n-th SYNC or a later one: matching TPDOs to SYNCs first-in first-out gives
+every sample a time no later than its true one. A lost TPDO would leave its SYNC unanswered in
+the queue and age every later sample by one period (a slow path looks the same: only a
+barrier tells them apart). So when RESYNC_AFTER_STALE TPDOs in a row came out older than the
+stale limit, or no SYNC was answered for `resync_after_ms`, the driver holds its SYNCs and
+reads a mandatory object (1000h, 1001h in turn) by SDO: the device answers in bus order, so
+once that answer is in, every TPDO for an earlier SYNC has arrived or never will, and the
+unanswered ones are lost (`seq_gaps`). A TPDO with no SYNC left to answer (a second SYNC
+producer, a device that sends more than it was asked) is flagged STALE. In cyclic
+mode, or with another SYNC producer, the time is the bus timestamp: honest on socketcan
+(kernel receive time), blind to delays before python-can on slcan.
 """
 
 from __future__ import annotations
 
+import collections
 import math
 import struct
 import threading
@@ -41,6 +59,14 @@ BusFactory = Callable[[], can.BusABC]
 
 #: SYNCs that may be unanswered before a missing PDO counts as lost.
 SYNCS_IN_FLIGHT = 4
+
+#: TPDOs in a row older than the stale limit on arrival that call for a SYNC re-alignment.
+RESYNC_AFTER_STALE = 3
+#: Objects every CANopen device has (CiA 301), read in turn as re-alignment barriers: a late
+#: answer to one barrier then fails the next one's index check instead of passing for it.
+BARRIER_OBJECTS = ((0x1000, 0), (0x1001, 0))
+#: Failed barriers in a row (no SDO answer) before the link is set up again.
+BARRIER_FAILURES_TO_RECONNECT = 5
 
 
 #: Receive-thread wake-up period: bounds how long stopping the driver waits for it.
@@ -74,6 +100,8 @@ class Cia406Driver(EncoderDriver):
         "check_resolution": Option(bool, True, "require 6005h:01 (or 6501h) to equal resolution_nm"),
         "sdo_timeout_ms": Option(float, 300.0, "time to wait for each SDO answer", check=positive),
         "reconnect_max_s": Option(float, 2.0, "longest back-off between set-up attempts", check=positive),
+        "resync_after_ms": Option(float, 0.0, "re-align TPDOs with SYNCs (SDO barrier) when no SYNC was answered "
+                                  "this long; 0 = max(4 SYNC periods, 5 x stale_after_ms)", check=non_negative),
     }
 
     def __init__(
@@ -95,6 +123,7 @@ class Cia406Driver(EncoderDriver):
         sdo_timeout_ms: float = 300.0,
         reconnect_min_s: float = 0.05,
         reconnect_max_s: float = 2.0,
+        resync_after_ms: float = 0.0,
         bus_factory: BusFactory | None = None,
         **kwargs: Any,
     ) -> None:
@@ -122,11 +151,18 @@ class Cia406Driver(EncoderDriver):
         self.reconnect_max_s = reconnect_max_s
         self._bus_factory = bus_factory
         self._payload_len = sum(bits for _, _, bits in self.mapping) // 8
+        # SYNC-relative sample times: only when this driver produces the SYNC its TPDOs answer.
+        self.sync_aged = self.tpdo_mode == "sync" and self.sync_period_ns > 0
+        self.resync_after_ns = int(resync_after_ms * 1e6) or max(SYNCS_IN_FLIGHT * self.sync_period_ns,
+                                                                  5 * self.stale_after_ns)
         # Diagnostics beyond the shared counters.
         self.emcy_received = 0
         self.last_emcy_code: int | None = None
         self.heartbeat_losses = 0
         self.syncs_sent = 0
+        self.resyncs = 0  # SDO barriers that re-aligned TPDOs with SYNCs
+        self.resync_failures = 0  # barriers the device did not answer in time
+        self.unmatched_pdos = 0  # TPDOs with no unanswered SYNC left: flagged STALE
         self.device_step_nm: int | None = None
         self.link_up = False
         # Run-time state.
@@ -143,6 +179,11 @@ class Cia406Driver(EncoderDriver):
         self._pdos_seen = 0
         self._gaps_counted = 0
         self._last_pdo_ns = 0
+        self._unanswered_sync_ns: collections.deque[int] = collections.deque()  # send times, oldest first
+        self._stale_on_arrival = 0  # TPDOs in a row whose SYNC was older than the stale limit
+        self._barrier_turn = 0
+        self._barrier_failures = 0
+        self._next_barrier_ns = 0
 
     # --- lifecycle ----------------------------------------------------------------------
     def _configure(self) -> None:
@@ -230,6 +271,8 @@ class Cia406Driver(EncoderDriver):
             self._last_heartbeat_ns = now
             self._syncs_seen = self._pdos_seen = self._gaps_counted = 0
             self._last_pdo_ns = 0
+            self._unanswered_sync_ns.clear()  # a new bus: nothing from before can still arrive
+            self._stale_on_arrival = self._barrier_failures = 0
         node.nmt.state = "OPERATIONAL"
 
     def _check_device(self, node: canopen.RemoteNode) -> None:
@@ -256,10 +299,14 @@ class Cia406Driver(EncoderDriver):
         tick_ns = self.sync_period_ns or 5_000_000
         next_ns = time.monotonic_ns()
         while not self._stopping.is_set():
+            if self.sync_aged and self._resync_due():
+                self._resync(node)
             if self.sync_period_ns:
+                if self.sync_aged:
+                    self._sync_sent(time.monotonic_ns())  # before it is sent: its answer may come at once
                 network.send_message(profile.SYNC_COB_ID, b"")
                 self.syncs_sent += 1
-                if self.tpdo_mode == "sync":
+                if self.tpdo_mode == "sync" and not self.sync_aged:
                     self._count_sync()
             now = time.monotonic_ns()
             if network.notifier is not None and network.notifier.exception is not None:
@@ -273,6 +320,52 @@ class Cia406Driver(EncoderDriver):
                 self._stopping.wait(delay_ns / 1e9)
             elif delay_ns < -10 * tick_ns:
                 next_ns = time.monotonic_ns()  # fell far behind: do not burst SYNCs to catch up
+
+    def _sync_sent(self, sent_ns: int) -> None:
+        with self._lock:
+            self._unanswered_sync_ns.append(sent_ns)
+
+    def _resync_due(self) -> bool:
+        if time.monotonic_ns() < self._next_barrier_ns:
+            return False
+        with self._lock:
+            if self._stale_on_arrival >= RESYNC_AFTER_STALE:
+                return True
+        return self._oldest_unanswered_age_ns() > self.resync_after_ns
+
+    def _oldest_unanswered_age_ns(self) -> int:
+        with self._lock:
+            queue = self._unanswered_sync_ns
+            return time.monotonic_ns() - queue[0] if queue else 0
+
+    def _resync(self, node: canopen.RemoteNode) -> None:
+        """SDO barrier: no SYNC goes out while a mandatory object is read; once the device has
+        answered, every TPDO for an earlier SYNC has arrived (the device answers in bus order,
+        and canopen dispatches received frames in order), so SYNCs still unanswered were lost.
+
+        Without an answer nothing is cleared (the matching stays on the safe side), the next
+        barrier waits at least a second and reads the other object, so a late answer to this
+        one fails its index check; after BARRIER_FAILURES_TO_RECONNECT in a row the link is
+        set up again.
+        """
+        index, subindex = BARRIER_OBJECTS[self._barrier_turn % len(BARRIER_OBJECTS)]
+        self._barrier_turn += 1
+        try:
+            node.sdo.upload(index, subindex)
+        except SdoError as exc:
+            self.resync_failures += 1
+            self._barrier_failures += 1
+            self._next_barrier_ns = time.monotonic_ns() + max(1_000_000_000, int(3e9 * self.sdo_timeout_s))
+            self.last_problem = f"node {self.node_id} did not answer the SYNC re-alignment ({index:04X}h): {exc}"
+            if self._barrier_failures >= BARRIER_FAILURES_TO_RECONNECT:
+                raise OSError(self.last_problem) from exc
+            return
+        with self._lock:
+            lost = len(self._unanswered_sync_ns)
+            self._unanswered_sync_ns.clear()
+            self._stale_on_arrival = self._barrier_failures = 0
+            self.counters.seq_gaps += lost
+            self.resyncs += 1
 
     def _watch_heartbeat(self, now_ns: int) -> None:
         if not self.heartbeat_ms:
@@ -313,6 +406,16 @@ class Cia406Driver(EncoderDriver):
         received_ns = _received_ns(getattr(pdo_map, "timestamp", None), now)
         data = bytes(pdo_map.data)
         with self._lock:
+            unmatched = False
+            if self.sync_aged:
+                if self._unanswered_sync_ns:
+                    sync_ns = self._unanswered_sync_ns.popleft()
+                    stale = received_ns - sync_ns > self.stale_after_ns
+                    self._stale_on_arrival = self._stale_on_arrival + 1 if stale else 0
+                    received_ns = min(received_ns, sync_ns)
+                else:
+                    unmatched = True
+                    self.unmatched_pdos += 1
             counters = self.counters
             if len(data) != self._payload_len:
                 counters.malformed += 1
@@ -321,7 +424,7 @@ class Cia406Driver(EncoderDriver):
                 return
             counters.frames += 1
             self._pdos_seen += 1
-            if self.tpdo_mode == "sync" and self._gaps_counted and \
+            if self.tpdo_mode == "sync" and not self.sync_aged and self._gaps_counted and \
                     self._pdos_seen + self._gaps_counted > self._syncs_seen:
                 self._gaps_counted -= 1  # the PDO was late, not lost
                 self.counters.seq_gaps -= 1
@@ -344,6 +447,9 @@ class Cia406Driver(EncoderDriver):
                 counters.warning_bits += 1
             if not self._heartbeat_ok:
                 flags |= SampleFlags.STALE
+            if unmatched:
+                flags |= SampleFlags.STALE
+                self.last_problem = "TPDO without an unanswered SYNC: its age is unknown"
             self._publish(position & self.position_mask, flags, received_ns)
 
     def _count_cyclic_gap(self, now_ns: int) -> None:
@@ -355,7 +461,7 @@ class Cia406Driver(EncoderDriver):
 
     def _on_sync_seen(self, can_id: int, data: bytes, timestamp: float) -> None:
         """A SYNC from another producer (our own SYNCs are not received back)."""
-        if self.tpdo_mode == "sync":
+        if self.tpdo_mode == "sync" and not self.sync_aged:
             self._count_sync()
 
     def _count_sync(self) -> None:

@@ -70,6 +70,13 @@ class CellSpec:
     # The gateway's E201 reply timeout (None: driver default). A real adapter answers within a
     # millisecond; an emulated one on a starved machine can take longer than the default.
     e201_reply_timeout_ms: float | None = None
+    # Acquisitions per second of an emulated BiSS-over-CAN adapter, and the CiA 406 SYNC period
+    # the cell file asks for: one per 4 ms RSI cycle. Every CAN client here parses every frame
+    # in Python (a real node filters in its CAN controller), so 1 kHz of BiSS frames or SYNCs
+    # starves the cell's own process and the emulated CiA 406 device in it, whose (honestly
+    # dated) samples then come out tens to hundreds of ms old.
+    biss_can_rate_hz: float = 250.0
+    cia406_sync_ms: float = 4.0
 
 
 class EmulatedCell:
@@ -173,16 +180,19 @@ class EmulatedCell:
             channel = self._hub_address()
             node_id = 10 + joint
             device = Cia406Emulator(readhead, node_id=node_id, interface="slcan", channel=channel).start()
-            entry.update(type="cia406", interface="slcan", channel=channel, node_id=node_id, sync_period_ms=1.0)
+            entry.update(type="cia406", interface="slcan", channel=channel, node_id=node_id,
+                         sync_period_ms=self.spec.cia406_sync_ms)
         elif path == "biss-can":
             channel = self._hub_address()
             can_id = 0x1A0 + joint
-            device = BissCanEmulator(readhead, can_id=can_id, interface="slcan", channel=channel).start()
+            device = BissCanEmulator(readhead, can_id=can_id, interface="slcan", channel=channel,
+                                     rate_hz=self.spec.biss_can_rate_hz).start()
             entry.update(type="biss-can", interface="slcan", channel=channel, can_id=can_id,
-                         position_bits=p.position_bits)
+                         frame_period_ms=device.period_ns / 1e6, position_bits=p.position_bits)
         else:
             device = ModbusEmulator(readhead, tcp=("127.0.0.1", 0)).start()
-            entry.update(type="modbus", url=device.url, position_bits=p.position_bits, poll_ms=2.0)
+            entry.update(type="modbus", url=device.url, position_bits=p.position_bits, poll_ms=2.0,
+                         update_period_ms=device.update_period_s * 1e3)
         self._devices.append(device)
         return entry
 
