@@ -90,6 +90,7 @@ class ExperimentOptions:
     kriging_starts: int | None = None
     baselines: bool = True
     approach: bool = True  # also the conditions with approach-direction inputs
+    coverage: str = "edges"  # sample plan: "edges" puts a fifth of the samples on the box's corners and edges
     poll_hz: float = 2000.0  # the gateway's E201 poll rate
     sensor_sync_reads: int = 2  # lockstep: fresh device reads awaited per cycle (0: none)
 
@@ -172,7 +173,10 @@ def _plans(options: ExperimentOptions, settings: Any, robot: Any) -> dict[str, A
     box = {key: protocol[key] for key in ("box_center_mm", "box_size_mm", "nominal_abc_deg", "abc_halfrange_deg")}
     plans = {}
     for set_name, prefix in (("registration", "R"), ("samples", "S"), ("validation", "V")):
-        plan = plan_poses(robot, counts[set_name], rng=rng, **box)
+        # Validation poses stay uniform in the box; with "edges" coverage the samples also reach
+        # its corners, so that no validation pose needs the model to extrapolate.
+        coverage = options.coverage if set_name == "samples" else "random"
+        plan = plan_poses(robot, counts[set_name], rng=rng, coverage=coverage, **box)
         plans[set_name] = plan.reordered(rng.permutation(len(plan)), name_prefix=prefix)  # random approach sides
     return plans
 
@@ -319,7 +323,8 @@ class Experiment:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         write_plan_csv(self.out_dir / "plan.csv", plan_table(self.plans, {
             "tool_xyz_mm": list(self.settings.smr_mm), "q_start_deg": [0.0, -90.0, 90.0, 0.0, 0.0, 0.0],
-            "seed": self.options.seed, "settings_source": self.settings.source}))
+            "seed": self.options.seed, "settings_source": self.settings.source,
+            "coverage": self.options.coverage}))
         jobs = self._jobs()
         self._describe(jobs)
         progress = _Progress(self.out, {name: len(job.spec.points_deg) for name, job in jobs.items()})
@@ -650,6 +655,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "Modbus TCP, A4 BiSS over CAN, A5-A6 E201 TCP)")
     parser.add_argument("--realtime", action="store_true",
                         help="wall-clock RSI cycles (default: lockstep, each cycle as soon as the gateway answered)")
+    parser.add_argument("--coverage", choices=("edges", "random"), default="edges",
+                        help="sample plan: edges (default: a fifth of the samples on the box's corners and edges, "
+                             "so validation poses near a corner are not extrapolated) or random (the paper's)")
     parser.add_argument("--poll-hz", type=float, default=2000.0, help="the gateway's E201 poll rate (default 2000)")
     parser.add_argument("--sensor-sync-reads", type=int, choices=(0, 1, 2), default=2,
                         help="lockstep: fresh reads of every readhead awaited after each cycle (default 2: the "
@@ -675,7 +683,7 @@ def run(args: argparse.Namespace) -> int:
         registration=args.registration, cycle_ms=args.cycle_ms, gratings=args.gratings, six=not args.no_six,
         paths=args.paths, realtime=args.realtime, jobs=args.jobs, calib_steps=args.calib_steps, out=args.out,
         kriging_starts=args.kriging_starts, baselines=not args.no_baselines, approach=not args.no_approach,
-        poll_hz=args.poll_hz, sensor_sync_reads=args.sensor_sync_reads)
+        poll_hz=args.poll_hz, sensor_sync_reads=args.sensor_sync_reads, coverage=args.coverage)
     try:
         document = Experiment(options).run()
     except (ExperimentError, ValueError) as exc:
