@@ -93,6 +93,11 @@ class LoopSettings:
     # A grating whose count has not changed at all while its axis moved this far is frozen
     # (a stuck readhead or adapter: no protocol flag can say so). None = off.
     frozen_motion_deg: float | None = None
+    # Joints whose grating health gates the state (DEGRADED / FAULT) and the corrections: the
+    # ones the controller drives from its grating. None = every grating joint. In modes that
+    # use no grating (none, similarity: gratings only read and traced, e.g. while calibrating
+    # them) nothing depends on them, so their problems hold nothing.
+    gated_joints: tuple[int, ...] | None = None
 
 
 @dataclass
@@ -172,6 +177,8 @@ class CycleLoop:
         self.clamp_flags = 0
         self.last_frame = None
         self._samples: list[tuple | None] = [None] * 6
+        gated = settings.grating_joints if settings.gated_joints is None else settings.gated_joints
+        self._gated = [joint in gated for joint in range(1, 7)]
         self._errors = [math.nan] * 6
         self._count_reference: list[tuple[int, float] | None] = [None] * 6  # (counts, AIPos) when counts last changed
         self._implausible = [False] * 6
@@ -392,7 +399,8 @@ class CycleLoop:
             self._samples[joint - 1] = sample
             if sample is None or sample[_FLAGS] & _UNUSABLE or now_ns - sample[_TIME] > stale_ns:
                 angles[joint - 1] = math.nan
-                healthy = False
+                if self._gated[joint - 1]:
+                    healthy = False
             else:
                 angles[joint - 1] = self.to_angle_deg[joint](sample[_RAW])
         return healthy
@@ -446,7 +454,8 @@ class CycleLoop:
                                f"{axis - reference[1]:+.4f} deg: frozen")
             if problem is not None:
                 self._angles[index] = math.nan
-                plausible = False
+                if self._gated[index]:
+                    plausible = False
                 if not self._implausible[index]:
                     self._messages.append(f"grating J{joint} implausible, not used: {problem}")
             elif self._implausible[index]:

@@ -52,6 +52,8 @@ def loop_settings(config: CellConfig) -> LoopSettings:
         # old position delivered late, a frozen readhead, a wrong zero); no count change over
         # 0.002 deg of motion is a frozen value (about 30 counts even at 50 nm, 100 mm radius).
         max_disagreement_deg=config.limits.total_deg + 0.1, frozen_motion_deg=config.limits.frozen_motion_deg,
+        # Only modes that drive joints from their gratings are gated by grating health.
+        gated_joints=None if control.mode in ("feedback", "feedback+kriging") else (),
     )
 
 

@@ -183,3 +183,19 @@ def test_a_busy_slot_uses_the_last_sample_until_it_is_stale():
     data = ROB.build(400, rist_mm_deg=[0] * 6, aipos_deg=board.actual, aspos_deg=board.actual, delay_count=0)
     loop.handle(data, ROBOT, board.sample_time_ns + stale_ns + 1)
     assert loop.hold_reason & HoldReason.SAMPLE_UNUSABLE
+
+
+def test_gratings_nothing_depends_on_are_read_but_hold_nothing():
+    """Modes none / similarity (e.g. while the gratings are being calibrated): a grating far
+    off its nominal scale is traced as implausible, but the gateway stays ARMED."""
+    loop, cell = make(gated_joints=())
+    cell.lagging[2] = HOME[1] - 10.0
+    for k in range(30):
+        cycle(loop, cell, 100 + k)
+    assert loop.state is GatewayState.ARMED and not loop.hold_reason & HoldReason.SAMPLE_UNUSABLE
+    assert math.isnan(loop._angles[1])  # still not used as a measurement
+    gated, gated_cell = make()
+    gated_cell.lagging[2] = HOME[1] - 10.0
+    for k in range(30):
+        cycle(gated, gated_cell, 100 + k)
+    assert gated.state is GatewayState.DEGRADED
