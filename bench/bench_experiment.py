@@ -22,17 +22,20 @@ if "--default-blas-threads" not in sys.argv:
 
 import argparse  # noqa: E402
 import io  # noqa: E402
+import json  # noqa: E402
 import tempfile  # noqa: E402
-import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from bench.common import machine, write_result  # noqa: E402
 
-CONDITIONS = ("none", "similarity", "feedback_kriging", "feedback_kriging_6")
+CONDITIONS = ("none", "similarity", "similarity_approach", "feedback_kriging", "feedback_kriging_approach",
+              "feedback_kriging_6", "lm_calibration", "lm_kriging")
 #: The issue's targets per condition: (mean at most, max at most); none: mean range.
-TARGETS = {"similarity": (0.164, 0.382), "feedback_kriging": (0.077, 0.167), "feedback_kriging_6": (0.05, 0.12)}
+TARGETS = {"similarity": (0.164, 0.382), "feedback_kriging": (0.077, 0.167), "feedback_kriging_6": (0.05, 0.12),
+           # beyond the paper: its method plus the wrist joints' approach directions, against its figures
+           "feedback_kriging_approach": (0.077, 0.167)}
 NONE_MEAN_RANGE = (0.45, 0.70)
 RUNTIME_TARGET_S = 120.0
 
@@ -48,35 +51,41 @@ def _seeds(text: str) -> list[int]:
     return out
 
 
-def run_seed(seed: int, out_dir: Path, quick: bool) -> dict:
+def run_seed(seed: int, out_dir: Path, quick: bool, reuse: bool = False) -> dict:
     from gateway.sim.experiment import Experiment, ExperimentOptions
 
-    options = ExperimentOptions(seed=seed, out=str(out_dir), samples=40 if quick else None,
-                                validation=20 if quick else None)
-    log = io.StringIO()  # progress lines are not the bench's output
-    started = time.monotonic()
-    document = Experiment(options, out=log).run()
+    existing = out_dir / "results.json"
+    if reuse and existing.is_file():
+        document = json.loads(existing.read_text(encoding="utf-8"))
+    else:
+        options = ExperimentOptions(seed=seed, out=str(out_dir), samples=40 if quick else None,
+                                    validation=20 if quick else None)
+        log = io.StringIO()  # progress lines are not the bench's output
+        document = Experiment(options, out=log).run()
     row = {key: {k: document[key][k] for k in ("mean_mm", "max_mm", "min_mm", "p95_mm")}
            for key in CONDITIONS if key in document}
-    row.update(seed=seed, runtime_s=round(time.monotonic() - started, 1), cycles=document["cycles"],
+    row.update(seed=seed, runtime_s=document["runtime_s"], cycles=document["cycles"],
                late=document["late"], faulty=document["faulty"],
-               lm_calibration=document["baselines"].get("lm_calibration", {}).get("mean_mm"),
-               lm_kriging=document["baselines"].get("lm_kriging", {}).get("mean_mm"),
                settled={name: f"{s['settled']}/{s['points']}" for name, s in document["sessions"].items()},
                session_wall_s={name: s["wall_s"] for name, s in document["sessions"].items()})
     return row
 
 
-def reference_seed(seed: int) -> dict:
+def reference_seed(seed: int, out_dir: Path, reuse: bool = False) -> dict:
     from sim_devices.budget import load_budget
     from sim_devices.twin_check import run_compensated
 
+    stored = out_dir / "reference.json"
+    if reuse and stored.is_file():
+        return json.loads(stored.read_text(encoding="utf-8"))
     budget = load_budget(None)
     out = {}
     for key, joints in (("feedback_kriging", (1, 2, 3)), ("feedback_kriging_6", (1, 2, 3, 4, 5, 6)),
                         ("similarity", ())):
         e = run_compensated(budget, seed, joints).errors_mm
         out[key] = {"mean_mm": float(np.mean(e)), "max_mm": float(np.max(e))}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stored.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
     return out
 
 
@@ -116,18 +125,20 @@ def main() -> int:
     parser.add_argument("--quick", action="store_true", help="reduced protocol (40 samples, 20 validation)")
     parser.add_argument("--no-reference", action="store_true", help="skip the quasi-static reference")
     parser.add_argument("--keep", help="keep each seed's experiment output under this directory")
+    parser.add_argument("--reuse", action="store_true",
+                        help="with --keep: take a seed's results.json / reference.json found there instead of running it")
     parser.add_argument("--default-blas-threads", action="store_true", help="leave BLAS threading as configured")
     args = parser.parse_args()
     base = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="hilgw-bench-experiment-"))
     rows, references = [], {}
     for seed in _seeds(args.seeds):
-        row = run_seed(seed, base / f"seed-{seed}", args.quick)
+        row = run_seed(seed, base / f"seed-{seed}", args.quick, args.reuse)
         rows.append(row)
         line = "  ".join(f"{k} {row[k]['mean_mm']:.3f}/{row[k]['max_mm']:.3f}" for k in CONDITIONS if k in row)
         print(f"seed {seed}: {line}  (mean/max mm; {row['runtime_s']:.0f} s, late {row['late']}, "
               f"faulty {row['faulty']})", flush=True)
         if not args.no_reference:
-            references[seed] = reference_seed(seed)
+            references[seed] = reference_seed(seed, base / f"seed-{seed}", args.reuse)
             print("  quasi-static reference: " + "  ".join(
                 f"{k} {v['mean_mm']:.3f}/{v['max_mm']:.3f}" for k, v in references[seed].items()), flush=True)
     summary = summarise(rows)
@@ -142,12 +153,12 @@ def main() -> int:
               "summary": summary, "quasi_static_reference": {"per_seed": references, "summary": reference_summary},
               "targets": targets(summary, rows), "outputs": str(base)}
     path = write_result("experiment", result)
-    print(f"\n{'condition':<20} {'mean (range over seeds)':>28} {'max avg / worst':>18} {'reference mean/max':>20}")
+    print(f"\n{'condition':<26} {'mean (range over seeds)':>24} {'max avg / worst':>18} {'reference mean/max':>20}")
     for key, s in summary.items():
         ref = reference_summary.get(key)
         ref_text = f"{ref['mean_of_means_mm']:.3f} / {ref['mean_of_max_mm']:.3f}" if ref else ""
-        print(f"{key:<20} {s['mean_of_means_mm']:>8.3f} ({s['means_range_mm'][0]:.3f}-{s['means_range_mm'][1]:.3f})"
-              f"{'':>6} {s['mean_of_max_mm']:.3f} / {s['worst_max_mm']:.3f} {ref_text:>20}")
+        print(f"{key:<26} {s['mean_of_means_mm']:>8.3f} ({s['means_range_mm'][0]:.3f}-{s['means_range_mm'][1]:.3f})"
+              f"{'':>2} {s['mean_of_max_mm']:>9.3f} / {s['worst_max_mm']:.3f} {ref_text:>20}")
     for name, t in result["targets"].items():
         print(f"  target {name}: {t['measured']} -> {'met' if t['met'] else 'NOT met'}")
     print(f"wrote {path}; experiment outputs in {base}")
