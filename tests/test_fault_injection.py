@@ -82,7 +82,11 @@ def test_encoder_faults_and_an_unwritable_trace_mid_run(tmp_path):
         assert run.gateway.writer.is_alive() and run.gateway.loop_process.is_alive()
         run.controller.stop()
         stats = run.controller.stats
+        deadline = time.monotonic() + 2.0  # the loop publishes its status after each reply
         final = run.gateway.read_status()
+        while final.counters["replies"] != stats.cycles and time.monotonic() < deadline:
+            time.sleep(0.01)
+            final = run.gateway.read_status()
     assert stats.late == 0 and stats.faulty == 0 and stats.stop_reason.name == "USER"  # answered every cycle
     assert final.counters["replies"] == stats.cycles
     assert final.counters["internal_errors"] == 0

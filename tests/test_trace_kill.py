@@ -49,7 +49,11 @@ def check_directory(directory: Path) -> list[int]:
     """Every file parses completely; returns the seqs on disk in segment order."""
     seqs: list[int] = []
     for path in sorted(directory.iterdir()):
-        if path.suffix == ".json":
+        if path.name.startswith(".") and path.name.endswith(".tmp"):
+            # Killed while opening a segment (header written, not yet renamed) or replacing a
+            # sidecar: no record is in it, and the next start removes it (repair_partial_rows).
+            assert path.read_text().count("\n") <= 1 or path.name.endswith(".json.tmp"), path.name
+        elif path.suffix == ".json":
             json.loads(path.read_text())
         elif path.name.startswith("trace-"):
             seqs += segment_seqs(path)

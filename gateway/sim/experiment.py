@@ -201,7 +201,7 @@ def calibration_points(joints: Sequence[int], start_deg: Sequence[float], steps:
 class Experiment:
     """Plans, runs the sessions, analyses; `run()` returns the results document."""
 
-    def __init__(self, options: ExperimentOptions, out: TextIO = sys.stdout) -> None:
+    def __init__(self, options: ExperimentOptions, out: TextIO | None = None) -> None:
         from gateway.campaign_cli import nominal_robot
         from sim_devices.budget import load_budget
         from sim_devices.twin import KR210Twin
@@ -214,7 +214,7 @@ class Experiment:
         if options.paths not in PATH_SETS:
             raise ExperimentError(f"--paths {options.paths!r}: expected one of {', '.join(PATH_SETS)}")
         self.options = options
-        self.out = out
+        self.out = out if out is not None else sys.stdout  # looked up now: a caller may have replaced it
         self.budget_path = str(options.budget) if options.budget else str(SHIPPED_BUDGET)
         self.settings = load_campaign_settings(self.budget_path)
         self.budget = load_budget(self.budget_path, seed=options.seed)
