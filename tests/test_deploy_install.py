@@ -38,6 +38,7 @@ def installed(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)  # the module fixture installs the whole lock into a venv first (minutes under load)
 def test_installed_hilgw_runs(installed):
     prefix, first = installed
     assert "skipping the system user" in first.stdout
