@@ -29,6 +29,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench.common import machine, write_result  # noqa: E402
+from sim_devices.twin_check import parse_seeds  # noqa: E402
 
 CONDITIONS = ("none", "similarity", "similarity_approach", "feedback_kriging", "feedback_kriging_approach",
               "feedback_kriging_6", "lm_calibration", "lm_kriging")
@@ -38,17 +39,6 @@ TARGETS = {"similarity": (0.164, 0.382), "feedback_kriging": (0.077, 0.167), "fe
            "feedback_kriging_approach": (0.077, 0.167)}
 NONE_MEAN_RANGE = (0.45, 0.70)
 RUNTIME_TARGET_S = 120.0
-
-
-def _seeds(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        if "-" in part:
-            lo, hi = (int(v) for v in part.split("-", 1))
-            out.extend(range(lo, hi + 1))
-        elif part.strip():
-            out.append(int(part))
-    return out
 
 
 def run_seed(seed: int, out_dir: Path, quick: bool, reuse: bool = False) -> dict:
@@ -131,7 +121,7 @@ def main() -> int:
     args = parser.parse_args()
     base = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="hilgw-bench-experiment-"))
     rows, references = [], {}
-    for seed in _seeds(args.seeds):
+    for seed in parse_seeds(args.seeds):
         row = run_seed(seed, base / f"seed-{seed}", args.quick, args.reuse)
         rows.append(row)
         line = "  ".join(f"{k} {row[k]['mean_mm']:.3f}/{row[k]['max_mm']:.3f}" for k in CONDITIONS if k in row)

@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 from bench.common import write_result  # noqa: E402
 from sim_devices.budget import load_budget  # noqa: E402
 from sim_devices.twin import KR210Twin  # noqa: E402
-from sim_devices.twin_check import _seeds, run_check, run_compensated  # noqa: E402
+from sim_devices.twin_check import parse_seeds, run_check, run_compensated  # noqa: E402
 from sim_devices.twin_plant import TwinAxisPlant  # noqa: E402
 
 REFERENCE = {  # error-budget.md, quasi-static reference model, 10 seeds: mean, max
@@ -40,7 +40,7 @@ def main() -> int:
     parser.add_argument("--default-blas-threads", action="store_true")
     args = parser.parse_args()
     budget = load_budget()
-    seeds = _seeds(args.seeds)
+    seeds = parse_seeds(args.seeds)
     conditions = {"none": lambda s: run_check(budget, s)}
     if not args.quick:
         conditions.update({

@@ -163,7 +163,8 @@ def run_compensated(budget: ErrorBudget, seed: int, feedback_joints: Sequence[in
     return CheckResult(seed, result, np.full_like(result, np.nan))  # no registration-free figure
 
 
-def _seeds(text: str) -> list[int]:
+def parse_seeds(text: str) -> list[int]:
+    """Seeds from a list like '1-5' or '1,3,7'."""
     out: list[int] = []
     for part in text.split(","):
         if "-" in part:
@@ -189,9 +190,9 @@ def run(args: argparse.Namespace) -> int:
     joints = tuple(int(j) for j in args.gratings.split(",") if j.strip())
     start = time.monotonic()
     if args.kriging:
-        rows = [run_compensated(budget, seed, joints, args.kriging_starts).summary() for seed in _seeds(args.seeds)]
+        rows = [run_compensated(budget, seed, joints, args.kriging_starts).summary() for seed in parse_seeds(args.seeds)]
     else:
-        rows = [run_check(budget, seed, joints).summary() for seed in _seeds(args.seeds)]
+        rows = [run_check(budget, seed, joints).summary() for seed in parse_seeds(args.seeds)]
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
