@@ -241,6 +241,7 @@ class Experiment:
         self.errors: dict[str, np.ndarray] = {}
         self.extra_rows: dict[str, dict[str, Any]] = {}
         self.calibrations: dict[str, Any] = {}
+        self._calibration_owners: list[int] = []
         self.fit_notes: dict[str, dict[str, Any]] = {}
 
     # -- sessions ---------------------------------------------------------------------------
@@ -279,7 +280,8 @@ class Experiment:
         steps = self.options.calib_steps or g.calib_steps
         start = self.budget.compliance.mastering_pose_deg
         calibrated = tuple(sorted(set().union(*self.grating_sets.values())))
-        cal_points, cal_names, _ = calibration_points(calibrated, start, steps, g.calib_step_deg)
+        cal_points, cal_names, self._calibration_owners = calibration_points(calibrated, start, steps,
+                                                                             g.calib_step_deg)
         # One calibration session reads every grating installed for any condition: the same
         # readheads serve the A1-A3 and the six-grating runs.
         jobs["calibration"] = _Job(self._make_spec("calibration", cal_points, cal_names,
@@ -483,7 +485,7 @@ class Experiment:
         g = self.budget.gratings
         joints = sorted(job.spec.grating_paths)
         counts = grating_counts_at(read_trace(result.trace_dir), result, joints)
-        owners = [int(n[1:n.index("_")]) for n in result.point_names]
+        owners = self._calibration_owners  # the joint each calibration point steps
         start = self.budget.compliance.mastering_pose_deg
         calibrations = {}
         for joint in joints:
