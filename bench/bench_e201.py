@@ -2,8 +2,12 @@
 
 For each link, side by side in one run:
 - floor: a bare pyserial loop writing `4` and reading the reply, as fast as it can;
-- driver: the real E201Driver polling at its configured 1 kHz, sampled through its sink.
-The emulator runs in its own process, as a USB adapter is outside the PC's Python.
+- driver: the real E201Driver polling at its configured 1 kHz, sampled through its sink;
+- driver_pyserial_reads: the same driver on pyserial's read_until path (a byte per read call,
+  termios re-applied per timeout change), which the driver falls back to for URL handlers
+  without a pollable descriptor; it was the only path before, so it is the CPU baseline.
+Each driver row gives the CPU time of the polling thread. The emulator runs in its own
+process, as a USB adapter is outside the PC's Python.
 
     python -m bench.bench_e201 [--seconds 5]
 """
@@ -20,6 +24,15 @@ import serial
 
 from bench.common import percentiles_us, spawn_emulator, stop_process, write_result
 from drivers import open_encoder
+from drivers.e201 import E201Driver
+
+
+class _PyserialReadsE201(E201Driver):
+    """The baseline: the driver with its pollable-descriptor path switched off."""
+
+    def _open(self) -> None:
+        super()._open()
+        self._fd = None
 
 
 def floor_loop(url: str, seconds: float) -> dict:
@@ -38,7 +51,7 @@ def floor_loop(url: str, seconds: float) -> dict:
     return {"polls_per_s": round(len(rtts) / seconds, 1), "round_trip": percentiles_us(rtts)}
 
 
-def driver_run(url: str, seconds: float, poll_hz: float) -> dict:
+def driver_run(url: str, seconds: float, poll_hz: float, baseline: bool = False) -> dict:
     rtts: list[int] = []
     times: list[int] = []
     holder: dict = {}
@@ -48,8 +61,11 @@ def driver_run(url: str, seconds: float, poll_hz: float) -> dict:
             rtts.append(holder["driver"].last_round_trip_ns)
             times.append(sample.time_ns)
 
-    driver = open_encoder({"type": "e201", "joint": 1, "url": url, "position_bits": 26, "radius_mm": 400.0,
-                           "poll_hz": poll_hz}, sink=sink)
+    if baseline:
+        driver = _PyserialReadsE201(url=url, position_bits=26, poll_hz=poll_hz, joint=1, sink=sink)
+    else:
+        driver = open_encoder({"type": "e201", "joint": 1, "url": url, "position_bits": 26, "radius_mm": 400.0,
+                               "poll_hz": poll_hz}, sink=sink)
     holder["driver"] = driver
     ages: list[int] = []
     stop = threading.Event()
@@ -65,12 +81,17 @@ def driver_run(url: str, seconds: float, poll_hz: float) -> dict:
         rtts.clear(), times.clear()
         consumer = threading.Thread(target=reader, daemon=True)
         consumer.start()
+        cpu_clock = time.pthread_getcpuclockid(driver._thread.ident)  # the polling thread's own CPU time
+        cpu_start_s, wall_start_s = time.clock_gettime(cpu_clock), time.monotonic()
         time.sleep(seconds)
+        cpu_s, wall_s = time.clock_gettime(cpu_clock) - cpu_start_s, time.monotonic() - wall_start_s
         stop.set()
         consumer.join()
     span_s = (times[-1] - times[0]) / 1e9 if len(times) > 1 else seconds
     return {"poll_hz_configured": poll_hz, "good_samples_per_s": round((len(times) - 1) / span_s, 1),
             "round_trip": percentiles_us(rtts), "sample_age_at_latest": percentiles_us(ages),
+            "polling_thread_cpu_percent": round(100.0 * cpu_s / wall_s, 1),
+            "polling_thread_cpu_us_per_sample": round(1e6 * cpu_s / max(1, len(times)), 1),
             "counters": driver.counters.snapshot()}
 
 
@@ -86,18 +107,23 @@ def main() -> int:
             process, url = spawn_emulator(["e201", *emulate_args])
             try:
                 result[link] = {"floor_bare_pyserial": floor_loop(url, args.seconds),
-                                "driver": driver_run(url, args.seconds, args.poll_hz)}
+                                "driver": driver_run(url, args.seconds, args.poll_hz),
+                                "driver_pyserial_reads": driver_run(url, args.seconds, args.poll_hz, baseline=True)}
             finally:
                 stop_process(process)
     path = write_result("e201", result)
-    print(f"{'link':<5}{'what':<10}{'rate/s':>10}{'rtt p50 us':>12}{'rtt p99 us':>12}{'age p50 us':>12}{'age p99 us':>12}")
+    print(f"{'link':<5}{'what':<24}{'rate/s':>10}{'rtt p50 us':>12}{'rtt p99 us':>12}{'age p50 us':>12}"
+          f"{'age p99 us':>12}{'cpu %':>8}{'cpu us/sample':>15}")
     for link in ("pty", "tcp"):
-        floor, drv = result[link]["floor_bare_pyserial"], result[link]["driver"]
-        print(f"{link:<5}{'floor':<10}{floor['polls_per_s']:>10}{floor['round_trip']['p50_us']:>12}"
-              f"{floor['round_trip']['p99_us']:>12}{'':>12}{'':>12}")
-        print(f"{link:<5}{'driver':<10}{drv['good_samples_per_s']:>10}{drv['round_trip']['p50_us']:>12}"
-              f"{drv['round_trip']['p99_us']:>12}{drv['sample_age_at_latest']['p50_us']:>12}"
-              f"{drv['sample_age_at_latest']['p99_us']:>12}")
+        floor = result[link]["floor_bare_pyserial"]
+        print(f"{link:<5}{'floor':<24}{floor['polls_per_s']:>10}{floor['round_trip']['p50_us']:>12}"
+              f"{floor['round_trip']['p99_us']:>12}")
+        for what in ("driver", "driver_pyserial_reads"):
+            drv = result[link][what]
+            print(f"{link:<5}{what:<24}{drv['good_samples_per_s']:>10}{drv['round_trip']['p50_us']:>12}"
+                  f"{drv['round_trip']['p99_us']:>12}{drv['sample_age_at_latest']['p50_us']:>12}"
+                  f"{drv['sample_age_at_latest']['p99_us']:>12}{drv['polling_thread_cpu_percent']:>8}"
+                  f"{drv['polling_thread_cpu_us_per_sample']:>15}")
     print(f"written to {path}")
     return 0
 

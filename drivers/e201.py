@@ -8,6 +8,8 @@ unplug, closed socket, vanished pty) closes the port and re-opens it with back-o
 
 from __future__ import annotations
 
+import io
+import select
 import time
 from typing import Any, ClassVar
 
@@ -20,6 +22,7 @@ from drivers.options import Option, in_range, positive
 from drivers.sample import SampleFlags
 
 _LINE_ENDS = b"\r\n"
+_MAX_LINE_BYTES = 64  # no E201 reply is longer: past this, what came is junk
 
 
 def _clock_code(value: str) -> str | None:
@@ -76,6 +79,12 @@ class E201Driver(PollingDriver):
         self._resync_until = 0.0  # after a timeout, replies before this moment are late ones
         self.last_round_trip_ns = 0  # command written -> reply parsed, of the newest good poll
         self._command = READ_POSITION + b"\r"
+        # Bytes received and not yet taken as a line. With a pollable descriptor the driver
+        # waits on it itself and reads whatever has come: pyserial's read_until reads a byte
+        # per call, and each timeout change re-applies the termios settings (tcsetattr), which
+        # made a 1 kHz poll cost a fifth of a core.
+        self._rx = bytearray()
+        self._fd: int | None = None
 
     # --- link --------------------------------------------------------------------------
     def _open(self) -> None:
@@ -86,6 +95,10 @@ class E201Driver(PollingDriver):
             raise OSError(str(exc)) from exc
         self._port = port
         self._silent_polls = 0
+        self._rx.clear()
+        self._fd = _pollable_fd(port)
+        if self._fd is not None:
+            port.timeout = 0  # once: reads take what is there, select() does the waiting
         port.reset_input_buffer()
         self._command_reply(POWER_ON, 0.2)
         if self.ma_clock:
@@ -94,6 +107,8 @@ class E201Driver(PollingDriver):
 
     def _close(self) -> None:
         port, self._port = self._port, None
+        self._fd = None
+        self._rx.clear()
         if port is not None:
             try:
                 port.close()
@@ -119,6 +134,37 @@ class E201Driver(PollingDriver):
 
     def _read_line(self, deadline: float) -> bytes | None:
         """The next non-empty line before the deadline, without its terminator; None on timeout."""
+        if self._fd is None:
+            return self._read_line_pyserial(deadline)
+        port, rx, fd = self._port, self._rx, self._fd
+        assert port is not None
+        while True:
+            end = rx.find(b"\r", 0, _MAX_LINE_BYTES)
+            if end >= 0 or len(rx) >= _MAX_LINE_BYTES:
+                cut = end + 1 if end >= 0 else _MAX_LINE_BYTES
+                text = bytes(rx[:cut]).strip(_LINE_ENDS)  # CRLF: the LF arrives at the next line's start
+                del rx[:cut]
+                if text:
+                    return text
+                continue
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            try:
+                readable, _, _ = select.select([fd], [], [], remaining)
+                if not readable:
+                    return None
+                chunk = port.read(256)
+            except (serial.SerialException, ValueError) as exc:  # ValueError: fd closed under us
+                raise OSError(str(exc)) from exc
+            if not chunk:
+                # Readable but nothing to read: the device went away (pyserial raises for a
+                # tty; a socket's EOF lands here).
+                raise OSError("device reports data but none came (unplugged?)")
+            rx += chunk
+
+    def _read_line_pyserial(self, deadline: float) -> bytes | None:
+        """`_read_line` for URL handlers without a pollable descriptor (slower: a byte per call)."""
         port = self._port
         assert port is not None
         line = bytearray()
@@ -128,22 +174,31 @@ class E201Driver(PollingDriver):
                 return None
             port.timeout = remaining
             try:
-                chunk = port.read_until(b"\r", 64)
+                chunk = port.read_until(b"\r", _MAX_LINE_BYTES)
             except serial.SerialException as exc:
                 raise OSError(str(exc)) from exc
             if not chunk:
                 return None
             line += chunk
-            if line.endswith(b"\r") or len(line) >= 64:
-                text = bytes(line).strip(_LINE_ENDS)  # CRLF: the LF arrives at the next line's start
+            if line.endswith(b"\r") or len(line) >= _MAX_LINE_BYTES:
+                text = bytes(line).strip(_LINE_ENDS)
                 if text:
                     return text
                 line.clear()
 
+    def _discard_input(self) -> None:
+        """Drop whatever has come before a poll (a late reply, a stray LF)."""
+        assert self._port is not None
+        self._rx.clear()
+        try:
+            if self._port.in_waiting:
+                self._port.reset_input_buffer()
+        except serial.SerialException as exc:
+            raise OSError(str(exc)) from exc
+
     # --- polling -------------------------------------------------------------------------
     def _poll_once(self) -> None:
-        port = self._port
-        assert port is not None
+        assert self._port is not None
         # The adapter has no sequence numbers: a reply that comes after its poll timed out
         # would pass as the answer to the next poll, with old data. So after a timeout, wait
         # out a quiet period and throw away whatever arrives in it.
@@ -151,11 +206,7 @@ class E201Driver(PollingDriver):
             while self._read_line(self._resync_until) is not None:
                 pass
             self._resync_until = 0.0
-        try:
-            if port.in_waiting:
-                port.reset_input_buffer()
-        except serial.SerialException as exc:
-            raise OSError(str(exc)) from exc
+        self._discard_input()
         self._write(self._command)
         sent_ns = time.monotonic_ns()
         deadline = time.monotonic() + self.reply_timeout_s
@@ -207,3 +258,12 @@ class E201Driver(PollingDriver):
             counters.warning_bits += 1
             flags |= SampleFlags.WARNING
         self._publish(reading.position, flags, time_ns)
+
+
+def _pollable_fd(port: Any) -> int | None:
+    """The port's descriptor if select() can wait on it (posix tty, socket://), else None."""
+    try:
+        fd = port.fileno()
+    except (AttributeError, NotImplementedError, io.UnsupportedOperation, serial.SerialException):
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None

@@ -1,5 +1,8 @@
 """The E201 driver against its emulator, back to back over a pty and over socket://.
 
+The driver waits on the port's descriptor itself; URL handlers without one (rfc2217://,
+spy://, ...) take pyserial's read_until path instead, run here over the pty ("pty-pyserial").
+
 Every fault the emulator injects must show up as a flagged, counted sample, and no sample
 marked ok may ever carry a wrong position.
 """
@@ -10,6 +13,7 @@ import time
 import pytest
 
 from drivers import SampleFlags, open_encoder
+from drivers.e201 import E201Driver, _pollable_fd
 from sim_devices.e201 import E201Device, E201Emulator, E201Faults
 from sim_devices.readhead import Readhead, ReadheadParams
 
@@ -37,22 +41,31 @@ class Recorder:
             return len(self.samples)
 
 
-@pytest.fixture(params=["pty", "tcp"])
+class PyserialReadsE201(E201Driver):
+    """The driver as it runs on a URL handler without a pollable descriptor."""
+
+    def _open(self) -> None:
+        super()._open()
+        self._fd = None
+
+
+@pytest.fixture(params=["pty", "tcp", "pty-pyserial"])
 def cell(request, tmp_path):
     readhead = Readhead(ReadheadParams(position_bits=BITS, radius_mm=400.0))
     readhead.set_angle_deg(ANGLE_DEG)
     device = E201Device(readhead, E201Faults(), seed=7)
-    if request.param == "pty":
+    if request.param.startswith("pty"):
         emulator = E201Emulator(device, pty_link=str(tmp_path / "ttyE201"))
     else:
         emulator = E201Emulator(device, tcp=("127.0.0.1", 0))
     emulator.start()
     recorder = Recorder()
-    driver = open_encoder(
-        {"type": "e201", "joint": 2, "url": emulator.address, "position_bits": BITS, "radius_mm": 400.0,
-         "poll_hz": 500.0, "reply_timeout_ms": 10.0, "reopen_after_timeouts": 20},
-        sink=recorder,
-    )
+    options = {"url": emulator.address, "position_bits": BITS, "poll_hz": 500.0, "reply_timeout_ms": 10.0,
+               "reopen_after_timeouts": 20}
+    if request.param == "pty-pyserial":
+        driver = PyserialReadsE201(joint=2, resolution_nm=50.0, sink=recorder, **options)
+    else:
+        driver = open_encoder({"type": "e201", "joint": 2, "radius_mm": 400.0, **options}, sink=recorder)
     driver.start()
     yield readhead, device, emulator, driver, recorder
     driver.stop()
@@ -223,3 +236,19 @@ def test_stale_flag_follows_age():
             fresh = driver.latest()
             assert not driver.latest(now_ns=fresh.time_ns + 6_000_000).ok
             assert driver.latest(now_ns=fresh.time_ns + 6_000_000).flags & SampleFlags.STALE
+
+
+def test_pollable_descriptor_is_found_for_ttys_and_sockets_only(cell):
+    _, _, emulator, driver, _ = cell
+    assert wait_for(lambda: driver.latest().ok)
+    if isinstance(driver, PyserialReadsE201):
+        assert driver._fd is None
+    else:
+        assert driver._fd is not None and driver._fd == driver._port.fileno()
+    import serial
+
+    loop = serial.serial_for_url("loop://", timeout=0.1)  # no fileno(): the pyserial path
+    try:
+        assert _pollable_fd(loop) is None
+    finally:
+        loop.close()
