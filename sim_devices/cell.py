@@ -113,6 +113,7 @@ class EmulatedCell:
                                     timeout_count=spec.timeout_count, correction_mode=spec.mode,
                                     start_axes_deg=tuple(spec.start_deg))
         self.sensor_sync_timeouts = 0
+        self.sensor_sync_wait_s = 0.0  # wall time virtual time was held for the devices
         sync = self._wait_for_fresh_readings if spec.lockstep and spec.sync_sensors else None
         self.controller = EmulatedRobotController(ethernet, settings, plant=spec.plant, program=spec.program,
                                                   lockstep_sync=sync)
@@ -132,12 +133,16 @@ class EmulatedCell:
         if not readheads:
             return
         targets = [r.acquisitions + self.spec.sensor_sync_reads for r in readheads]
-        deadline = time.monotonic() + self.spec.sensor_sync_timeout_s
-        while any(r.acquisitions < t for r, t in zip(readheads, targets)):
-            if time.monotonic() > deadline:
-                self.sensor_sync_timeouts += 1  # a silent device must not stop the robot
-                return
-            time.sleep(0.0001)
+        started = time.monotonic()
+        deadline = started + self.spec.sensor_sync_timeout_s
+        try:
+            while any(r.acquisitions < t for r, t in zip(readheads, targets)):
+                if time.monotonic() > deadline:
+                    self.sensor_sync_timeouts += 1  # a silent device must not stop the robot
+                    return
+                time.sleep(0.0001)
+        finally:
+            self.sensor_sync_wait_s += time.monotonic() - started
 
     def _local_ethernet_config(self) -> Path:
         """The robot's Ethernet config with this machine's gateway address and port in it.

@@ -105,6 +105,7 @@ class SessionResult:
     sensor_sync_timeouts: int = 0
     startup_s: float = 0.0  # gateway start (processes spawned, drivers connected)
     fault_resets: int = 0  # latched FAULTs reset during the session (0 on a healthy run)
+    sensor_sync_wait_s: float = 0.0  # lockstep: wall time held for fresh device reads
 
     def save(self) -> Path:
         path = Path(self.out_dir) / "session.json"
@@ -223,7 +224,8 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
         gateway_counters={k: int(v) for k, v in (status.counters if status else {}).items()},
         state_at_end=GatewayState(status.state).name if status else "unknown",
         completed=program.done and len(measurements.ipocs) == len(spec.points_deg),
-        sensor_sync_timeouts=cell.sensor_sync_timeouts, startup_s=startup_s, fault_resets=fault_resets)
+        sensor_sync_timeouts=cell.sensor_sync_timeouts, startup_s=startup_s, fault_resets=fault_resets,
+        sensor_sync_wait_s=round(cell.sensor_sync_wait_s, 3))
 
 
 # --- in its own process ---------------------------------------------------------------------
