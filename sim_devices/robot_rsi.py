@@ -170,34 +170,53 @@ _KR210_AXES = np.array([
 ])
 
 
-def _rotation(axis: np.ndarray, angle_rad: float) -> np.ndarray:
-    x, y, z = axis
+def _rotation(axis: Sequence[float], angle_rad: float) -> tuple[tuple[float, float, float], ...]:
+    """Rotation matrix (rows) about a unit axis (Rodrigues), as plain floats."""
+    x, y, z = (float(v) for v in axis)
     c, s = math.cos(angle_rad), math.sin(angle_rad)
-    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    return np.eye(3) + s * k + (1.0 - c) * (k @ k)
+    t = 1.0 - c
+    return ((c + t * x * x, t * x * y - s * z, t * x * z + s * y),
+            (t * x * y + s * z, c + t * y * y, t * y * z - s * x),
+            (t * x * z - s * y, t * y * z + s * x, c + t * z * z))
 
 
-_FLANGE_ROTATION = _rotation(np.array([0.0, 1.0, 0.0]), math.pi / 2)
+def _matmul3(a: Sequence[Sequence[float]], b: Sequence[Sequence[float]]) -> tuple[tuple[float, float, float], ...]:
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a
+    (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = b
+    return ((a00 * b00 + a01 * b10 + a02 * b20, a00 * b01 + a01 * b11 + a02 * b21, a00 * b02 + a01 * b12 + a02 * b22),
+            (a10 * b00 + a11 * b10 + a12 * b20, a10 * b01 + a11 * b11 + a12 * b21, a10 * b02 + a11 * b12 + a12 * b22),
+            (a20 * b00 + a21 * b10 + a22 * b20, a20 * b01 + a21 * b11 + a22 * b21, a20 * b02 + a21 * b12 + a22 * b22))
+
+
+_FLANGE_ROTATION = _rotation((0.0, 1.0, 0.0), math.pi / 2)
+_KR210_CHAIN = tuple((tuple(map(float, origin)), tuple(map(float, axis)))
+                     for origin, axis in zip(_KR210_ORIGINS_M, _KR210_AXES))
 
 
 def kr210_flange_pose_mm_deg(axes_deg: Sequence[float]) -> tuple[float, ...]:
-    """Flange pose (X, Y, Z mm; A, B, C deg, KUKA ZYX Euler) of a KR210 R2700 extra."""
-    rotation = np.eye(3)
-    position = np.zeros(3)
-    for origin, axis, angle_deg in zip(_KR210_ORIGINS_M, _KR210_AXES, axes_deg):
-        position = position + rotation @ origin
-        rotation = rotation @ _rotation(axis, math.radians(angle_deg))
-    rotation = rotation @ _FLANGE_ROTATION
-    cos_b = math.hypot(rotation[0, 0], rotation[1, 0])
-    b = math.atan2(-rotation[2, 0], cos_b)
+    """Flange pose (X, Y, Z mm; A, B, C deg, KUKA ZYX Euler) of a KR210 R2700 extra.
+
+    Plain-float 3 x 3 arithmetic: the controller computes it every cycle (RIst, RSol), and
+    numpy's per-call overhead on 3-vectors made it the emulator's largest cost.
+    """
+    rotation: Sequence[Sequence[float]] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    px = py = pz = 0.0
+    for ((ox, oy, oz), axis), angle_deg in zip(_KR210_CHAIN, axes_deg):
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation
+        px += r00 * ox + r01 * oy + r02 * oz
+        py += r10 * ox + r11 * oy + r12 * oz
+        pz += r20 * ox + r21 * oy + r22 * oz
+        rotation = _matmul3(rotation, _rotation(axis, math.radians(float(angle_deg))))
+    rotation = _matmul3(rotation, _FLANGE_ROTATION)
+    cos_b = math.hypot(rotation[0][0], rotation[1][0])
+    b = math.atan2(-rotation[2][0], cos_b)
     if cos_b > 1e-9:
-        a = math.atan2(rotation[1, 0], rotation[0, 0])
-        c = math.atan2(rotation[2, 1], rotation[2, 2])
+        a = math.atan2(rotation[1][0], rotation[0][0])
+        c = math.atan2(rotation[2][1], rotation[2][2])
     else:  # gimbal lock at B = +-90 deg: put all of the remaining rotation into A
-        a = math.atan2(-rotation[0, 1], rotation[1, 1])
+        a = math.atan2(-rotation[0][1], rotation[1][1])
         c = 0.0
-    x, y, z = (float(v) for v in position * 1000.0)
-    return (x, y, z, math.degrees(a), math.degrees(b), math.degrees(c))
+    return (px * 1000.0, py * 1000.0, pz * 1000.0, math.degrees(a), math.degrees(b), math.degrees(c))
 
 
 # --------------------------------------------------------------------------------------
