@@ -8,7 +8,9 @@ A1-A6 on E201 paths, the budget's protocol) and, as the baseline, the paper's pi
 quasi-static twin with the same budget and seed (no RSI, no cycles). Writes
 bench/results/experiment.json: per seed and condition mean / max / min / p95 (mm), runtime
 and RSI counters; over seeds the mean of the means, the mean and worst of the maxima; and
-each of the issue's targets with whether it was met (reported, never asserted).
+each of the issue's targets with whether it was met (reported, never asserted). The same
+figures as markdown tables (per seed, over seeds, the reference) go to
+bench/results/experiment.md, ready for docs/experiment.md.
 `--quick` runs a reduced protocol (40 samples, 20 validation) to check the pipeline.
 """
 
@@ -109,6 +111,38 @@ def targets(summary: dict, rows: list[dict]) -> dict:
     return out
 
 
+def markdown(rows: list[dict], summary: dict, references: dict, reference_summary: dict) -> str:
+    """Per-seed and over-seed tables (mean / max mm), the quasi-static reference, the runs."""
+    from gateway.campaign_plots import condition_label
+    from gateway.campaign_report import PAPER_TABLE
+
+    seeds = [r["seed"] for r in rows]
+    head = "| condition | " + " | ".join(f"seed {s}" for s in seeds) + " | mean of means / mean of max | paper mean / max |"
+    lines = [head, "|" + "---|" * (len(seeds) + 3)]
+    for key in CONDITIONS:
+        if key not in summary:
+            continue
+        cells = [f"{r[key]['mean_mm']:.3f} / {r[key]['max_mm']:.3f}" if key in r else "" for r in rows]
+        paper = PAPER_TABLE.get(key)
+        s = summary[key]
+        lines.append(f"| {condition_label(key)} | " + " | ".join(cells)
+                     + f" | {s['mean_of_means_mm']:.3f} / {s['mean_of_max_mm']:.3f} | "
+                     + (f"{paper[2]:.3f} / {paper[1]:.3f}" if paper else "") + " |")
+    if references:
+        lines += ["", "| quasi-static reference | " + " | ".join(f"seed {s}" for s in references) + " | mean |",
+                  "|" + "---|" * (len(references) + 2)]
+        for key, ref in reference_summary.items():
+            cells = [f"{references[s][key]['mean_mm']:.3f} / {references[s][key]['max_mm']:.3f}" for s in references]
+            lines.append(f"| {condition_label(key)} | " + " | ".join(cells)
+                         + f" | {ref['mean_of_means_mm']:.3f} / {ref['mean_of_max_mm']:.3f} |")
+    lines.append("")
+    for r in rows:
+        unsettled = sum(int(v.split("/")[1]) - int(v.split("/")[0]) for v in r["settled"].values())
+        lines.append(f"- seed {r['seed']}: runtime {r['runtime_s']:.0f} s, {r['cycles']} RSI cycles, late {r['late']}, "
+                     f"faulty {r['faulty']}; points not settled in time {unsettled}")
+    return "\n".join(lines) + "\n"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", default="1-5", help="seeds (default 1-5)")
@@ -143,6 +177,7 @@ def main() -> int:
               "summary": summary, "quasi_static_reference": {"per_seed": references, "summary": reference_summary},
               "targets": targets(summary, rows), "outputs": str(base)}
     path = write_result("experiment", result)
+    path.with_suffix(".md").write_text(markdown(rows, summary, references, reference_summary), encoding="utf-8")
     print(f"\n{'condition':<26} {'mean (range over seeds)':>24} {'max avg / worst':>18} {'reference mean/max':>20}")
     for key, s in summary.items():
         ref = reference_summary.get(key)

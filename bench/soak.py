@@ -114,7 +114,7 @@ def plot(result: dict[str, Any], path: Path) -> None:
 
     samples = result["samples"]
     t_min = [s["t_s"] / 60.0 for s in samples]
-    fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
+    fig, axes = plt.subplots(4, 1, figsize=(9, 11), sharex=True)
     for role in samples[0]["rss_kib"]:
         axes[0].plot(t_min, [(s["rss_kib"].get(role) or 0) / 1024.0 for s in samples], label=role)
     axes[0].set_ylabel("RSS (MiB)")
@@ -129,7 +129,16 @@ def plot(result: dict[str, Any], path: Path) -> None:
     axes[1].legend(fontsize=7)
     axes[2].plot(t_min, [s["trace_bytes"] / 1e6 for s in samples])
     axes[2].set_ylabel("trace dir (MB)")
-    axes[2].set_xlabel("minutes")
+    # Compensating to the end: points keep settling; a FAULT shows as a shaded sample.
+    settled = [s["points_done"] - s["points_timed_out"] for s in samples]
+    axes[3].plot(t_min, settled, label="points settled (Settled before the timeout)")
+    axes[3].plot(t_min, [s["points_timed_out"] for s in samples], label="points timed out waiting for Settled")
+    for s, t in zip(samples, t_min):
+        if s["state"] == GatewayState.FAULT:
+            axes[3].axvspan(t - result.get("sample_s", 10.0) / 60.0, t, color="red", alpha=0.2, linewidth=0)
+    axes[3].set_ylabel("points (cumulative)")
+    axes[3].set_xlabel("minutes (red: gateway in FAULT at a sample)")
+    axes[3].legend(fontsize=7)
     fig.suptitle(f"soak: {result['duration_s'] / 60:.1f} min at 4 ms, {result['cycles']} cycles, "
                  f"{result['late']} late")
     fig.tight_layout()
@@ -143,8 +152,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sample-s", type=float, default=10.0)
     parser.add_argument("--timeout-count", type=int, default=10_000_000)
     parser.add_argument("--no-reset", action="store_true", help="leave a latched FAULT alone (default: RESET it)")
+    parser.add_argument("--plot-only", metavar="SOAK_JSON", help="redraw soak.png from an earlier run's soak.json")
     args = parser.parse_args(argv)
+    if args.plot_only:
+        import json
+
+        plot(json.loads(Path(args.plot_only).read_text(encoding="utf-8")), RESULTS_DIR / "soak.png")
+        print(f"wrote {RESULTS_DIR / 'soak.png'}")
+        return 0
     result = soak(args.minutes, args.sample_s, args.timeout_count, auto_reset=not args.no_reset)
+    result["sample_s"] = args.sample_s
     path = write_result("soak", result)
     plot(result, RESULTS_DIR / "soak.png")
     summary = {k: v for k, v in result.items() if k not in ("samples", "supervisor_messages")}
