@@ -61,9 +61,7 @@ from typing import Literal
 
 import numpy as np
 import scipy.linalg
-import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import qmc
 
 from control.kriging_likelihood import ConcentratedLikelihood
 
@@ -346,6 +344,8 @@ class Kriging:
         """log psi of every group at n_screen Latin hypercube points in log theta (unit cube
         coordinates, candidates x groups; inf where refused). The Cholesky does not depend
         on the outputs, so one factorisation serves all groups."""
+        from scipy.stats import qmc  # fitting only: the gateway, which only predicts, starts seconds faster
+
         unit = qmc.LatinHypercube(d=n, seed=self.seed).random(max(self.n_screen, self.n_starts - 1))
         values = np.full((len(unit), len(groups)), math.inf)
         for c, u in enumerate(unit):
@@ -402,6 +402,8 @@ class Kriging:
         """L-BFGS-B from start: (log psi, log theta, joined). Given basins, the search stops
         (joined = True) as soon as an iterate is within search.join_radius of a basin end
         that is no worse than the iterate: it is descending into a basin already searched."""
+        import scipy.optimize  # fitting only (see _screen)
+
         joined = False
         radius = self.search.join_radius
 
