@@ -93,6 +93,8 @@ class EmulatedCell:
         self._devices: list[Any] = []
         self._hub: CanHub | None = None
         self._tmp = tempfile.TemporaryDirectory(prefix="hilgw-cell-")
+        self.sensor_sync_timeouts = 0
+        self.sensor_sync_wait_s = 0.0  # wall time virtual time was held for the devices
 
     def start(self) -> EmulatedCell:
         try:
@@ -112,8 +114,6 @@ class EmulatedCell:
                                     reply_timeout_s=spec.reply_timeout_s,
                                     timeout_count=spec.timeout_count, correction_mode=spec.mode,
                                     start_axes_deg=tuple(spec.start_deg))
-        self.sensor_sync_timeouts = 0
-        self.sensor_sync_wait_s = 0.0  # wall time virtual time was held for the devices
         sync = self._wait_for_fresh_readings if spec.lockstep and spec.sync_sensors else None
         self.controller = EmulatedRobotController(ethernet, settings, plant=spec.plant, program=spec.program,
                                                   lockstep_sync=sync)

@@ -41,7 +41,13 @@ def test_full_session_armed_with_three_gratings_on_three_paths(tmp_path):
         gateway.start()
         try:
             stats = cell.controller.run_cycles(1500)
+            # The loop publishes its counters after it has sent the reply: the controller may
+            # hold the last reply a moment before the status block shows it.
+            deadline = time.monotonic() + 2.0
             status = gateway.read_status()
+            while status.counters["replies"] < 1500 and time.monotonic() < deadline:
+                time.sleep(0.01)
+                status = gateway.read_status()
         finally:
             gateway.stop()
     assert stats.cycles == 1500 and stats.late == 0 and stats.faulty == 0 and not stats.stopped

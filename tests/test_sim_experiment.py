@@ -103,6 +103,7 @@ def test_lockstep_barrier_waits_for_two_fresh_readings_and_gives_up_on_a_silent_
         started = time.monotonic()
         cell._wait_for_fresh_readings()
         assert cell.sensor_sync_timeouts == 1 and time.monotonic() - started < 5.0
+        assert cell.sensor_sync_wait_s >= 0.05  # the held time is counted, timeouts included
         stop.set()
         poller.join()
     finally:
