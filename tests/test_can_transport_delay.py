@@ -22,6 +22,7 @@ from sim_devices.canhub import CanHub
 from sim_devices.cia406 import Cia406Emulator
 from sim_devices.readhead import Readhead, ReadheadParams
 from tests.waiting import wait_for
+from tests.cia406_network import on_a_network
 
 NODE = 12
 MS = 1_000_000
@@ -31,18 +32,7 @@ DELAY_MS = 30.0
 # --- CiA 406: TPDO <-> SYNC matching, without a bus ------------------------------------------
 def _sync_driver() -> tuple[Cia406Driver, canopen.Network]:
     driver = Cia406Driver(node_id=NODE, joint=2, resolution_nm=1.0, stale_after_ms=20.0, sync_period_ms=4.0)
-    network = canopen.Network()
-    node = canopen.RemoteNode(NODE, profile.build_object_dictionary(NODE))
-    network.add_node(node)
-    pdo = node.tpdo[1]
-    pdo.clear()
-    for index, subindex, _bits in profile.POSITION_STATUS_MAPPING:
-        pdo.add_variable(index, subindex)
-    pdo.cob_id = profile.tpdo_cob_id(1, NODE)
-    pdo.enabled = True
-    pdo.subscribe()
-    pdo.add_callback(driver._on_pdo)
-    return driver, network
+    return driver, on_a_network(driver)
 
 
 def _tpdo(network: canopen.Network, counts: int) -> None:

@@ -4,29 +4,17 @@ old, so the loop's stale check sees them."""
 
 import time
 
-import canopen
-
 from drivers import cia406_profile as profile
 from drivers.cia406 import Cia406Driver
 from drivers.sample import SampleFlags
+from tests.cia406_network import on_a_network
 
 NODE = 11
 
 
 def _driver_on_a_network():
     driver = Cia406Driver(node_id=NODE, joint=2, resolution_nm=1.0, stale_after_ms=20.0)
-    network = canopen.Network()
-    node = canopen.RemoteNode(NODE, profile.build_object_dictionary(NODE))
-    network.add_node(node)
-    pdo = node.tpdo[1]
-    pdo.clear()
-    for index, subindex, _bits in profile.POSITION_STATUS_MAPPING:
-        pdo.add_variable(index, subindex)
-    pdo.cob_id = profile.tpdo_cob_id(1, NODE)
-    pdo.enabled = True
-    pdo.subscribe()
-    pdo.add_callback(driver._on_pdo)
-    return driver, network
+    return driver, on_a_network(driver)
 
 
 def test_a_pdo_received_half_a_second_ago_is_published_as_half_a_second_old():

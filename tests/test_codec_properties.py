@@ -14,7 +14,6 @@ import struct
 import tomllib
 from types import SimpleNamespace
 
-import canopen
 import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
@@ -32,6 +31,7 @@ from gateway.config import SECTIONS, CellConfig, load_config, parse_config
 from gateway.ethernet_config import (EthernetConfig, EthernetConfigError, EthernetConfigMismatch,
                                      parse_ethernet_config)
 from gateway.rsi import CorrectionMode, EmptyRobFrame, RobotFrame, RsiRejected, parse_rob
+from tests.cia406_network import on_a_network
 
 FAST = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -238,19 +238,7 @@ NODE = 11
 def _cia406_driver_on_a_network():
     """A Cia406Driver's callbacks wired as _connect wires them, fed by Network.notify."""
     driver = Cia406Driver(node_id=NODE, joint=1, resolution_nm=1.0, position_bits=32)
-    network = canopen.Network()
-    node = canopen.RemoteNode(NODE, profile.build_object_dictionary(NODE))
-    network.add_node(node)
-    pdo = node.tpdo[1]
-    pdo.clear()
-    for index, subindex, _bits in profile.POSITION_STATUS_MAPPING:
-        pdo.add_variable(index, subindex)
-    pdo.cob_id = profile.tpdo_cob_id(1, NODE)
-    pdo.enabled = True
-    pdo.subscribe()
-    pdo.add_callback(driver._on_pdo)
-    node.emcy.add_callback(driver._on_emcy)
-    return driver, network
+    return driver, on_a_network(driver)
 
 
 _frames = st.lists(st.tuples(st.sampled_from(["pdo", "emcy", "emcy-reset"]), st.binary(max_size=9)), max_size=12)
