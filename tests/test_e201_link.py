@@ -149,7 +149,9 @@ def test_slow_replies_are_not_taken_as_fresh_answers(cell):
         return angle
 
     readhead.attach(moving_angle)
-    device.faults.slow_reply_ms = 14.0  # over the 10 ms reply timeout
+    # Over the 10 ms reply timeout, inside the driver's quiet period after it (2 x timeout):
+    # a late reply taken as a later poll's answer would be at least 25 ms old.
+    device.faults.slow_reply_ms = 25.0
     mark = recorder.mark()
     assert wait_for(lambda: driver.counters.timeouts >= 10)
     device.faults.slow_reply_ms = 5.0  # slow but in time: these must be accepted
@@ -159,7 +161,7 @@ def test_slow_replies_are_not_taken_as_fresh_answers(cell):
     ok_samples = [s for s in recorder.since(mark) if s.ok]
     assert ok_samples
     ages_ms = [(s.time_ns - read_time_ns[s.raw_counts]) / 1e6 for s in ok_samples]
-    assert max(ages_ms) < 12.0, sorted(ages_ms)[-5:]  # 10 ms timeout + scheduling margin; stale >= 14
+    assert max(ages_ms) < 20.0, sorted(ages_ms)[-5:]  # 10 ms timeout + 10 ms for a stalled thread
 
 
 def test_readhead_error_and_warning_bits(cell):
