@@ -2,7 +2,10 @@
 
 For each link, side by side in one run:
 - floor: a bare pyserial loop writing `4` and reading the reply, as fast as it can;
-- driver: the real E201Driver polling at its configured 1 kHz, sampled through its sink;
+- driver: the real E201Driver polling at its configured 1 kHz, sampled through its sink
+  (waits on the port's descriptor, reads and writes it directly);
+- driver_pyserial_io: the same wait, with pyserial's read() and write() on the descriptor
+  (write() selects again after every write), as wrapping URL handlers (spy://) take it;
 - driver_pyserial_reads: the same driver on pyserial's read_until path (a byte per read call,
   termios re-applied per timeout change), which the driver falls back to for URL handlers
   without a pollable descriptor; it was the only path before, so it is the CPU baseline.
@@ -33,6 +36,15 @@ class _PyserialReadsE201(E201Driver):
     def _open(self) -> None:
         super()._open()
         self._fd = None
+        self._raw_io = False
+
+
+class _PyserialIoE201(E201Driver):
+    """Waits on the descriptor, but reads and writes through pyserial."""
+
+    def _open(self) -> None:
+        super()._open()
+        self._raw_io = False
 
 
 def floor_loop(url: str, seconds: float) -> dict:
@@ -51,7 +63,7 @@ def floor_loop(url: str, seconds: float) -> dict:
     return {"polls_per_s": round(len(rtts) / seconds, 1), "round_trip": percentiles_us(rtts)}
 
 
-def driver_run(url: str, seconds: float, poll_hz: float, baseline: bool = False) -> dict:
+def driver_run(url: str, seconds: float, poll_hz: float, variant: type[E201Driver] | None = None) -> dict:
     rtts: list[int] = []
     times: list[int] = []
     holder: dict = {}
@@ -61,8 +73,8 @@ def driver_run(url: str, seconds: float, poll_hz: float, baseline: bool = False)
             rtts.append(holder["driver"].last_round_trip_ns)
             times.append(sample.time_ns)
 
-    if baseline:
-        driver = _PyserialReadsE201(url=url, position_bits=26, poll_hz=poll_hz, joint=1, sink=sink)
+    if variant is not None:
+        driver = variant(url=url, position_bits=26, poll_hz=poll_hz, joint=1, sink=sink)
     else:
         driver = open_encoder({"type": "e201", "joint": 1, "url": url, "position_bits": 26, "radius_mm": 400.0,
                                "poll_hz": poll_hz}, sink=sink)
@@ -108,7 +120,9 @@ def main() -> int:
             try:
                 result[link] = {"floor_bare_pyserial": floor_loop(url, args.seconds),
                                 "driver": driver_run(url, args.seconds, args.poll_hz),
-                                "driver_pyserial_reads": driver_run(url, args.seconds, args.poll_hz, baseline=True)}
+                                "driver_pyserial_io": driver_run(url, args.seconds, args.poll_hz, _PyserialIoE201),
+                                "driver_pyserial_reads": driver_run(url, args.seconds, args.poll_hz,
+                                                                    _PyserialReadsE201)}
             finally:
                 stop_process(process)
     path = write_result("e201", result)
@@ -118,7 +132,7 @@ def main() -> int:
         floor = result[link]["floor_bare_pyserial"]
         print(f"{link:<5}{'floor':<24}{floor['polls_per_s']:>10}{floor['round_trip']['p50_us']:>12}"
               f"{floor['round_trip']['p99_us']:>12}")
-        for what in ("driver", "driver_pyserial_reads"):
+        for what in ("driver", "driver_pyserial_io", "driver_pyserial_reads"):
             drv = result[link][what]
             print(f"{link:<5}{what:<24}{drv['good_samples_per_s']:>10}{drv['round_trip']['p50_us']:>12}"
                   f"{drv['round_trip']['p99_us']:>12}{drv['sample_age_at_latest']['p50_us']:>12}"

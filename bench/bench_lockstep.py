@@ -5,11 +5,14 @@
 Each row is one experiment session (gateway.sim.experiment_session.run_session: the
 emulated controller in lockstep at 12 ms, the twin, a real gateway, E201 emulators on ptys
 read by the real drivers) playing the same short point list (small moves around HOME, mode
-"none"). Side by side in one run: no gratings (the baseline: RSI, twin and loop only), three
-and six gratings at the experiment's 2 kHz poll rate, three at 1 kHz, three with one fresh
-read awaited per cycle instead of two. Per row: wall ms per cycle (start-up excluded) and the
-part of it virtual time was held for fresh device reads (the sensor barrier). The machine is
-usually shared: each row records the load average. Writes bench/results/lockstep.json.
+"none"). Side by side in one run: no gratings (the floor: RSI, twin and loop only); three
+and six gratings with held reads (the cell answers one read per device per cycle,
+sim_devices.e201_lockstep: what the experiment runs); and the baseline before that, the
+drivers polling freely at 2 kHz while the cell waits for two fresh reads (or one) per
+cycle. Per row: wall ms per cycle while the controller cycled (start-up and shut-down
+excluded) and the part of it virtual time was held for the devices (the sensor barrier).
+The machine is usually shared: each row records the load average. Writes
+bench/results/lockstep.json.
 """
 
 from __future__ import annotations
@@ -23,13 +26,14 @@ from typing import Any
 
 from bench.common import machine, write_result
 
-#: (row name, grating joints, E201 poll Hz, fresh reads awaited per cycle)
+#: (row name, grating joints, E201 poll Hz, fresh reads awaited per cycle, reads held per cycle)
 ROWS = (
-    ("no gratings (baseline)", (), 2000.0, 2),
-    ("3 gratings, 2 kHz, 2 reads", (1, 2, 3), 2000.0, 2),
-    ("6 gratings, 2 kHz, 2 reads", (1, 2, 3, 4, 5, 6), 2000.0, 2),
-    ("3 gratings, 1 kHz, 2 reads", (1, 2, 3), 1000.0, 2),
-    ("3 gratings, 2 kHz, 1 read", (1, 2, 3), 2000.0, 1),
+    ("no gratings (baseline)", (), 2000.0, 2, True),
+    ("3 gratings, held reads", (1, 2, 3), 2000.0, 2, True),
+    ("6 gratings, held reads", (1, 2, 3, 4, 5, 6), 2000.0, 2, True),
+    ("3 gratings, 2 kHz, 2 reads", (1, 2, 3), 2000.0, 2, False),
+    ("6 gratings, 2 kHz, 2 reads", (1, 2, 3, 4, 5, 6), 2000.0, 2, False),
+    ("3 gratings, 2 kHz, 1 read", (1, 2, 3), 2000.0, 1, False),
 )
 
 
@@ -46,20 +50,21 @@ def _points(n: int) -> tuple[tuple[float, ...], ...]:
     return tuple(points)
 
 
-def run_row(name: str, joints: tuple[int, ...], poll_hz: float, reads: int, n_points: int, out: Path) -> dict[str, Any]:
+def run_row(name: str, joints: tuple[int, ...], poll_hz: float, reads: int, held: bool, n_points: int,
+            out: Path) -> dict[str, Any]:
     from gateway.sim.experiment_session import SessionSpec, run_session
 
     points = _points(n_points)
     spec = SessionSpec(name=name, out_dir=str(out), budget_path=None, seed=1, points_deg=points,
                        point_names=tuple(f"P{k:03d}" for k in range(n_points)), run_kinds=("sampling",) * n_points,
                        grating_paths={j: "e201-pty" for j in joints}, mode="none", e201_poll_hz=poll_hz,
-                       sensor_sync_reads=reads)
+                       sensor_sync_reads=reads, hold_e201_reads=held)
     result = run_session(spec)
-    running_s = result.wall_s - result.startup_s
     cycles = max(1, result.cycles)
     return {"row": name, "gratings": len(joints), "poll_hz": poll_hz, "fresh_reads_per_cycle": reads,
+            "reads_held": held,
             "cycles": result.cycles, "late": result.late, "faulty": result.faulty,
-            "startup_s": round(result.startup_s, 2), "wall_ms_per_cycle": round(1e3 * running_s / cycles, 3),
+            "startup_s": round(result.startup_s, 2), "wall_ms_per_cycle": round(1e3 * result.cycling_s / cycles, 3),
             "sensor_barrier_ms_per_cycle": round(1e3 * result.sensor_sync_wait_s / cycles, 3),
             "completed": result.completed,
             "loadavg_1min_after": round(os.getloadavg()[0], 2)}
@@ -72,8 +77,8 @@ def main() -> int:
     rows = []
     started = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="hilgw-bench-lockstep-") as tmp:
-        for k, (name, joints, poll_hz, reads) in enumerate(ROWS):
-            rows.append(run_row(name, joints, poll_hz, reads, args.points, Path(tmp) / f"row{k}"))
+        for k, (name, joints, poll_hz, reads, held) in enumerate(ROWS):
+            rows.append(run_row(name, joints, poll_hz, reads, held, args.points, Path(tmp) / f"row{k}"))
             print(f"  {name}: {rows[-1]['wall_ms_per_cycle']:.2f} ms/cycle", flush=True)
     baseline = rows[0]["wall_ms_per_cycle"]
     for row in rows:

@@ -9,6 +9,7 @@ unplug, closed socket, vanished pty) closes the port and re-opens it with back-o
 from __future__ import annotations
 
 import io
+import os
 import select
 import time
 from typing import Any, ClassVar
@@ -85,6 +86,10 @@ class E201Driver(PollingDriver):
         # made a 1 kHz poll cost a fifth of a core.
         self._rx = bytearray()
         self._fd: int | None = None
+        # Reads and writes go straight to that descriptor on a plain tty or socket://
+        # port: pyserial's write() waits in a select() after every write, and its read()
+        # builds a Timeout and selects again. Wrapping handlers (spy://, ...) keep pyserial's.
+        self._raw_io = False
 
     # --- link --------------------------------------------------------------------------
     def _open(self) -> None:
@@ -97,6 +102,7 @@ class E201Driver(PollingDriver):
         self._silent_polls = 0
         self._rx.clear()
         self._fd = _pollable_fd(port)
+        self._raw_io = self._fd is not None and type(port) in _RAW_IO_PORTS
         if self._fd is not None:
             port.timeout = 0  # once: reads take what is there, select() does the waiting
         port.reset_input_buffer()
@@ -125,6 +131,14 @@ class E201Driver(PollingDriver):
 
     def _write(self, data: bytes) -> None:
         assert self._port is not None
+        if self._raw_io and self._fd is not None:
+            try:
+                written = os.write(self._fd, data)
+            except BlockingIOError:
+                written = 0
+            if written == len(data):
+                return
+            data = data[written:]  # the output buffer is full: pyserial waits for room
         try:
             self._port.write(data)
         except serial.SerialTimeoutException as exc:
@@ -154,7 +168,9 @@ class E201Driver(PollingDriver):
                 readable, _, _ = select.select([fd], [], [], remaining)
                 if not readable:
                     return None
-                chunk = port.read(256)
+                chunk = os.read(fd, 256) if self._raw_io else port.read(256)
+            except BlockingIOError:
+                continue
             except (serial.SerialException, ValueError) as exc:  # ValueError: fd closed under us
                 raise OSError(str(exc)) from exc
             if not chunk:
@@ -258,6 +274,20 @@ class E201Driver(PollingDriver):
             counters.warning_bits += 1
             flags |= SampleFlags.WARNING
         self._publish(reading.position, flags, time_ns)
+
+
+def _raw_io_ports() -> tuple[type, ...]:
+    ports: list[type] = [serial.Serial]
+    try:
+        from serial.urlhandler.protocol_socket import Serial as SocketSerial
+
+        ports.append(SocketSerial)
+    except ImportError:  # pragma: no cover - part of every pyserial release
+        pass
+    return tuple(ports)
+
+
+_RAW_IO_PORTS = _raw_io_ports()
 
 
 def _pollable_fd(port: Any) -> int | None:

@@ -25,6 +25,7 @@ from sim_devices.biss_can import BissCanEmulator
 from sim_devices.canhub import CanHub
 from sim_devices.cia406 import Cia406Emulator
 from sim_devices.e201 import E201Device, E201Emulator
+from sim_devices.e201_lockstep import E201LockstepServer
 from sim_devices.modbus import ModbusEmulator
 from sim_devices.readhead import Readhead, ReadheadParams
 from sim_devices.robot_rsi import AxisPlant, EmulatedRobotController, ProgramExecutor, RobotRsiSettings
@@ -66,6 +67,10 @@ class CellSpec:
     sync_sensors: bool = False
     sensor_sync_reads: int = 2  # 1: the gateway may see the previous cycle's sample (cheaper)
     sensor_sync_timeout_s: float = 0.02
+    # lockstep + sync_sensors: the cell's thread serves the E201 adapters itself and holds
+    # each position read until the next cycle (sim_devices.e201_lockstep): one read per
+    # device per cycle instead of free-running polls. The other paths keep the read count.
+    hold_e201_reads: bool = True
     e201_poll_hz: float | None = None  # the gateway's poll rate of E201 adapters (None: driver default)
     # The gateway's E201 reply timeout (None: driver default). A real adapter answers within a
     # millisecond; an emulated one on a starved machine can take longer than the default.
@@ -95,6 +100,9 @@ class EmulatedCell:
         self._tmp = tempfile.TemporaryDirectory(prefix="hilgw-cell-")
         self.sensor_sync_timeouts = 0
         self.sensor_sync_wait_s = 0.0  # wall time virtual time was held for the devices
+        self._e201_emulators: dict[int, E201Emulator] = {}  # lockstep: served by _e201_server
+        self._e201_server: E201LockstepServer | None = None
+        self._counted_readheads: list[Readhead] = []  # lockstep: waited for by read count
 
     def start(self) -> EmulatedCell:
         try:
@@ -114,7 +122,7 @@ class EmulatedCell:
                                     reply_timeout_s=spec.reply_timeout_s,
                                     timeout_count=spec.timeout_count, correction_mode=spec.mode,
                                     start_axes_deg=tuple(spec.start_deg))
-        sync = self._wait_for_fresh_readings if spec.lockstep and spec.sync_sensors else None
+        sync = self._lockstep_sync if spec.lockstep and spec.sync_sensors else None
         self.controller = EmulatedRobotController(ethernet, settings, plant=spec.plant, program=spec.program,
                                                   lockstep_sync=sync)
         for joint, path in sorted(spec.paths.items()):
@@ -127,22 +135,57 @@ class EmulatedCell:
             readhead = Readhead(params, source)
             self.readheads[joint] = readhead
             self.encoders.append(self._device(joint, path, readhead))
+        self._counted_readheads = list(self.readheads.values())
 
-    def _wait_for_fresh_readings(self) -> None:
-        readheads = list(self.readheads.values())
-        if not readheads:
-            return
-        targets = [r.acquisitions + self.spec.sensor_sync_reads for r in readheads]
+    def _lockstep_sync(self) -> None:
+        """After each lockstep axis step: hold virtual time until the gateway has this
+        cycle's readings (held E201 reads answered, the others read often enough)."""
         started = time.monotonic()
-        deadline = started + self.spec.sensor_sync_timeout_s
         try:
-            while any(r.acquisitions < t for r, t in zip(readheads, targets)):
-                if time.monotonic() > deadline:
-                    self.sensor_sync_timeouts += 1  # a silent device must not stop the robot
-                    return
-                time.sleep(0.0001)
+            if self._e201_server is None and self._e201_emulators:
+                self._engage_e201_server()
+            counted = self._counted_readheads
+            targets = [r.acquisitions + self.spec.sensor_sync_reads for r in counted]
+            if self._e201_server is not None and not self._e201_server.cycle(self.spec.sensor_sync_timeout_s):
+                self.sensor_sync_timeouts += 1  # a silent device must not stop the robot
+                return
+            self._wait_for_reads(counted, targets, started + self.spec.sensor_sync_timeout_s)
         finally:
             self.sensor_sync_wait_s += time.monotonic() - started
+
+    def _engage_e201_server(self) -> None:
+        server = E201LockstepServer(list(self._e201_emulators.values()))
+        left = server.engage()
+        taken = [joint for joint, emulator in self._e201_emulators.items() if emulator not in left]
+        self._counted_readheads = [r for joint, r in self.readheads.items() if joint not in taken]
+        self._e201_server = server
+
+    def _wait_for_fresh_readings(self) -> None:
+        """Wait until every readhead was read `sensor_sync_reads` more times."""
+        started = time.monotonic()
+        readheads = list(self.readheads.values())
+        try:
+            self._wait_for_reads(readheads, [r.acquisitions + self.spec.sensor_sync_reads for r in readheads],
+                                 started + self.spec.sensor_sync_timeout_s)
+        finally:
+            self.sensor_sync_wait_s += time.monotonic() - started
+
+    def _wait_for_reads(self, readheads: Sequence[Readhead], targets: Sequence[int], deadline: float) -> None:
+        # The first read may have started before the step; the second one's predecessor has
+        # then reached the gateway.
+        while any(r.acquisitions < t for r, t in zip(readheads, targets)):
+            if time.monotonic() > deadline:
+                self.sensor_sync_timeouts += 1  # a silent device must not stop the robot
+                return
+            time.sleep(0.0001)
+
+    def release_sensors(self) -> None:
+        """Give held E201 links back to their emulators (call once the controller stopped:
+        a held read would otherwise wait out the driver's timeout)."""
+        if self._e201_server is not None:
+            self._e201_server.release()
+            self._e201_server = None
+            self._counted_readheads = list(self.readheads.values())
 
     def _local_ethernet_config(self) -> Path:
         """The robot's Ethernet config with this machine's gateway address and port in it.
@@ -179,8 +222,15 @@ class EmulatedCell:
             entry.update(type="e201", url=device.address, position_bits=p.position_bits)
             if self.spec.e201_poll_hz is not None:
                 entry["poll_hz"] = float(self.spec.e201_poll_hz)
-            if self.spec.e201_reply_timeout_ms is not None:
-                entry["reply_timeout_ms"] = float(self.spec.e201_reply_timeout_ms)
+            reply_timeout_ms = self.spec.e201_reply_timeout_ms
+            if self._holds_e201_reads:
+                self._e201_emulators[joint] = device
+                # A held read is answered one gateway cycle later on the wall clock (a loaded
+                # machine stretches that); it is late only when the cycle itself is.
+                held_ms = 1e3 * (self.spec.reply_timeout_s + self.spec.sensor_sync_timeout_s)
+                reply_timeout_ms = max(reply_timeout_ms or 0.0, held_ms)
+            if reply_timeout_ms is not None:
+                entry["reply_timeout_ms"] = float(reply_timeout_ms)
         elif path == "cia406":
             channel = self._hub_address()
             node_id = 10 + joint
@@ -219,9 +269,15 @@ class EmulatedCell:
             lines.append("")
         return "\n".join(lines) + extra
 
+    @property
+    def _holds_e201_reads(self) -> bool:
+        spec = self.spec
+        return spec.lockstep and spec.sync_sensors and spec.hold_e201_reads
+
     def close(self) -> None:
         if self.controller is not None:
             self.controller.close()
+        self.release_sensors()
         for device in self._devices:
             device.close()
         self._devices.clear()

@@ -14,7 +14,8 @@ import socket
 import threading
 import time
 import tty
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Callable
 
 from drivers.biss import RESOLUTE_CRC, CrcSpec, encode
 from drivers.e201_protocol import (
@@ -126,6 +127,12 @@ class E201Emulator:
         self._slave_fd: int | None = None
         self.pty_path: str | None = None
         self.connections = 0
+        # Lockstep hand-over (take_link / give_back_link): the serving thread parks between
+        # commands and another thread answers on the same link until it is given back.
+        self._hold_requested = threading.Event()
+        self._parked = threading.Event()
+        self._resume = threading.Event()
+        self._link: E201Link | None = None
         if tcp is None and pty_link is None:
             self._use_pty = True
         else:
@@ -183,6 +190,23 @@ class E201Emulator:
                 status.frozen_counts = self.device.readhead.read()[0] if value else None
             else:
                 setattr(self.device.faults, key, value)
+
+    def take_link(self, timeout_s: float = 1.0) -> E201Link | None:
+        """Park the serving thread and hand its open link over (None when no host is
+        connected in time: the thread then keeps serving). The caller answers commands with
+        `device.respond` until `give_back_link`; bytes the thread had read but not yet split
+        stay in the link's splitter."""
+        self._resume.clear()
+        self._hold_requested.set()
+        if not self._parked.wait(timeout_s) or self._link is None:
+            self.give_back_link()
+            return None
+        return self._link
+
+    def give_back_link(self) -> None:
+        """Let the serving thread answer again."""
+        self._hold_requested.clear()
+        self._resume.set()
 
     def unplug(self) -> None:
         """Drop the link as a USB unplug does: the pty vanishes / the TCP peer is closed."""
@@ -242,7 +266,8 @@ class E201Emulator:
                 self._open_pty()
             master = self._master_fd
             assert master is not None
-            self._pump(lambda: _read_fd(master), lambda data: os.write(master, data))
+            self._pump(E201Link(master, lambda: os.read(master, 256), lambda data: os.write(master, data)),
+                       lambda: _read_fd(master))
 
     def _serve_tcp(self) -> None:
         assert self._listener is not None
@@ -258,12 +283,28 @@ class E201Emulator:
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             conn.settimeout(0.05)
             with conn:
-                self._pump(lambda: _read_socket(conn), conn.sendall)
+                self._pump(E201Link(conn.fileno(), lambda: conn.recv(256), conn.sendall), lambda: _read_socket(conn))
 
-    def _pump(self, read, write) -> None:
-        """Answer commands until stopped, unplugged or the peer goes away."""
-        splitter = CommandSplitter()
+    def _pump(self, link: E201Link, read: Callable[[], bytes | None]) -> None:
+        """Answer commands until stopped, unplugged or the peer goes away. `read` waits at
+        most 50 ms, so a stop, an unplug or a hand-over is seen within that."""
+        splitter, write = link.splitter, link.write
+        self._link = link
+        try:
+            self._pump_link(splitter, write, read)
+        finally:
+            self._link = None
+
+    def _pump_link(self, splitter: CommandSplitter, write: Callable[[bytes], object],
+                   read: Callable[[], bytes | None]) -> None:
         while not self._stop.is_set() and self._connected.is_set():
+            if self._hold_requested.is_set():
+                self._parked.set()
+                while not self._resume.wait(0.05):
+                    if self._stop.is_set() or not self._connected.is_set():
+                        return  # an unplug closes the link under the holder too
+                self._parked.clear()
+                continue
             try:
                 data = read()
             except OSError:
@@ -283,6 +324,17 @@ class E201Emulator:
                     write(reply)
                 except OSError:
                     return
+
+
+@dataclass
+class E201Link:
+    """One open link of an emulator: a descriptor select() can wait on, a read of what has
+    come (b'' or OSError: the host went away), a write, and the command splitter's state."""
+
+    fd: int
+    read: Callable[[], bytes]
+    write: Callable[[bytes], object]
+    splitter: CommandSplitter = field(default_factory=CommandSplitter)
 
 
 def _read_fd(fd: int) -> bytes | None:

@@ -47,6 +47,7 @@ class PyserialReadsE201(E201Driver):
     def _open(self) -> None:
         super()._open()
         self._fd = None
+        self._raw_io = False
 
 
 @pytest.fixture(params=["pty", "tcp", "pty-pyserial"])
@@ -96,6 +97,24 @@ def test_clean_link_streams_the_true_position(cell):
     seqs = [s.seq for s in recorder.since(0)]
     assert seqs == list(range(1, len(seqs) + 1))
     assert driver.counters.crc_errors == driver.counters.malformed == 0  # (a loaded CI may time out)
+
+
+def test_raw_descriptor_io_on_ttys_and_sockets_pyserial_io_on_wrapping_handlers(cell, tmp_path):
+    readhead, _, emulator, driver, _ = cell
+    assert wait_for(lambda: driver.counters.frames >= 5)
+    assert driver._raw_io == (driver._fd is not None)  # a plain tty / socket:// port
+    if driver._fd is None or not emulator.address.startswith("/"):
+        return
+    # spy:// wraps a tty and logs what passes: its bytes must go through pyserial.
+    url = f"spy://{emulator.address}?file={tmp_path / 'spy.log'}"
+    driver.stop()
+    spied = open_encoder({"type": "e201", "joint": 2, "radius_mm": 400.0, "url": url, "position_bits": BITS,
+                          "poll_hz": 500.0, "reply_timeout_ms": 10.0})
+    with spied:
+        assert wait_for(lambda: spied.counters.frames >= 20)
+        assert spied._fd is not None and not spied._raw_io
+        assert spied.latest().raw_counts == readhead.counts_at(ANGLE_DEG)
+    assert "4" in (tmp_path / "spy.log").read_text(errors="replace")
 
 
 @pytest.mark.parametrize(

@@ -69,6 +69,7 @@ class SessionSpec:
     max_wall_s: float = 900.0
     e201_poll_hz: float | None = 2000.0
     sensor_sync_reads: int = 2
+    hold_e201_reads: bool = True  # lockstep: E201 reads held to one per cycle (sim_devices.e201_lockstep)
 
     def __post_init__(self) -> None:
         if not (len(self.points_deg) == len(self.point_names) == len(self.run_kinds)):
@@ -106,6 +107,7 @@ class SessionResult:
     startup_s: float = 0.0  # gateway start (processes spawned, drivers connected)
     fault_resets: int = 0  # latched FAULTs reset during the session (0 on a healthy run)
     sensor_sync_wait_s: float = 0.0  # lockstep: wall time held for fresh device reads
+    cycling_s: float = 0.0  # wall time the controller cycled (start-up and shut-down excluded)
 
     def save(self) -> Path:
         path = Path(self.out_dir) / "session.json"
@@ -167,7 +169,7 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
                          start_deg=HOME_DEG, plant=plant, readhead_params=twin.readhead_params,
                          angle_source_factory=plant.angle_source_factory, sync_sensors=spec.sensor_sync_reads > 0,
                          e201_poll_hz=spec.e201_poll_hz, e201_reply_timeout_ms=20.0,
-                         sensor_sync_reads=spec.sensor_sync_reads,
+                         sensor_sync_reads=spec.sensor_sync_reads, hold_e201_reads=spec.hold_e201_reads,
                          sensor_sync_timeout_s=1.0)  # virtual time waits for starved devices
     started = time.monotonic()
     with EmulatedCell(cell_spec) as cell:
@@ -184,6 +186,7 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
         gateway.start()
         startup_s = time.monotonic() - started
         fault_resets = 0
+        cycling_from = time.monotonic()
         try:
             controller.start()
             while not program.done and not controller.stats.stopped and time.monotonic() - started < spec.max_wall_s:
@@ -205,6 +208,8 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
                     _wait_for(lambda: bool((gateway.read_status() or status).armed))
         finally:
             stats = controller.stop()
+            cycling_s = time.monotonic() - cycling_from
+            cell.release_sensors()  # no held device read waits out its timeout while the gateway stops
             status = gateway.read_status()
             gateway.stop()
             tracker.close()
@@ -225,7 +230,7 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
         state_at_end=GatewayState(status.state).name if status else "unknown",
         completed=program.done and len(measurements.ipocs) == len(spec.points_deg),
         sensor_sync_timeouts=cell.sensor_sync_timeouts, startup_s=startup_s, fault_resets=fault_resets,
-        sensor_sync_wait_s=round(cell.sensor_sync_wait_s, 3))
+        sensor_sync_wait_s=round(cell.sensor_sync_wait_s, 3), cycling_s=round(cycling_s, 3))
 
 
 # --- in its own process ---------------------------------------------------------------------
