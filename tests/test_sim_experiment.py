@@ -12,6 +12,7 @@ from control.grating_cal import load_calibrations
 from control.kriging import Kriging
 from gateway.cli import main as hilgw
 from gateway.sim.experiment import (
+    _critical_path_order,
     Experiment,
     ExperimentError,
     ExperimentOptions,
@@ -72,6 +73,17 @@ def test_too_few_samples_for_the_trend_are_refused_before_anything_runs(tmp_path
         Experiment(ExperimentOptions(samples=10, approach=False, out=str(tmp_path)))
     with pytest.raises(ExperimentError, match="--cycle-ms 8"):
         Experiment(ExperimentOptions(cycle_ms=8, out=str(tmp_path)))
+
+
+def test_the_longest_chain_of_sessions_starts_first(tmp_path):
+    experiment = Experiment(ExperimentOptions(out=str(tmp_path)))
+    order = _critical_path_order(experiment._jobs())
+    # calibration -> feedback_6 -> fk_6 is the longest chain: it starts at once, and after
+    # calibration the six-grating feedback goes before the three-grating one.
+    assert order[0] == "calibration"
+    assert order.index("feedback_6") < order.index("feedback_3") < order.index("fk_3")
+    assert order.index("open") < order.index("similarity")
+    assert sorted(order) == sorted(experiment._jobs())
 
 
 class _Readhead:

@@ -328,6 +328,7 @@ class Experiment:
             "seed": self.options.seed, "settings_source": self.settings.source,
             "coverage": self.options.coverage}))
         jobs = self._jobs()
+        order = _critical_path_order(jobs)
         self._describe(jobs)
         progress = _Progress(self.out, {name: len(job.spec.points_deg) for name, job in jobs.items()})
         events = mp.get_context("spawn").Queue()
@@ -335,7 +336,8 @@ class Experiment:
         finished: set[str] = set()
         try:
             while len(finished) < len(jobs):
-                for name, job in jobs.items():
+                for name in order:
+                    job = jobs[name]
                     if (name in finished or name in running or len(running) >= self.options.jobs
                             or not all(a in finished for a in job.after)):
                         continue
@@ -593,6 +595,27 @@ class Experiment:
                      + (f"  {paths['joint_convergence']}" if "joint_convergence" in paths else ""))
         lines.append(f"traces and logs: {self.out_dir / 'sessions'}/*/")
         progress.message("\n".join(lines))
+
+
+def _critical_path_order(jobs: dict[str, _Job]) -> list[str]:
+    """Job names, the longest chain of work still behind a job first: with two sessions at
+    a time, the six-grating chain (calibration, feedback_6, fk_6) then never waits behind a
+    shorter one. A job's work is estimated as its points, times 1 + gratings / 3 (a grating
+    session settles longer and each cycle costs more)."""
+    dependents: dict[str, list[str]] = {name: [] for name in jobs}
+    for name, job in jobs.items():
+        for before in job.after:
+            dependents[before].append(name)
+    chain: dict[str, float] = {}
+
+    def weight(name: str) -> float:
+        if name not in chain:
+            spec = jobs[name].spec
+            own = len(spec.points_deg) * (1.0 + len(spec.grating_paths) / 3.0)
+            chain[name] = own + max((weight(d) for d in dependents[name]), default=0.0)
+        return chain[name]
+
+    return sorted(jobs, key=lambda name: -weight(name))
 
 
 def _most_corrected_pose(trace: dict[str, np.ndarray]) -> int:
