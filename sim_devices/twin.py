@@ -349,6 +349,7 @@ class KR210Twin:
         self._residual_rng = b.rng("control_residual")
         self.delta_T_K = 0.0  # scale temperature vs calibration (set_scale_temperature)
         self._readhead_params: dict[int, list[ReadheadParams]] = {}
+        self._per_cycle: _PerCycleTerms | None = None  # output_deg_per_cycle's constants
 
     # -- the joint model -------------------------------------------------------------
     @property
@@ -414,6 +415,30 @@ class KR210Twin:
         terms = self.error_terms(q_motor_deg, approach)
         noise = np.zeros(N_JOINTS) if joint_noise_deg is None else np.asarray(joint_noise_deg, float)
         return _q6(q_motor_deg) + terms.total_deg + noise
+
+    def output_deg_per_cycle(self, q_motor_deg: Sequence[float], approach: Sequence[float],
+                             joint_noise_deg: Sequence[float]) -> list[float]:
+        """`output_deg` for the dynamic plant's every cycle: the same model on plain floats
+        (six joints: numpy's per-call overhead was most of the cost), held to `output_deg`
+        by tests/test_twin_plant.py."""
+        fast = self._per_cycle
+        if fast is None:
+            fast = self._per_cycle = _PerCycleTerms(self)
+        tau = self.gravity.torque_Nm(q_motor_deg).tolist()
+        out = []
+        for j in range(N_JOINTS):
+            q_m, t = q_motor_deg[j], tau[j]
+            s = min(max(approach[j], -1.0), 1.0)
+            w = fast.floor[j] + (1.0 - fast.floor[j]) * math.exp(-abs(t) / fast.tau_ref[j])
+            sign_t = 1.0 if t > 0 else (-1.0 if t < 0 else 0.0)
+            hysteresis = -fast.half_lost[j] * (w * s + (1.0 - w) * sign_t)
+            twist = fast.twist_inside[j] * (-t / fast.stiffness[j] - fast.mastering_twist[j]) if fast.compliance else 0.0
+            q_rad = q_m / _DEG
+            transmission = 0.0
+            for amp, cycles, phase in fast.harmonics[j]:
+                transmission += amp * math.sin(cycles * q_rad + phase)
+            out.append(q_m + fast.zero[j] + transmission + hysteresis + twist + joint_noise_deg[j])
+        return out
 
     # -- the pose ----------------------------------------------------------------------
     def smr_base_mm(self, q_out_deg: ArrayLike, q_motor_deg: ArrayLike | None = None,
@@ -638,6 +663,23 @@ class QuasiStaticSession:
             self.approach[idx] = np.where(corr > 0, 1.0, np.where(corr < 0, -1.0, self.approach[idx]))
         self.q_command_deg = q
         return pose
+
+
+class _PerCycleTerms:
+    """The joint model's constants as plain floats, per joint (output_deg_per_cycle)."""
+
+    def __init__(self, twin: KR210Twin) -> None:
+        self.zero = twin.draw.zero_offset_deg.tolist()
+        self.half_lost = (twin._lost_deg / 2.0).tolist()
+        self.floor = twin._floor.tolist()
+        self.tau_ref = twin._tau_ref.tolist()
+        self.compliance = bool(twin.sources.compliance)
+        self.stiffness = twin._stiffness.tolist()
+        self.mastering_twist = twin._mastering_twist_rad.tolist()
+        self.twist_inside = [twin._reducer_fraction * _DEG] * N_JOINTS  # rad -> deg, the reducer's share
+        amp, cycles, phase = twin._amp, twin._cycles, twin.draw.transmission_phase_rad
+        self.harmonics = [[(float(amp[j, k]), float(cycles[j, k]), float(phase[j, k])) for k in range(amp.shape[1])]
+                          for j in range(N_JOINTS)]
 
 
 def _table(rows: Sequence[Sequence[float]]) -> NDArray[np.float64]:

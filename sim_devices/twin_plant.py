@@ -77,17 +77,21 @@ class TwinAxisPlant:
             raise ValueError(f"start_deg needs {N_JOINTS} values, got {np.shape(start_deg)}")
         self.twin = twin
         self.dynamics = dynamics
-        self._max_speed = np.asarray(dynamics.max_speed_deg_s, float)
         self._lost = twin.lost_motion_deg
         s0 = np.clip(np.broadcast_to(np.asarray(approach, float), (N_JOINTS,)), -1.0, 1.0).copy()
-        self._play = -s0 * self._lost / 2.0  # deadband state g (output minus motor, in the play)
-        self._last_dir = np.where(s0 >= 0, 1.0, -1.0)  # direction for joints without play
-        self._motor = start.copy()
-        self._target = start.copy()
+        # The per-cycle state is plain floats: six joints, and numpy's per-call overhead was
+        # most of a cycle's cost (the snapshot hands arrays out).
+        self._max_speed = [float(v) for v in dynamics.max_speed_deg_s]
+        self._lost_list = self._lost.tolist()
+        self._play = (-s0 * self._lost / 2.0).tolist()  # deadband state g (output minus motor, in the play)
+        self._last_dir = np.where(s0 >= 0, 1.0, -1.0).tolist()  # direction for joints without play
+        self._motor = start.tolist()
+        self._target = start.tolist()
         self._time_s = 0.0
-        self._pending: deque[tuple[float, NDArray[np.float64]]] = deque()
+        self._pending: deque[tuple[float, list[float]]] = deque()
         self._moving = False
         self._joint_noise = twin.draw_joint_noise_deg()
+        self._joint_noise_list = self._joint_noise.tolist()
         self._cart_noise = twin.draw_cart_noise_mm()
         self._fk_lock = threading.Lock()
         self.cycles = 0
@@ -101,39 +105,46 @@ class TwinAxisPlant:
 
     def step(self, command_deg: ArrayLike, dt_s: float) -> None:
         """Advance one cycle of dt_s with command_deg as the setpoint."""
-        command = np.asarray(command_deg, dtype=float).reshape(-1)
-        if command.shape != (N_JOINTS,) or not np.all(np.isfinite(command)):
+        command = [float(v) for v in np.asarray(command_deg, dtype=float).reshape(-1)]
+        if len(command) != N_JOINTS or not all(map(math.isfinite, command)):
             raise ValueError(f"command_deg must be {N_JOINTS} finite angles, got {command_deg!r}")
         if not dt_s > 0:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
         d = self.dynamics
-        self._pending.append((self._time_s + d.dead_time_s, command.copy()))
+        self._pending.append((self._time_s + d.dead_time_s, command))
         self._time_s += dt_s
         while self._pending and self._pending[0][0] <= self._time_s + 1e-12:
             self._target = self._pending.popleft()[1]
         gain = 1.0 if d.lag_time_constant_s == 0 else 1.0 - math.exp(-dt_s / d.lag_time_constant_s)
-        limit = self._max_speed * dt_s
-        delta = np.clip(gain * (self._target - self._motor), -limit, limit)
-        self._motor = self._motor + delta
-        speed = float(np.max(np.abs(delta) / dt_s))
+        motor, target, play, last_dir = self._motor, self._target, self._play, self._last_dir
+        largest_step = 0.0
+        for j in range(N_JOINTS):
+            limit = self._max_speed[j] * dt_s
+            delta = min(max(gain * (target[j] - motor[j]), -limit), limit)
+            motor[j] += delta
+            largest_step = max(largest_step, abs(delta))
+            half = self._lost_list[j] / 2.0
+            play[j] = min(max(play[j] - delta, -half), half)
+            if delta > 0:
+                last_dir[j] = 1.0
+            elif delta < 0:
+                last_dir[j] = -1.0
+        speed = largest_step / dt_s
         if speed > d.move_start_deg_s and not self._moving:
             # A new move: this arrival's repeatability offsets.
             self._joint_noise = self.twin.draw_joint_noise_deg()
+            self._joint_noise_list = self._joint_noise.tolist()
             self._cart_noise = self.twin.draw_cart_noise_mm()
         self._moving = speed > d.move_start_deg_s
-        half = self._lost / 2.0
-        self._play = np.clip(self._play - delta, -half, half)
-        self._last_dir = np.where(delta > 0, 1.0, np.where(delta < 0, -1.0, self._last_dir))
         self.cycles += 1
         self._snapshot = self._make_snapshot()
 
     # -- the truth -----------------------------------------------------------------------
     def _make_snapshot(self) -> _Snapshot:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            approach = np.where(self._lost > 0, -2.0 * self._play / np.where(self._lost > 0, self._lost, 1.0),
-                                self._last_dir)
-        out = self.twin.output_deg(self._motor, approach, self._joint_noise)
-        return _Snapshot(self._motor.copy(), out, approach, self._cart_noise.copy())
+        lost, play = self._lost_list, self._play
+        approach = [-2.0 * play[j] / lost[j] if lost[j] > 0 else self._last_dir[j] for j in range(N_JOINTS)]
+        out = self.twin.output_deg_per_cycle(self._motor, approach, self._joint_noise_list)
+        return _Snapshot(np.array(self._motor), np.array(out), np.array(approach), self._cart_noise.copy())
 
     @property
     def output_deg(self) -> NDArray[np.float64]:

@@ -126,3 +126,48 @@ def test_grating_loop_on_the_plant_reaches_the_quasi_static_pose() -> None:
     # the loop had to cross the twin's own errors (zero, twist, lost motion): tenths of mm
     assert np.max(np.abs(correction[:3])) > 5e-3
     assert np.linalg.norm(plant.smr_base_mm() - expected.smr_base_mm) < 0.03
+
+
+@pytest.mark.parametrize("sources", [ErrorSources(), ErrorSources(compliance=False, backlash=False)],
+                         ids=["all sources", "no compliance, no backlash"])
+def test_per_cycle_output_angles_are_the_models_own(sources: ErrorSources) -> None:
+    """output_deg_per_cycle (plain floats, every plant cycle) against output_deg (numpy)."""
+    twin = KR210Twin(load_budget(seed=3), sources=sources)
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        q = np.array([0.0, -90.0, 90.0, 0.0, 0.0, 0.0]) + rng.uniform(-60.0, 60.0, 6)
+        approach = rng.uniform(-1.5, 1.5, 6)  # outside +/-1 too: both clip
+        approach[rng.integers(0, 6)] = 0.0
+        noise = rng.normal(0.0, 0.001, 6)
+        fast = twin.output_deg_per_cycle(q.tolist(), approach.tolist(), noise.tolist())
+        np.testing.assert_allclose(fast, twin.output_deg(q, approach, noise), rtol=0, atol=1e-11)
+
+
+def test_plant_cycles_follow_the_numpy_reference_dynamics() -> None:
+    """The plant's per-cycle float arithmetic against the model written with numpy."""
+    twin = KR210Twin(load_budget(seed=2))
+    plant = TwinAxisPlant(twin, start_deg=HOME)
+    d = plant.dynamics
+    lost = twin.lost_motion_deg
+    motor, play, last_dir = np.array(HOME, float), -lost / 2.0, np.ones(6)
+    pending, target, time_s = [], motor.copy(), 0.0
+    rng = np.random.default_rng(9)
+    command = np.array(HOME, float)
+    for cycle in range(400):
+        if cycle % 50 == 0:
+            command = np.array(HOME) + rng.uniform(-3.0, 3.0, 6)  # moves, reversals and rests
+        plant.step(command, 0.012)
+        pending.append((time_s + d.dead_time_s, command.copy()))
+        time_s += 0.012
+        while pending and pending[0][0] <= time_s + 1e-12:
+            target = pending.pop(0)[1]
+        limit = np.asarray(d.max_speed_deg_s) * 0.012
+        delta = np.clip((1.0 - np.exp(-0.012 / d.lag_time_constant_s)) * (target - motor), -limit, limit)
+        motor = motor + delta
+        play = np.clip(play - delta, -lost / 2.0, lost / 2.0)
+        last_dir = np.where(delta > 0, 1.0, np.where(delta < 0, -1.0, last_dir))
+        approach = np.where(lost > 0, -2.0 * play / np.where(lost > 0, lost, 1.0), last_dir)
+        np.testing.assert_array_equal(plant.actual_deg, motor)
+        np.testing.assert_allclose(plant.approach, approach, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(plant.output_deg, twin.output_deg(motor, approach, plant._joint_noise),
+                                   rtol=0, atol=1e-11)
