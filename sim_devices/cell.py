@@ -102,7 +102,9 @@ class EmulatedCell:
         self.sensor_sync_wait_s = 0.0  # wall time virtual time was held for the devices
         self._e201_emulators: dict[int, E201Emulator] = {}  # lockstep: served by _e201_server
         self._e201_server: E201LockstepServer | None = None
-        self._counted_readheads: list[Readhead] = []  # lockstep: waited for by read count
+        self._served_joints: set[int] = set()  # lockstep: joints whose E201 link the server holds
+        self._counted_readheads: list[Readhead] = []  # lockstep: the others, waited for by read count
+        self._sync_targets: list[int] = []  # their read counts to wait for this cycle
 
     def start(self) -> EmulatedCell:
         try:
@@ -135,40 +137,38 @@ class EmulatedCell:
             readhead = Readhead(params, source)
             self.readheads[joint] = readhead
             self.encoders.append(self._device(joint, path, readhead))
-        self._counted_readheads = list(self.readheads.values())
 
-    def _lockstep_sync(self) -> None:
-        """After each lockstep axis step: hold virtual time until the gateway has this
-        cycle's readings (held E201 reads answered, the others read often enough)."""
+    def _lockstep_sync(self) -> Callable[[], None]:
+        """After each lockstep axis step: answer the held E201 reads with the new state and
+        return the wait that holds virtual time until the gateway has this cycle's readings
+        (the controller runs it once the next <Rob> is built)."""
+        started = time.monotonic()
+        if self._e201_server is None and self._e201_emulators:
+            self._engage_e201_server()
+        self._counted_readheads = [r for joint, r in self.readheads.items() if joint not in self._served_joints]
+        self._sync_targets = [r.acquisitions + self.spec.sensor_sync_reads for r in self._counted_readheads]
+        if self._e201_server is not None:
+            self._e201_server.answer_held()
+        self.sensor_sync_wait_s += time.monotonic() - started
+        return self._finish_lockstep_sync
+
+    def _finish_lockstep_sync(self) -> None:
         started = time.monotonic()
         try:
-            if self._e201_server is None and self._e201_emulators:
-                self._engage_e201_server()
-            counted = self._counted_readheads
-            targets = [r.acquisitions + self.spec.sensor_sync_reads for r in counted]
-            if self._e201_server is not None and not self._e201_server.cycle(self.spec.sensor_sync_timeout_s):
+            if (self._e201_server is not None
+                    and not self._e201_server.wait_until_asked(self.spec.sensor_sync_timeout_s)):
                 self.sensor_sync_timeouts += 1  # a silent device must not stop the robot
                 return
-            self._wait_for_reads(counted, targets, started + self.spec.sensor_sync_timeout_s)
+            self._wait_for_reads(self._counted_readheads, self._sync_targets,
+                                 started + self.spec.sensor_sync_timeout_s)
         finally:
             self.sensor_sync_wait_s += time.monotonic() - started
 
     def _engage_e201_server(self) -> None:
         server = E201LockstepServer(list(self._e201_emulators.values()))
         left = server.engage()
-        taken = [joint for joint, emulator in self._e201_emulators.items() if emulator not in left]
-        self._counted_readheads = [r for joint, r in self.readheads.items() if joint not in taken]
+        self._served_joints = {joint for joint, emulator in self._e201_emulators.items() if emulator not in left}
         self._e201_server = server
-
-    def _wait_for_fresh_readings(self) -> None:
-        """Wait until every readhead was read `sensor_sync_reads` more times."""
-        started = time.monotonic()
-        readheads = list(self.readheads.values())
-        try:
-            self._wait_for_reads(readheads, [r.acquisitions + self.spec.sensor_sync_reads for r in readheads],
-                                 started + self.spec.sensor_sync_timeout_s)
-        finally:
-            self.sensor_sync_wait_s += time.monotonic() - started
 
     def _wait_for_reads(self, readheads: Sequence[Readhead], targets: Sequence[int], deadline: float) -> None:
         # The first read may have started before the step; the second one's predecessor has
@@ -185,7 +185,7 @@ class EmulatedCell:
         if self._e201_server is not None:
             self._e201_server.release()
             self._e201_server = None
-            self._counted_readheads = list(self.readheads.values())
+            self._served_joints = set()
 
     def _local_ethernet_config(self) -> Path:
         """The robot's Ethernet config with this machine's gateway address and port in it.

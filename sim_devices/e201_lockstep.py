@@ -67,12 +67,20 @@ class E201LockstepServer:
     def cycle(self, timeout_s: float) -> bool:
         """Answer the held reads with the current state and wait until every device has
         asked again (False after `timeout_s`: a silent host must not stop the robot)."""
-        served = self._served
-        for s in served:
+        self.answer_held()
+        return self.wait_until_asked(timeout_s)
+
+    def answer_held(self) -> None:
+        """The first half of `cycle`: answer each held read with the current state."""
+        for s in self._served:
             s.answered = s.gone = False
             if s.held:
                 self._answer(s, s.held.pop(0))
-        pending = [s for s in served if not (s.answered and s.held)]
+
+    def wait_until_asked(self, timeout_s: float) -> bool:
+        """The second half of `cycle`: wait until every device has been answered with the
+        current state and has asked again."""
+        pending = [s for s in self._served if not (s.answered and s.held)]
         deadline = time.monotonic() + timeout_s
         while pending:
             remaining = deadline - time.monotonic()

@@ -332,7 +332,7 @@ class EmulatedRobotController:
         plant: AxisPlant | None = None,
         program: ProgramExecutor | None = None,
         pose_from_axes: Callable[[Sequence[float]], Sequence[float]] = kr210_flange_pose_mm_deg,
-        lockstep_sync: Callable[[], None] | None = None,
+        lockstep_sync: Callable[[], Callable[[], None] | None] | None = None,
     ) -> None:
         if ethernet_config.only_send:
             raise EthernetConfigError(
@@ -389,8 +389,11 @@ class EmulatedRobotController:
         self.plant: AxisPlant = plant or LagDeadTimeServo(self._start)
         self.program: ProgramExecutor = program or HoldPosition(self._start)
         # lockstep: called after each axis step, before the next <Rob> (e.g. to wait until the
-        # emulated sensors have sampled the new state: virtual time must not outrun them)
+        # emulated sensors have sampled the new state: virtual time must not outrun them). It
+        # may return the rest of its wait, which runs once the next <Rob> is built, so the
+        # building overlaps with the devices' work.
         self._lockstep_sync = lockstep_sync if settings.lockstep else None
+        self._sync_rest: Callable[[], None] | None = None
         self._pose = pose_from_axes
         self.gateway_address = (
             settings.gateway_host or ethernet_config.ip_number,
@@ -544,6 +547,9 @@ class EmulatedRobotController:
             eipos_deg_or_mm=(0.0,) * 6,
             delay_count=self.stats.delay_count,
         )
+        if self._sync_rest is not None:
+            rest, self._sync_rest = self._sync_rest, None
+            rest()
         sent_wall_ns = time.time_ns()  # same clock as the kernel receive timestamps
         sent_ns = time.perf_counter_ns()
         self._socket.sendto(datagram, self._resolved_gateway)
@@ -568,7 +574,7 @@ class EmulatedRobotController:
         self._command = np.asarray(setpoint, float) + self._total_correction
         self.plant.step(self._command, self.settings.cycle_s)
         if self._lockstep_sync is not None:
-            self._lockstep_sync()
+            self._sync_rest = self._lockstep_sync()
 
     def _receive(self, ipoc_text: str, sent_ns: int, sent_wall_ns: int,
                  deadline_ns: int | None):

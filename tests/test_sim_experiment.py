@@ -108,12 +108,12 @@ def test_lockstep_barrier_waits_for_two_fresh_readings_and_gives_up_on_a_silent_
         poller = threading.Thread(target=poll)
         poller.start()
         before = busy.acquisitions
-        cell._wait_for_fresh_readings()
+        cell._lockstep_sync()()  # after the step, then before the next <Rob>
         assert busy.acquisitions >= before + 2 and cell.sensor_sync_timeouts == 0
         cell.readheads = {1: busy, 2: silent}
         cell.spec.sensor_sync_timeout_s = 0.05
         started = time.monotonic()
-        cell._wait_for_fresh_readings()
+        cell._lockstep_sync()()  # after the step, then before the next <Rob>
         assert cell.sensor_sync_timeouts == 1 and time.monotonic() - started < 5.0
         assert cell.sensor_sync_wait_s >= 0.05  # the held time is counted, timeouts included
         stop.set()
