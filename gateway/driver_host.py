@@ -75,23 +75,40 @@ class DriverHost:
 def start_host(name: str, board: SampleBoard, counters: CounterBoard, encoders: Sequence[Mapping[str, Any]],
                *, ready_timeout_s: float = 30.0) -> DriverHost:
     """Start a host process for `encoders` (validated option mappings) and wait until it runs."""
+    return start_hosts({name: encoders}, board, counters, ready_timeout_s=ready_timeout_s)[0]
+
+
+def start_hosts(groups: Mapping[str, Sequence[Mapping[str, Any]]], board: SampleBoard, counters: CounterBoard,
+                *, ready_timeout_s: float = 30.0) -> list[DriverHost]:
+    """Start one host process per group, all at once, and wait until every one runs (a cell
+    with six adapters then starts in about the time of one)."""
     context = mp.get_context("spawn")
-    # Readiness is a shared byte, not an Event: a supervisor SIGKILLed inside Event.wait()
-    # leaves its Condition expecting a wake-up, and the child's Event.set() then blocks forever
-    # (the host would outlive the supervisor holding its device). See gateway.stop_flag.
-    stop, ready = StopFlag(context), StopFlag(context)
-    process = context.Process(target=host_main, name=f"hilgw-drivers-{name}",
-                              args=(board.name, counters.name, [dict(e) for e in encoders], stop, ready),
-                              daemon=True)
-    with without_main_import():  # a restart must not wait for the parent's main module to import
-        process.start()
-    deadline = time.monotonic() + ready_timeout_s
-    while not ready.is_set():
-        time.sleep(0.02)
-        if not process.is_alive() or time.monotonic() > deadline:
-            process.kill()
-            raise RuntimeError(f"driver host {name!r} did not start (exit code {process.exitcode})")
-    return DriverHost(name, tuple(encoders), process, stop, ready)
+    hosts: list[DriverHost] = []
+    try:
+        for name, encoders in groups.items():
+            # Readiness is a shared byte, not an Event: a supervisor SIGKILLed inside
+            # Event.wait() leaves its Condition expecting a wake-up, and the child's Event.set()
+            # then blocks forever (the host would outlive the supervisor holding its device).
+            # See gateway.stop_flag.
+            stop, ready = StopFlag(context), StopFlag(context)
+            process = context.Process(target=host_main, name=f"hilgw-drivers-{name}",
+                                      args=(board.name, counters.name, [dict(e) for e in encoders], stop, ready),
+                                      daemon=True)
+            with without_main_import():  # a restart must not wait for the parent's main module to import
+                process.start()
+            hosts.append(DriverHost(name, tuple(encoders), process, stop, ready))
+        deadline = time.monotonic() + ready_timeout_s
+        for host in hosts:
+            while not host.ready_event.is_set():
+                time.sleep(0.02)
+                if not host.process.is_alive() or time.monotonic() > deadline:
+                    raise RuntimeError(f"driver host {host.name!r} did not start (exit code {host.process.exitcode})")
+    except BaseException:
+        for host in hosts:
+            if host.process.is_alive():
+                host.process.kill()
+        raise
+    return hosts
 
 
 def group_by_link(encoders: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:

@@ -24,7 +24,7 @@ from drivers.options import ConfigError
 from gateway import __version__
 from gateway.config import CellConfig, load_config
 from gateway.control_setup import build_compensator
-from gateway.driver_host import DriverHost, group_by_link, start_host
+from gateway.driver_host import DriverHost, group_by_link, start_host, start_hosts
 from gateway.loop_process import loop_main
 from gateway.loop_settings import loop_settings
 from gateway.sample_board import CounterBoard, SampleBoard
@@ -67,8 +67,7 @@ class Gateway:
         build_compensator(config)  # validates model, calibration and mode
         self.config = config
         self.board, self.counters, self.status = SampleBoard.create(), CounterBoard.create(), StatusBlock.create()
-        for name, encoders in group_by_link([e.options for e in config.encoders]).items():
-            self.hosts.append(start_host(name, self.board, self.counters, encoders))
+        self.hosts.extend(start_hosts(group_by_link([e.options for e in config.encoders]), self.board, self.counters))
         context = mp.get_context("spawn")
         if config.trace.enabled:
             schema = cycle_schema(sorted(e.joint for e in config.encoders), {s.value: s.name for s in GatewayState})

@@ -1,8 +1,11 @@
 """Drivers in their own process, publishing to the loop through shared memory."""
 
+import multiprocessing
 import time
 
-from gateway.driver_host import group_by_link, start_host
+import pytest
+
+from gateway.driver_host import group_by_link, start_host, start_hosts
 from gateway.sample_board import CounterBoard, SampleBoard
 from sim_devices.e201 import E201Device, E201Emulator
 from sim_devices.readhead import Readhead, ReadheadParams
@@ -39,3 +42,31 @@ def test_grouping_one_host_per_adapter_or_bus():
         {"type": "biss-can", "joint": 4, "interface": "slcan", "channel": "socket://h:1"},
     ])
     assert sorted(len(v) for v in groups.values()) == [1, 1, 2]
+
+
+def test_hosts_start_together_and_a_host_that_fails_takes_the_others_down():
+    readhead = Readhead(ReadheadParams(position_bits=26))
+    board, counters = SampleBoard.create(), CounterBoard.create()
+    try:
+        with E201Emulator(E201Device(readhead), tcp=("127.0.0.1", 0)) as first, \
+                E201Emulator(E201Device(readhead), tcp=("127.0.0.1", 0)) as second:
+            groups = {f"e201-j{j}": [{"type": "e201", "joint": j, "url": e.address, "position_bits": 26,
+                                     "radius_mm": 400.0}] for j, e in ((1, first), (2, second))}
+            hosts = start_hosts(groups, board, counters)
+            try:
+                assert [h.joints for h in hosts] == [(1,), (2,)] and all(h.alive() for h in hosts)
+            finally:
+                for host in hosts:
+                    host.stop()
+            # A host whose driver cannot be built exits: the error names it, and the host
+            # started beside it is not left running.
+            broken = dict(groups, bad=[{"type": "e201", "joint": 3, "position_bits": 26}])  # no url
+            before = {p.pid for p in multiprocessing.active_children()}
+            with pytest.raises(RuntimeError, match="driver host 'bad' did not start"):
+                start_hosts(broken, board, counters, ready_timeout_s=20.0)
+            time.sleep(0.2)
+            assert not [p for p in multiprocessing.active_children()
+                        if p.pid not in before and p.is_alive()]
+    finally:
+        board.close()
+        counters.close()
