@@ -103,6 +103,7 @@ class EmulatedCell:
         self._e201_emulators: dict[int, E201Emulator] = {}  # lockstep: served by _e201_server
         self._e201_server: E201LockstepServer | None = None
         self._served_joints: set[int] = set()  # lockstep: joints whose E201 link the server holds
+        self._sensors_released = False
         self._counted_readheads: list[Readhead] = []  # lockstep: the others, waited for by read count
         self._sync_targets: list[int] = []  # their read counts to wait for this cycle
 
@@ -143,7 +144,7 @@ class EmulatedCell:
         return the wait that holds virtual time until the gateway has this cycle's readings
         (the controller runs it once the next <Rob> is built)."""
         started = time.monotonic()
-        if self._e201_server is None and self._e201_emulators:
+        if self._e201_server is None and self._e201_emulators and not self._sensors_released:
             self._engage_e201_server()
         self._counted_readheads = [r for joint, r in self.readheads.items() if joint not in self._served_joints]
         self._sync_targets = [r.acquisitions + self.spec.sensor_sync_reads for r in self._counted_readheads]
@@ -182,6 +183,7 @@ class EmulatedCell:
     def release_sensors(self) -> None:
         """Give held E201 links back to their emulators (call once the controller stopped:
         a held read would otherwise wait out the driver's timeout)."""
+        self._sensors_released = True  # a controller still cycling falls back to counting reads
         if self._e201_server is not None:
             self._e201_server.release()
             self._e201_server = None
