@@ -23,7 +23,6 @@ from typing import Any
 from bench.cell_run import CellRun, LoopingProgram, HOME_DEG, POINTS_DEG, rss_kib
 from bench.common import RESULTS_DIR, write_result
 from gateway.states import GatewayState
-from gateway.status_block import Command
 from gateway.trace_read import trace_info
 
 
@@ -62,10 +61,8 @@ def soak(minutes: float, sample_s: float, timeout_count: int, auto_reset: bool =
             time.sleep(min(sample_s, max(0.0, end - time.monotonic())))
             samples.append(sample(run, started))
             if auto_reset and samples[-1]["state"] == GatewayState.FAULT:
-                run.gateway.command(Command.RESET)  # as an operator would, so compensation goes on
+                run.gateway.reset_and_arm()  # as an operator would, so compensation goes on
                 resets += 1
-            elif auto_reset and resets and samples[-1]["state"] == GatewayState.PASSIVE:
-                run.gateway.command(Command.ARM)  # a reset disarms: the operator arms again
             samples[-1]["resets"] = resets
             print(f"soak t={samples[-1]['t_s']:.0f}s late={samples[-1]['late']} "
                   f"rss={samples[-1]['rss_kib']} trace={samples[-1]['trace_bytes']}", flush=True)

@@ -103,6 +103,22 @@ class Gateway:
         assert self.status is not None
         self.status.send_command(command)
 
+    def reset_and_arm(self, timeout_s: float = 2.0) -> bool:
+        """What an operator does after a latched FAULT: RESET (which disarms: going live again
+        is a decision), then ARM. True once the loop reports itself armed within timeout_s."""
+        deadline = time.monotonic() + timeout_s
+        self.command(Command.RESET)
+        while (status := self.read_status()) is None or status.state == GatewayState.FAULT:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.01)
+        self.command(Command.ARM)
+        while (status := self.read_status()) is None or not status.armed:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.01)
+        return True
+
     def watch(self) -> str | None:
         """Restart dead driver hosts; returns a reason when the gateway cannot go on."""
         if self.loop_process is not None and not self.loop_process.is_alive():

@@ -29,7 +29,7 @@ unloaded arm's A2 torque evaluated at the elbow angle a2_balancer_q3_deg.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 from typing import Iterable, Mapping, Sequence
 
 import numpy as np

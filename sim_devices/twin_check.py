@@ -152,7 +152,7 @@ def run_compensated(budget: ErrorBudget, seed: int, feedback_joints: Sequence[in
     model = Kriging(regression=k.trend, theta_bounds=k.theta_bounds, n_starts=kriging_starts or k.n_starts, seed=0)
     model.fit(sample_poses, errors)
     twin.set_run("validation")
-    out, ideal = [], []
+    out = []
     for q in val_poses:
         jacobian = twin.nominal.position_jacobian(q)[:, :3]
         dq = np.zeros(6)

@@ -26,7 +26,7 @@ from control.campaign import (
     JointTableModel,
 )
 from control.campaign_synthetic import SyntheticCell
-from control.kinematics import KR210_HOME_DEG, GeometryErrors, Robot, kr210_r2700_extra_description, x_normal_tool
+from control.kinematics import KR210_HOME_DEG, Robot, kr210_r2700_extra_description, x_normal_tool
 from control.rotations import rpy_to_matrix
 
 BOX = dict(box_center_mm=[1900.0, 0.0, 1000.0], box_size_mm=[500.0, 1000.0, 800.0], nominal_abc_deg=[0.0, 70.0, 0.0], abc_halfrange_deg=15.0)

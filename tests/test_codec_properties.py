@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 import struct
 import tomllib
-from types import SimpleNamespace
 
 import pytest
 from hypothesis import HealthCheck, event, given, settings

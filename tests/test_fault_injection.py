@@ -11,13 +11,11 @@ import resource
 import time
 
 import numpy as np
-import pytest
 
 from bench.cell_run import CellRun, HOME_DEG, LoopingProgram, POINTS_DEG
 from bench.fault_campaign import STALE_NS, _pace
 from drivers.sample import SampleFlags
 from gateway.states import GatewayState, HoldReason
-from gateway.status_block import Command
 from gateway.trace_read import read_trace, trace_info
 
 PATHS = {1: "e201-pty", 2: "cia406", 3: "modbus"}
@@ -39,7 +37,7 @@ def _wait_healthy(run, timeout_s=15.0):
         if status is None:
             pass
         elif status.state == GatewayState.FAULT:
-            run.gateway.command(Command.RESET)
+            run.gateway.reset_and_arm()  # a reset alone leaves the gateway disarmed
         elif status.state == GatewayState.ARMED and not status.hold_reason & HoldReason.SAMPLE_UNUSABLE:
             return status
         time.sleep(0.01)

@@ -17,7 +17,9 @@ from gateway.status_block import Command
 from gateway.supervisor import Gateway
 from gateway.trace_read import read_trace, trace_info
 from sim_devices.cell import CellSpec, EmulatedCell
+from sim_devices.e201 import E201Device, E201Emulator, E201Faults
 from sim_devices.program import PointProgram
+from sim_devices.readhead import Readhead, ReadheadParams
 
 HOME = (0.0, -90.0, 90.0, 0.0, 0.0, 0.0)
 POINTS = [(5.0, -80.0, 85.0, 0.0, 10.0, 0.0), (-3.0, -95.0, 100.0, 0.0, 20.0, 0.0)]
@@ -200,3 +202,40 @@ def test_term_stops_cleanly_and_kill_leaves_a_readable_trace(tmp_path, signum):
     trace = read_trace(tmp_path / "traces")
     assert len(trace["seq"]) > 50  # at 4 ms, 1 s of cycles minus at most a flush interval
     assert (trace["seq"] == range(1, len(trace["seq"]) + 1)).all()
+
+
+def test_a_latched_fault_is_reset_and_armed_again_as_an_operator_does(tmp_path):
+    """A silent grating keeps the armed gateway DEGRADED until FAULT latches; RESET alone
+    would leave it disarmed (going live again is a decision), reset_and_arm arms it again."""
+    readhead = Readhead(ReadheadParams(position_bits=26))
+    with E201Emulator(E201Device(readhead, E201Faults(silent=True)), tcp=("127.0.0.1", 0)) as emulator:
+        port = free_udp_port()
+        (tmp_path / "cell.toml").write_text(
+            f'[rsi]\nrobot_ip = "127.0.0.1"\nlisten = "127.0.0.1"\nport = {port}\n\n'
+            f'[control]\nmode = "feedback"\n\n[limits]\ndegraded_fault_cycles = 20\n\n'
+            f'[trace]\ndir = "{tmp_path / "traces"}"\n\n'
+            f'[[encoders]]\ntype = "e201"\njoint = 1\nurl = "{emulator.address}"\nposition_bits = 26\n'
+            f'radius_mm = 450.0\n')
+        gateway = Gateway(str(tmp_path / "cell.toml"), arm=True, log=lambda m: None)
+        gateway.start()
+        robot = RawRobot(port)
+        stop = threading.Event()
+
+        def cycle():  # the robot keeps sending while the gateway degrades and the operator acts
+            ipoc = 0
+            while not stop.is_set():
+                ipoc += 1
+                robot.exchange(robot.datagram(ipoc))
+                time.sleep(0.004)
+
+        sender = threading.Thread(target=cycle)
+        sender.start()
+        try:
+            assert wait_status(gateway, lambda s: s.state == GatewayState.FAULT, 10.0).state == GatewayState.FAULT
+            assert gateway.reset_and_arm(timeout_s=5.0)
+            assert gateway.read_status().armed  # still silent: it degrades again, but armed
+        finally:
+            stop.set()
+            sender.join()
+            robot.close()
+            gateway.stop()

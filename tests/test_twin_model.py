@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sim_devices.budget import load_budget, parse_budget, SHIPPED_BUDGET_PATH
-from sim_devices.readhead import Readhead, ReadheadParams
+from sim_devices.readhead import ReadheadParams
 from sim_devices.twin import ErrorSources, KR210Twin, QuasiStaticSession
 from sim_devices.twin_check import run_check
 

@@ -27,7 +27,6 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from gateway.states import GatewayState
-from gateway.status_block import Command
 from gateway.supervisor import Gateway
 from sim_devices.budget import load_budget
 from sim_devices.cell import CellSpec, EmulatedCell
@@ -119,16 +118,6 @@ class SessionResult:
         return SessionResult(**json.loads(Path(path).read_text(encoding="utf-8")))
 
 
-def _wait_for(condition: Callable[[], bool], timeout_s: float = 2.0) -> bool:
-    """Poll a condition (a posted command is taken by the loop within a few cycles)."""
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
-
-
 def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
@@ -199,13 +188,11 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
                 if status is not None and status.state == GatewayState.FAULT:
                     # As the operator would: the latched fault is in the log and counted; the
                     # points measured meanwhile say whether they settled.
-                    gateway.command(Command.RESET)
                     fault_resets += 1
                     print(f"session {spec.name}: gateway latched FAULT; RESET and ARM ({fault_resets})",
                           file=sys.stderr, flush=True)
-                    _wait_for(lambda: (gateway.read_status() or status).state != GatewayState.FAULT)
-                    gateway.command(Command.ARM)  # a reset disarms
-                    _wait_for(lambda: bool((gateway.read_status() or status).armed))
+                    if not gateway.reset_and_arm():
+                        print(f"session {spec.name}: not armed again within 2 s", file=sys.stderr, flush=True)
         finally:
             stats = controller.stop()
             cycling_s = time.monotonic() - cycling_from
