@@ -65,11 +65,20 @@ class DriverHost:
         return self.process.is_alive()
 
     def stop(self, timeout_s: float = 5.0) -> None:
-        self.stop_event.set()
-        self.process.join(timeout_s)
-        if self.process.is_alive():
-            self.process.kill()
-            self.process.join(1.0)
+        stop_hosts([self], timeout_s)
+
+
+def stop_hosts(hosts: Sequence[DriverHost], timeout_s: float = 5.0) -> None:
+    """Ask every host to stop, then wait for them: each notices within its counter period,
+    so six hosts stop in the time of one."""
+    for host in hosts:
+        host.stop_event.set()
+    deadline = time.monotonic() + timeout_s
+    for host in hosts:
+        host.process.join(max(0.0, deadline - time.monotonic()))
+        if host.process.is_alive():
+            host.process.kill()
+            host.process.join(1.0)
 
 
 def start_host(name: str, board: SampleBoard, counters: CounterBoard, encoders: Sequence[Mapping[str, Any]],
@@ -80,8 +89,8 @@ def start_host(name: str, board: SampleBoard, counters: CounterBoard, encoders: 
 
 def start_hosts(groups: Mapping[str, Sequence[Mapping[str, Any]]], board: SampleBoard, counters: CounterBoard,
                 *, ready_timeout_s: float = 30.0) -> list[DriverHost]:
-    """Start one host process per group, all at once, and wait until every one runs (a cell
-    with six adapters then starts in about the time of one)."""
+    """Start one host process per group, all at once, and wait until every one runs: a cell
+    with six adapters then starts in about the time of one."""
     context = mp.get_context("spawn")
     hosts: list[DriverHost] = []
     try:
@@ -97,18 +106,29 @@ def start_hosts(groups: Mapping[str, Sequence[Mapping[str, Any]]], board: Sample
             with without_main_import():  # a restart must not wait for the parent's main module to import
                 process.start()
             hosts.append(DriverHost(name, tuple(encoders), process, stop, ready))
-        deadline = time.monotonic() + ready_timeout_s
-        for host in hosts:
-            while not host.ready_event.is_set():
-                time.sleep(0.02)
-                if not host.process.is_alive() or time.monotonic() > deadline:
-                    raise RuntimeError(f"driver host {host.name!r} did not start (exit code {host.process.exitcode})")
+        wait_until_ready(hosts, ready_timeout_s)
     except BaseException:
-        for host in hosts:
-            if host.process.is_alive():
-                host.process.kill()
+        _kill(hosts)
         raise
     return hosts
+
+
+def wait_until_ready(hosts: Sequence[DriverHost], timeout_s: float = 30.0) -> None:
+    """Wait until every host runs; RuntimeError naming the first that died or did not come
+    up in time (every host is then killed: none is left holding its device)."""
+    deadline = time.monotonic() + timeout_s
+    for host in hosts:
+        while not host.ready_event.is_set():
+            if not host.process.is_alive() or time.monotonic() > deadline:
+                _kill(hosts)
+                raise RuntimeError(f"driver host {host.name!r} did not start (exit code {host.process.exitcode})")
+            time.sleep(0.02)
+
+
+def _kill(hosts: Sequence[DriverHost]) -> None:
+    for host in hosts:
+        if host.process.is_alive():
+            host.process.kill()
 
 
 def group_by_link(encoders: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:

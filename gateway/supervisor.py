@@ -24,7 +24,7 @@ from drivers.options import ConfigError
 from gateway import __version__
 from gateway.config import CellConfig, load_config
 from gateway.control_setup import build_compensator
-from gateway.driver_host import DriverHost, group_by_link, start_host, start_hosts
+from gateway.driver_host import DriverHost, group_by_link, start_host, start_hosts, stop_hosts
 from gateway.loop_process import loop_main
 from gateway.loop_settings import loop_settings
 from gateway.sample_board import CounterBoard, SampleBoard
@@ -67,6 +67,8 @@ class Gateway:
         build_compensator(config)  # validates model, calibration and mode
         self.config = config
         self.board, self.counters, self.status = SampleBoard.create(), CounterBoard.create(), StatusBlock.create()
+        # Every host runs before the loop starts: a robot already sending would otherwise meet
+        # an armed loop without samples (DEGRADED, then FAULT if a driver is slow to come up).
         self.hosts.extend(start_hosts(group_by_link([e.options for e in config.encoders]), self.board, self.counters))
         context = mp.get_context("spawn")
         if config.trace.enabled:
@@ -160,8 +162,7 @@ class Gateway:
             self.writer.join(10.0)
             if self.writer.is_alive():
                 self.writer.kill()
-        for host in self.hosts:
-            host.stop()
+        stop_hosts(self.hosts)
         self.hosts.clear()
         for block in (self.ring, self.board, self.counters, self.status):
             if block is not None:

@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from gateway.driver_host import group_by_link, start_host, start_hosts
+from gateway.driver_host import group_by_link, start_host, start_hosts, stop_hosts
 from gateway.sample_board import CounterBoard, SampleBoard
 from sim_devices.e201 import E201Device, E201Emulator
 from sim_devices.readhead import Readhead, ReadheadParams
@@ -56,8 +56,9 @@ def test_hosts_start_together_and_a_host_that_fails_takes_the_others_down():
             try:
                 assert [h.joints for h in hosts] == [(1,), (2,)] and all(h.alive() for h in hosts)
             finally:
-                for host in hosts:
-                    host.stop()
+                stop_hosts(hosts)  # asked all at once, then waited for
+            assert not any(h.alive() for h in hosts)
+            assert all(h.process.exitcode == 0 for h in hosts)  # stopped, not killed
             # A host whose driver cannot be built exits: the error names it, and the host
             # started beside it is not left running.
             broken = dict(groups, bad=[{"type": "e201", "joint": 3, "position_bits": 26}])  # no url
