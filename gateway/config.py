@@ -55,14 +55,25 @@ LIMITS_OPTIONS: dict[str, Option] = {
                                     check=positive),
 }
 
+def _gain(value: Any) -> str | None:
+    """A gain >= 0, or six of them (one per joint)."""
+    if isinstance(value, list):
+        if len(value) == 6 and all(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0
+                                   for v in value):
+            return None
+        return "a number >= 0, or a list of six numbers >= 0 (A1..A6)"
+    return None if value >= 0 else "a value >= 0"
+
+
 CONTROL_OPTIONS: dict[str, Option] = {
     "mode": Option(str, "feedback+kriging", choices=("none", "similarity", "feedback", "feedback+kriging")),
     "model": Option(str, "", "fitted Kriging model file (relative to this file)"),
     "calibration": Option(str, "", "grating calibration file (relative to this file)"),
     "coarse_step_deg": Option(float, 0.003, "coarse-phase step per gains cycle", check=positive),
     "coarse_threshold_deg": Option(float, 0.01, "switch to PD below this error", check=positive),
-    "kp": Option(float, 0.05, "PD proportional gain", check=non_negative),
-    "kd": Option(float, 0.05, "PD derivative gain", check=non_negative),
+    "kp": Option((float, list), 0.05, "PD proportional gain per gains cycle: one number, or six (A1..A6)",
+                 check=_gain),
+    "kd": Option((float, list), 0.05, "PD derivative gain: one number, or six (A1..A6)", check=_gain),
     "tolerance_deg": Option(float, 0.0005, "a joint is settled inside this error", check=positive),
     "settle_cycles": Option(int, 25, "cycles inside tolerance before Settled", check=positive),
     "standstill_cycles": Option(int, 10, "constant setpoints for this many cycles = arrived", check=positive),
@@ -195,8 +206,8 @@ class ControlConfig:
     calibration: str
     coarse_step_deg: float
     coarse_threshold_deg: float
-    kp: float
-    kd: float
+    kp: float | tuple[float, ...]  # one for every joint, or six
+    kd: float | tuple[float, ...]
     tolerance_deg: float
     settle_cycles: int
     standstill_cycles: int
@@ -299,6 +310,9 @@ def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256
             or len(set(approach)) != len(approach):
         raise ConfigError("control.approach_joints", approach, "distinct joint numbers 1..6")
     control_values["approach_joints"] = tuple(approach)
+    for gain in ("kp", "kd"):
+        if isinstance(control_values[gain], list):
+            control_values[gain] = tuple(float(v) for v in control_values[gain])
     control = ControlConfig(**control_values)
     trace = TraceConfig(**_section(document, "trace", TRACE_OPTIONS))
     rt_values = _section(document, "rt", RT_OPTIONS)

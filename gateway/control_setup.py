@@ -45,8 +45,9 @@ def loop_config(config: CellConfig) -> JointLoopConfig:
     """The joint loop's gains, carried from `gains_cycle_ms` to the RSI cycle."""
     c = config.control
     ratio = config.rsi.cycle_ms / c.gains_cycle_ms
+    kp = tuple(v * ratio for v in c.kp) if isinstance(c.kp, tuple) else c.kp * ratio
     return JointLoopConfig(coarse_step_deg=c.coarse_step_deg * ratio, fine_threshold_deg=c.coarse_threshold_deg,
-                           kp=c.kp * ratio, kd=c.kd, tolerance_deg=c.tolerance_deg, settle_cycles=c.settle_cycles)
+                           kp=kp, kd=c.kd, tolerance_deg=c.tolerance_deg, settle_cycles=c.settle_cycles)
 
 
 def build_compensator(config: CellConfig) -> Compensator:

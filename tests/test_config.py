@@ -38,6 +38,17 @@ def test_defaults_fill_in():
     assert config.encoders[0].options["poll_hz"] == 1000.0
 
 
+def test_gains_per_joint_are_carried_to_the_rsi_cycle():
+    from gateway.control_setup import loop_config
+
+    config = parse_config(minimal(rsi={"robot_ip": "10.0.0.2", "cycle_ms": 4},
+                                  control={"kp": [0.05, 0.05, 0.05, 0.15, 0.15, 0.15], "kd": 0.05}))
+    assert config.control.kp == (0.05, 0.05, 0.05, 0.15, 0.15, 0.15)
+    gains = loop_config(config).per_joint(6)
+    assert gains["kp"] == pytest.approx([0.05 / 3] * 3 + [0.05] * 3)  # the 12 ms gains at 4 ms
+    assert gains["kd"] == pytest.approx([0.05] * 6)
+
+
 def test_nominal_angle_uses_zero_and_wraps_the_short_way():
     config = parse_config(minimal(encoders=[encoder(counts_per_deg=1000.0, zero_counts=100)]))
     enc = config.encoders[0]
@@ -72,6 +83,9 @@ def test_nominal_angle_uses_zero_and_wraps_the_short_way():
         (minimal(encoders=[encoder(ma_clock="99")]), "encoders[0].ma_clock", "one of"),
         (minimal(rt={"cpu_affinity": [1, -1]}), "rt.cpu_affinity", "CPU numbers"),
         (minimal(control={"approach_joints": [4, 4]}), "control.approach_joints", "distinct joint numbers"),
+        (minimal(control={"kp": [0.05, 0.05]}), "control.kp", "a list of six numbers >= 0"),
+        (minimal(control={"kd": [0.05] * 5 + [-0.1]}), "control.kd", "a list of six numbers >= 0"),
+        (minimal(control={"kp": -0.1}), "control.kp", "a value >= 0"),
         (minimal(trace={"flush_ms": 1000.0}), "trace.flush_ms", "10.0..250.0"),
     ],
 )

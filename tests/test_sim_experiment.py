@@ -86,6 +86,15 @@ def test_the_longest_chain_of_sessions_starts_first(tmp_path):
     assert sorted(order) == sorted(experiment._jobs())
 
 
+def test_wrist_gains_go_to_the_sessions_with_wrist_gratings_only(tmp_path):
+    jobs = Experiment(ExperimentOptions(out=str(tmp_path), wrist_kp=0.2))._jobs()
+    assert jobs["feedback_6"].spec.kp == (0.05, 0.05, 0.05, 0.2, 0.2, 0.2)
+    assert jobs["fk_6"].prepare().kp == (0.05, 0.05, 0.05, 0.2, 0.2, 0.2)
+    assert jobs["feedback_3"].spec.kp == () and jobs["fk_3"].spec.kp == ()  # the paper's loop, unchanged
+    with pytest.raises(ExperimentError, match="--wrist-kp -1"):
+        Experiment(ExperimentOptions(out=str(tmp_path), wrist_kp=-1.0))
+
+
 class _Readhead:
     def __init__(self):
         self.acquisitions = 0

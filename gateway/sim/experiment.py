@@ -64,6 +64,7 @@ PATH_SETS = {
     "mixed": {1: "e201-pty", 2: "cia406", 3: "modbus", 4: "biss-can", 5: "e201-tcp", 6: "e201-tcp"},
 }
 ALL_JOINTS = (1, 2, 3, 4, 5, 6)
+PAPER_KP = 0.05  # the paper's PD gain per 12 ms cycle (the gateway's default)
 #: Beyond the paper: the approach direction of joints as Kriging inputs (lost motion depends
 #: on it). Without gratings all six joints; with gratings on A1-A3 (which take out their own
 #: lost motion) the wrist joints.
@@ -93,6 +94,9 @@ class ExperimentOptions:
     coverage: str = "edges"  # sample plan: "edges" puts a fifth of the samples on the box's corners and edges
     poll_hz: float = 2000.0  # the gateway's E201 poll rate
     sensor_sync_reads: int = 2  # lockstep: fresh device reads awaited per cycle (0: none)
+    # PD gain kp (per 12 ms) of A4-A6 where they carry gratings. The paper's 0.05 is for
+    # A1-A3; the wrists, with full backlash and little load, creep across it at kp e.
+    wrist_kp: float = 0.15
 
 
 @dataclass
@@ -211,6 +215,8 @@ class Experiment:
         bad = [j for j in options.gratings if j not in ALL_JOINTS]
         if bad or not options.gratings or len(set(options.gratings)) != len(options.gratings):
             raise ExperimentError(f"--gratings {options.gratings}: expected distinct joints from 1..6")
+        if not options.wrist_kp >= 0:
+            raise ExperimentError(f"--wrist-kp {options.wrist_kp}: expected a gain >= 0")
         if options.paths not in PATH_SETS:
             raise ExperimentError(f"--paths {options.paths!r}: expected one of {', '.join(PATH_SETS)}")
         self.options = options
@@ -254,6 +260,9 @@ class Experiment:
     def _make_spec(self, name: str, points: Sequence[Sequence[float]], names: Sequence[str], kinds: Sequence[str],
                    **kwargs: Any) -> SessionSpec:
         o = self.options
+        wrist_gratings = any(j >= 4 for j in kwargs.get("grating_paths", {}))
+        if wrist_gratings and "kp" not in kwargs:
+            kwargs["kp"] = (PAPER_KP,) * 3 + (o.wrist_kp,) * 3
         return SessionSpec(name=name, out_dir=str(self.out_dir / "sessions" / name), budget_path=self.budget_path,
                            seed=o.seed, points_deg=tuple(tuple(p) for p in points), point_names=tuple(names),
                            run_kinds=tuple(kinds), tool_xyz_mm=self.settings.smr_mm, cycle_ms=o.cycle_ms,
@@ -683,11 +692,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--coverage", choices=("edges", "random"), default="edges",
                         help="sample plan: edges (default: a fifth of the samples on the box's corners and edges, "
                              "so validation poses near a corner are not extrapolated) or random (the paper's)")
-    parser.add_argument("--poll-hz", type=float, default=2000.0, help="the gateway's E201 poll rate (default 2000)")
+    parser.add_argument("--poll-hz", type=float, default=2000.0,
+                        help="the gateway's E201 poll rate (default 2000; in lockstep the cell holds each read "
+                             "until the next cycle, which paces the driver instead)")
     parser.add_argument("--sensor-sync-reads", type=int, choices=(0, 1, 2), default=2,
-                        help="lockstep: fresh reads of every readhead awaited after each cycle (default 2: the "
-                             "gateway sees the cycle's state; 1: up to a cycle old, faster; 0: no wait, virtual "
-                             "time outruns the devices)")
+                        help="lockstep, CiA 406 / Modbus / BiSS over CAN (E201 reads are held to one per cycle): "
+                             "fresh reads of every readhead awaited after each cycle (default 2: the gateway sees "
+                             "the cycle's state; 1: up to a cycle old, faster; 0: no wait, virtual time outruns "
+                             "the devices)")
+    parser.add_argument("--wrist-kp", type=float, default=0.15,
+                        help="PD gain kp per 12 ms of A4-A6 where they carry gratings (default 0.15; A1-A3 keep "
+                             "the paper's 0.05). The wrists have their full backlash and little load: at 0.05 "
+                             "they creep across it at kp x error after an overshoot")
     parser.add_argument("--jobs", type=_positive, default=2, help="sessions run at the same time (default 2)")
     parser.add_argument("--kriging-starts", type=_positive, help="Kriging optimiser starts (default: [kriging] n_starts)")
     parser.add_argument("--no-baselines", action="store_true", help="skip the LM calibration baselines")
@@ -708,7 +724,8 @@ def run(args: argparse.Namespace) -> int:
         registration=args.registration, cycle_ms=args.cycle_ms, gratings=args.gratings, six=not args.no_six,
         paths=args.paths, realtime=args.realtime, jobs=args.jobs, calib_steps=args.calib_steps, out=args.out,
         kriging_starts=args.kriging_starts, baselines=not args.no_baselines, approach=not args.no_approach,
-        poll_hz=args.poll_hz, sensor_sync_reads=args.sensor_sync_reads, coverage=args.coverage)
+        poll_hz=args.poll_hz, sensor_sync_reads=args.sensor_sync_reads, coverage=args.coverage,
+        wrist_kp=args.wrist_kp)
     try:
         document = Experiment(options).run()
     except (ExperimentError, ValueError) as exc:

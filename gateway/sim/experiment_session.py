@@ -69,6 +69,7 @@ class SessionSpec:
     e201_poll_hz: float | None = 2000.0
     sensor_sync_reads: int = 2
     hold_e201_reads: bool = True  # lockstep: E201 reads held to one per cycle (sim_devices.e201_lockstep)
+    kp: tuple[float, ...] = ()  # the gateway's [control] kp per joint (empty: its default)
 
     def __post_init__(self) -> None:
         if not (len(self.points_deg) == len(self.point_names) == len(self.run_kinds)):
@@ -169,7 +170,8 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
         cell_file = out / "cell.toml"
         cell_file.write_text(cell.cell_toml(
             trace_dir=out / "traces", mode=spec.mode, model=spec.model_path, calibration=spec.calibration_path,
-            control={"tool_xyz_mm": list(spec.tool_xyz_mm), "approach_joints": list(spec.approach_joints)}),
+            control={"tool_xyz_mm": list(spec.tool_xyz_mm), "approach_joints": list(spec.approach_joints),
+                     **({"kp": list(spec.kp)} if spec.kp else {})}),
             encoding="utf-8")
         gateway = Gateway(str(cell_file), arm=True, log=lambda message: print(message, file=sys.stderr, flush=True))
         gateway.start()
