@@ -132,10 +132,11 @@ def test_lockstep_barrier_waits_for_two_fresh_readings_and_gives_up_on_a_silent_
 
 
 @pytest.mark.timeout(900)
-def test_a_reduced_experiment_runs_every_stage_through_the_real_stack(tmp_path, capsys):
+def test_a_reduced_experiment_runs_every_stage_through_the_real_stack(tmp_path, capsys, monkeypatch):
     out = tmp_path / "exp"
+    monkeypatch.chdir(tmp_path)  # a relative --out, as `make demo` gives it
     code = hilgw(["sim", "experiment", "--samples", "26", "--validation", "3", "--registration", "3",
-                  "--calib-steps", "2", "--kriging-starts", "2", "--seed", "2", "--out", str(out)])
+                  "--calib-steps", "2", "--kriging-starts", "2", "--seed", "2", "--out", "exp"])
     printed = capsys.readouterr().out
     assert code == 0, printed
     results = json.loads((out / "results.json").read_text())

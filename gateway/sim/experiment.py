@@ -238,7 +238,9 @@ class Experiment:
         if n_samples < 2 * n_terms:
             raise ExperimentError(f"--samples {n_samples}: a {self.kriging.trend} Kriging on {n_inputs} inputs needs at "
                                   f"least {2 * n_terms} sample poses" + (" (--no-approach: 6 inputs)" if options.approach else ""))
-        self.out_dir = Path(options.out)
+        # Absolute: each session's cell file names the models and calibrations it uses, and a
+        # cell file resolves relative paths against its own directory, not ours.
+        self.out_dir = Path(options.out).resolve()
         self.plans = _plans(options, self.settings, self.robot)
         self.grating_sets = {"": tuple(sorted(options.gratings))}
         if options.six and tuple(sorted(options.gratings)) != ALL_JOINTS:
