@@ -106,29 +106,18 @@ def start_hosts(groups: Mapping[str, Sequence[Mapping[str, Any]]], board: Sample
             with without_main_import():  # a restart must not wait for the parent's main module to import
                 process.start()
             hosts.append(DriverHost(name, tuple(encoders), process, stop, ready))
-        wait_until_ready(hosts, ready_timeout_s)
+        deadline = time.monotonic() + ready_timeout_s
+        for host in hosts:
+            while not host.ready_event.is_set():
+                if not host.process.is_alive() or time.monotonic() > deadline:
+                    raise RuntimeError(f"driver host {host.name!r} did not start (exit code {host.process.exitcode})")
+                time.sleep(0.02)
     except BaseException:
-        _kill(hosts)
+        for host in hosts:  # none is left holding its device
+            if host.process.is_alive():
+                host.process.kill()
         raise
     return hosts
-
-
-def wait_until_ready(hosts: Sequence[DriverHost], timeout_s: float = 30.0) -> None:
-    """Wait until every host runs; RuntimeError naming the first that died or did not come
-    up in time (every host is then killed: none is left holding its device)."""
-    deadline = time.monotonic() + timeout_s
-    for host in hosts:
-        while not host.ready_event.is_set():
-            if not host.process.is_alive() or time.monotonic() > deadline:
-                _kill(hosts)
-                raise RuntimeError(f"driver host {host.name!r} did not start (exit code {host.process.exitcode})")
-            time.sleep(0.02)
-
-
-def _kill(hosts: Sequence[DriverHost]) -> None:
-    for host in hosts:
-        if host.process.is_alive():
-            host.process.kill()
 
 
 def group_by_link(encoders: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:

@@ -14,6 +14,7 @@ import re
 import tempfile
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -104,8 +105,6 @@ class EmulatedCell:
         self._e201_server: E201LockstepServer | None = None
         self._served_joints: set[int] = set()  # lockstep: joints whose E201 link the server holds
         self._sensors_released = False
-        self._counted_readheads: list[Readhead] = []  # lockstep: the others, waited for by read count
-        self._sync_targets: list[int] = []  # their read counts to wait for this cycle
 
     def start(self) -> EmulatedCell:
         try:
@@ -146,22 +145,21 @@ class EmulatedCell:
         started = time.monotonic()
         if self._e201_server is None and self._e201_emulators and not self._sensors_released:
             self._engage_e201_server()
-        self._counted_readheads = [r for joint, r in self.readheads.items() if joint not in self._served_joints]
-        self._sync_targets = [r.acquisitions + self.spec.sensor_sync_reads for r in self._counted_readheads]
+        counted = [r for joint, r in self.readheads.items() if joint not in self._served_joints]
+        targets = [r.acquisitions + self.spec.sensor_sync_reads for r in counted]
         if self._e201_server is not None:
             self._e201_server.answer_held()
         self.sensor_sync_wait_s += time.monotonic() - started
-        return self._finish_lockstep_sync
+        return partial(self._finish_lockstep_sync, counted, targets)
 
-    def _finish_lockstep_sync(self) -> None:
+    def _finish_lockstep_sync(self, counted: Sequence[Readhead], targets: Sequence[int]) -> None:
         started = time.monotonic()
         try:
             if (self._e201_server is not None
                     and not self._e201_server.wait_until_asked(self.spec.sensor_sync_timeout_s)):
                 self.sensor_sync_timeouts += 1  # a silent device must not stop the robot
                 return
-            self._wait_for_reads(self._counted_readheads, self._sync_targets,
-                                 started + self.spec.sensor_sync_timeout_s)
+            self._wait_for_reads(counted, targets, started + self.spec.sensor_sync_timeout_s)
         finally:
             self.sensor_sync_wait_s += time.monotonic() - started
 
