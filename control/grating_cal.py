@@ -24,7 +24,7 @@ import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Iterable, Literal, Mapping
+from typing import Callable, Iterable, Literal, Mapping
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -54,6 +54,13 @@ class GratingCalibration:
         scale = self.counts_per_deg * (1.0 + self.cte_ppm_K * 1e-6 * delta_temperature_K)
         out = (np.asarray(counts, dtype=float) - self.zero_counts) / scale
         return float(out) if out.ndim == 0 else out
+
+    def scalar_converter(self, delta_temperature_K: float = 0.0) -> Callable[[int], float]:
+        """counts -> deg for one reading in plain floats, equal to `counts_to_deg` to the bit:
+        what the cycle loop calls per grating per cycle (numpy costs microseconds per call)."""
+        scale = self.counts_per_deg * (1.0 + self.cte_ppm_K * 1e-6 * delta_temperature_K)
+        zero = float(self.zero_counts)
+        return lambda counts: (float(counts) - zero) / scale
 
     def deg_to_counts(self, angle_deg: ArrayLike, delta_temperature_K: float = 0.0) -> NDArray[np.float64] | float:
         """Reading (counts, not rounded) expected at a joint angle: the inverse of counts_to_deg."""

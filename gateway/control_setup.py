@@ -35,7 +35,7 @@ def angle_converters(config: CellConfig) -> dict[int, Callable[[int], float]]:
     for encoder in config.encoders:
         calibration = calibrations.get(encoder.joint - 1)
         if calibration is not None:
-            converters[encoder.joint] = lambda counts, cal=calibration: float(cal.counts_to_deg(counts))
+            converters[encoder.joint] = calibration.scalar_converter()
         else:
             converters[encoder.joint] = encoder.angle_converter()
     return converters

@@ -73,6 +73,16 @@ def test_temperature_correction_undoes_expansion() -> None:
     assert cal.deg_to_counts(cal.counts_to_deg(123456.0, 5.0), 5.0) == pytest.approx(123456.0)
 
 
+def test_scalar_converter_equals_counts_to_deg_to_the_bit() -> None:
+    angles = -95.0 + np.arange(61)
+    cal = calibrate_grating(scale_counts(angles), start_deg=-95.0, cte_ppm_K=10.1).calibration
+    rng = np.random.default_rng(4)
+    for dt_K in (0.0, 5.0):
+        convert = cal.scalar_converter(dt_K)
+        for counts in rng.integers(-2**25, 2**25, 200).tolist():
+            assert convert(counts) == cal.counts_to_deg(counts, dt_K)
+
+
 def test_refuses_bad_readings() -> None:
     with pytest.raises(ValueError, match="at least 2 readings"):
         calibrate_grating([5.0], start_deg=0.0)
