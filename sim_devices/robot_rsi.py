@@ -168,53 +168,57 @@ _KR210_AXES = np.array([
     (0.0, 0.0, -1.0), (0.0, 1.0, 0.0), (0.0, 1.0, 0.0),
     (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (-1.0, 0.0, 0.0),
 ])
-
-
-def _rotation(axis: Sequence[float], angle_rad: float) -> tuple[tuple[float, float, float], ...]:
-    """Rotation matrix (rows) about a unit axis (Rodrigues), as plain floats."""
-    x, y, z = (float(v) for v in axis)
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
-    t = 1.0 - c
-    return ((c + t * x * x, t * x * y - s * z, t * x * z + s * y),
-            (t * x * y + s * z, c + t * y * y, t * y * z - s * x),
-            (t * x * z - s * y, t * y * z + s * x, c + t * z * z))
-
-
-def _matmul3(a: Sequence[Sequence[float]], b: Sequence[Sequence[float]]) -> tuple[tuple[float, float, float], ...]:
-    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a
-    (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = b
-    return ((a00 * b00 + a01 * b10 + a02 * b20, a00 * b01 + a01 * b11 + a02 * b21, a00 * b02 + a01 * b12 + a02 * b22),
-            (a10 * b00 + a11 * b10 + a12 * b20, a10 * b01 + a11 * b11 + a12 * b21, a10 * b02 + a11 * b12 + a12 * b22),
-            (a20 * b00 + a21 * b10 + a22 * b20, a20 * b01 + a21 * b11 + a22 * b21, a20 * b02 + a21 * b12 + a22 * b22))
-
-
-_FLANGE_ROTATION = _rotation((0.0, 1.0, 0.0), math.pi / 2)
 _KR210_CHAIN = tuple((tuple(map(float, origin)), tuple(map(float, axis)))
                      for origin, axis in zip(_KR210_ORIGINS_M, _KR210_AXES))
+
+
+def _coordinate_axis(axis: Sequence[float]) -> tuple[int, float]:
+    """(index, sign) of an axis along x, y or z; every KR210 joint turns about one."""
+    index = max(range(3), key=lambda k: abs(axis[k]))
+    if abs(abs(axis[index]) - 1.0) > 1e-12 or any(abs(axis[k]) > 1e-12 for k in range(3) if k != index):
+        raise ValueError(f"joint axis {tuple(axis)} is not a coordinate axis")
+    return index, math.copysign(1.0, axis[index])
+
+
+_KR210_FAST_CHAIN = tuple((origin, *_coordinate_axis(axis)) for origin, axis in _KR210_CHAIN)
 
 
 def kr210_flange_pose_mm_deg(axes_deg: Sequence[float]) -> tuple[float, ...]:
     """Flange pose (X, Y, Z mm; A, B, C deg, KUKA ZYX Euler) of a KR210 R2700 extra.
 
-    Plain-float 3 x 3 arithmetic: the controller computes it every cycle (RIst, RSol), and
-    numpy's per-call overhead on 3-vectors made it the emulator's largest cost.
+    Plain floats, and each joint's rotation about its coordinate axis turns just two columns
+    of the running rotation: the controller computes this twice a cycle (RIst, RSol).
     """
-    rotation: Sequence[Sequence[float]] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    # columns of the running rotation (base <- link)
+    c0x, c0y, c0z = 1.0, 0.0, 0.0
+    c1x, c1y, c1z = 0.0, 1.0, 0.0
+    c2x, c2y, c2z = 0.0, 0.0, 1.0
     px = py = pz = 0.0
-    for ((ox, oy, oz), axis), angle_deg in zip(_KR210_CHAIN, axes_deg):
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation
-        px += r00 * ox + r01 * oy + r02 * oz
-        py += r10 * ox + r11 * oy + r12 * oz
-        pz += r20 * ox + r21 * oy + r22 * oz
-        rotation = _matmul3(rotation, _rotation(axis, math.radians(float(angle_deg))))
-    rotation = _matmul3(rotation, _FLANGE_ROTATION)
-    cos_b = math.hypot(rotation[0][0], rotation[1][0])
-    b = math.atan2(-rotation[2][0], cos_b)
+    for ((ox, oy, oz), index, sign), angle_deg in zip(_KR210_FAST_CHAIN, axes_deg):
+        px += c0x * ox + c1x * oy + c2x * oz
+        py += c0y * ox + c1y * oy + c2y * oz
+        pz += c0z * ox + c1z * oy + c2z * oz
+        angle = sign * math.radians(angle_deg)
+        c, s = math.cos(angle), math.sin(angle)
+        if index == 0:  # R Rx: columns 1 and 2
+            c1x, c1y, c1z, c2x, c2y, c2z = (c * c1x + s * c2x, c * c1y + s * c2y, c * c1z + s * c2z,
+                                            c * c2x - s * c1x, c * c2y - s * c1y, c * c2z - s * c1z)
+        elif index == 1:  # R Ry: columns 2 and 0
+            c2x, c2y, c2z, c0x, c0y, c0z = (c * c2x + s * c0x, c * c2y + s * c0y, c * c2z + s * c0z,
+                                            c * c0x - s * c2x, c * c0y - s * c2y, c * c0z - s * c2z)
+        else:  # R Rz: columns 0 and 1
+            c0x, c0y, c0z, c1x, c1y, c1z = (c * c0x + s * c1x, c * c0y + s * c1y, c * c0z + s * c1z,
+                                            c * c1x - s * c0x, c * c1y - s * c0y, c * c1z - s * c0z)
+    # the flange frame: a quarter turn about y (new column 0 = -old column 2, column 2 = old column 0)
+    r00, r10, r20 = -c2x, -c2y, -c2z
+    r21, r22 = c1z, c0z
+    cos_b = math.hypot(r00, r10)
+    b = math.atan2(-r20, cos_b)
     if cos_b > 1e-9:
-        a = math.atan2(rotation[1][0], rotation[0][0])
-        c = math.atan2(rotation[2][1], rotation[2][2])
+        a = math.atan2(r10, r00)
+        c = math.atan2(r21, r22)
     else:  # gimbal lock at B = +-90 deg: put all of the remaining rotation into A
-        a = math.atan2(-rotation[0][1], rotation[1][1])
+        a = math.atan2(-c1x, c1y)
         c = 0.0
     return (px * 1000.0, py * 1000.0, pz * 1000.0, math.degrees(a), math.degrees(b), math.degrees(c))
 
