@@ -10,7 +10,7 @@ import hashlib
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 from drivers.options import ConfigError, Option, in_range, non_negative, parse_options, positive
 from drivers.registry import validate_encoder
@@ -335,6 +335,7 @@ def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256
             raise ConfigError(f"{where}.joint", joint, f"a joint without a grating yet (encoders[{seen_joints[joint]}] has it)")
         seen_joints[joint] = index
         encoders.append(EncoderConfig(joint=joint, type=values["type"], options=values))
+    _check_hosts([e.options for e in encoders])
 
     _check_limits(limits)
     status = StatusConfig(**_section(document, "status", STATUS_OPTIONS))
@@ -343,6 +344,20 @@ def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256
         raise ConfigError("metrics.port", metrics.port, f"a port other than status.port ({status.port})")
     return CellConfig(rsi, limits, tuple(encoders), control, trace, rt, source, sha256, dict(document),
                       status=status, metrics=metrics)
+
+
+def _check_hosts(encoders: Sequence[Mapping[str, Any]]) -> None:
+    # One process opens a CAN channel: encoders sharing a channel cannot be split over hosts.
+    first: dict[str, tuple[int, str]] = {}
+    for index, options in enumerate(encoders):
+        channel = options.get("channel")
+        if not channel:
+            continue
+        link = f"{options.get('interface', 'can')}:{channel}"
+        other_index, other_host = first.setdefault(link, (index, options["host"]))
+        if options["host"] != other_host:
+            raise ConfigError(f"encoders[{index}].host", options["host"],
+                              f"the host of encoders[{other_index}] ({other_host!r}), which shares CAN channel {channel}")
 
 
 def _check_limits(limits: LimitsConfig) -> None:

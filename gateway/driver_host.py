@@ -121,12 +121,24 @@ def start_hosts(groups: Mapping[str, Sequence[Mapping[str, Any]]], board: Sample
 
 
 def group_by_link(encoders: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:
-    """One host per adapter or bus: CAN encoders on the same channel share a host."""
+    """One host per adapter or bus (CAN encoders on the same channel share a host), unless
+    encoders name a `host`: those with the same name share one process, each driver in its
+    own thread. Six USB adapters in one host cost less CPU than six processes
+    (docs/commissioning.md); a crash there takes all of them down until the restart.
+
+    Raises ValueError when encoders on one CAN channel name different hosts: a channel is
+    opened by one process.
+    """
     groups: dict[str, list[Mapping[str, Any]]] = {}
+    channel_host: dict[str, str] = {}
     for options in encoders:
+        link = (f"{options.get('interface', 'can')}:{options['channel']}" if options.get("channel")
+                else f"{options['type']}-j{options['joint']}")
+        named = options.get("host") or ""
+        key = f"host-{named}" if named else link
         if options.get("channel"):
-            key = f"{options.get('interface', 'can')}:{options['channel']}"
-        else:
-            key = f"{options['type']}-j{options['joint']}"
+            if channel_host.setdefault(link, key) != key:
+                raise ValueError(f"encoders on CAN channel {link} name different hosts "
+                                 f"({channel_host[link]!r}, {key!r}): a channel belongs to one host")
         groups.setdefault(key, []).append(options)
     return groups

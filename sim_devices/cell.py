@@ -73,6 +73,8 @@ class CellSpec:
     # device per cycle instead of free-running polls. The other paths keep the read count.
     hold_e201_reads: bool = True
     e201_poll_hz: float | None = None  # the gateway's poll rate of E201 adapters (None: driver default)
+    # The gateway's driver host for the E201 adapters ("": one process per adapter).
+    e201_host: str = ""
     # The gateway's E201 reply timeout (None: driver default). A real adapter answers within a
     # millisecond; an emulated one on a starved machine can take longer than the default.
     e201_reply_timeout_ms: float | None = None
@@ -220,6 +222,8 @@ class EmulatedCell:
             device = E201Emulator(E201Device(readhead, seed=joint), pty_link=link,
                                   tcp=("127.0.0.1", 0) if path == "e201-tcp" else None).start()
             entry.update(type="e201", url=device.address, position_bits=p.position_bits)
+            if self.spec.e201_host:
+                entry["host"] = self.spec.e201_host
             if self.spec.e201_poll_hz is not None:
                 entry["poll_hz"] = float(self.spec.e201_poll_hz)
             reply_timeout_ms = self.spec.e201_reply_timeout_ms

@@ -20,6 +20,19 @@ def encoder(**overrides):
     return entry
 
 
+CAN_ENCODER = {"type": "cia406", "joint": 1, "node_id": 1, "radius_mm": 400.0}
+
+
+def test_encoders_naming_a_host_share_its_process():
+    from gateway.driver_host import group_by_link
+
+    config = parse_config(minimal(encoders=[encoder(joint=j, host="usb" if j < 3 else "") for j in (1, 2, 3)]
+                                  + [CAN_ENCODER | {"joint": 4}, CAN_ENCODER | {"joint": 5, "node_id": 2}]))
+    groups = group_by_link([e.options for e in config.encoders])
+    assert {name: [e["joint"] for e in group] for name, group in groups.items()} == {
+        "host-usb": [1, 2], "e201-j3": [3], "socketcan:can0": [4, 5]}
+
+
 def test_example_cell_file_loads_into_typed_objects():
     config = load_config(EXAMPLE)
     assert config.rsi.mode == "absolute" and config.rsi.cycle_ms == 4 and config.rsi.port == 59152
@@ -87,6 +100,8 @@ def test_nominal_angle_uses_zero_and_wraps_the_short_way():
         (minimal(control={"kd": [0.05] * 5 + [-0.1]}), "control.kd", "a list of six numbers >= 0"),
         (minimal(control={"kp": -0.1}), "control.kp", "a value >= 0"),
         (minimal(trace={"flush_ms": 1000.0}), "trace.flush_ms", "10.0..250.0"),
+        (minimal(encoders=[CAN_ENCODER, CAN_ENCODER | {"joint": 2, "node_id": 2, "host": "wrists"}]),
+         "encoders[1].host", "shares CAN channel can0"),
     ],
 )
 def test_errors_name_key_value_and_expectation(document, key, fragment):

@@ -42,6 +42,9 @@ def test_grouping_one_host_per_adapter_or_bus():
         {"type": "biss-can", "joint": 4, "interface": "slcan", "channel": "socket://h:1"},
     ])
     assert sorted(len(v) for v in groups.values()) == [1, 1, 2]
+    with pytest.raises(ValueError, match="a channel belongs to one host"):
+        group_by_link([{"type": "cia406", "joint": 3, "channel": "can0"},
+                       {"type": "cia406", "joint": 4, "channel": "can0", "host": "wrists"}])
 
 
 def test_hosts_start_together_and_a_host_that_fails_takes_the_others_down():

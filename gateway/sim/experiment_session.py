@@ -70,6 +70,9 @@ class SessionSpec:
     sensor_sync_reads: int = 2
     hold_e201_reads: bool = True  # lockstep: E201 reads held to one per cycle (sim_devices.e201_lockstep)
     kp: tuple[float, ...] = ()  # the gateway's [control] kp per joint (empty: its default)
+    # The E201 adapters' driver host ("": one process each). One process for all of them, a
+    # thread per adapter, costs less CPU than six processes (docs/experiment.md, Runtime).
+    e201_host: str = "e201-adapters"
 
     def __post_init__(self) -> None:
         if not (len(self.points_deg) == len(self.point_names) == len(self.run_kinds)):
@@ -160,6 +163,7 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
                          angle_source_factory=plant.angle_source_factory, sync_sensors=spec.sensor_sync_reads > 0,
                          e201_poll_hz=spec.e201_poll_hz, e201_reply_timeout_ms=20.0,
                          sensor_sync_reads=spec.sensor_sync_reads, hold_e201_reads=spec.hold_e201_reads,
+                         e201_host=spec.e201_host,
                          sensor_sync_timeout_s=1.0)  # virtual time waits for starved devices
     started = time.monotonic()
     with EmulatedCell(cell_spec) as cell:
