@@ -78,12 +78,25 @@ def test_too_few_samples_for_the_trend_are_refused_before_anything_runs(tmp_path
 def test_the_longest_chain_of_sessions_starts_first(tmp_path):
     experiment = Experiment(ExperimentOptions(out=str(tmp_path)))
     order = _critical_path_order(experiment._jobs())
-    # calibration -> feedback_6 -> fk_6 is the longest chain: it starts at once, and after
-    # calibration the six-grating feedback goes before the three-grating one.
-    assert order[0] == "calibration"
+    # calibration(_w) -> feedback_6 -> fk_6 is the longest chain: it starts at once, and
+    # after calibration the six-grating feedback goes before the three-grating one.
+    assert set(order[:2]) == {"calibration", "calibration_w"}
     assert order.index("feedback_6") < order.index("feedback_3") < order.index("fk_3")
     assert order.index("open") < order.index("similarity")
     assert sorted(order) == sorted(experiment._jobs())
+
+
+def test_each_calibration_session_steps_and_reads_its_own_gratings(tmp_path):
+    jobs = Experiment(ExperimentOptions(out=str(tmp_path), calib_steps=4))._jobs()
+    for name, joints in (("calibration", (1, 2, 3)), ("calibration_w", (4, 5, 6))):
+        spec = jobs[name].spec
+        assert tuple(sorted(spec.grating_paths)) == joints and len(spec.points_deg) == 5 * len(joints)
+        moved = {j + 1 for p in spec.points_deg for j in range(6) if p[j] != spec.points_deg[0][j]}
+        assert moved == set(joints), name
+    assert jobs["feedback_3"].after == ("calibration",)
+    assert set(jobs["feedback_6"].after) == {"calibration", "calibration_w"}
+    six_only = Experiment(ExperimentOptions(out=str(tmp_path), gratings=(1, 2, 3, 4, 5, 6)))._jobs()
+    assert "calibration_w" not in six_only and six_only["feedback_3"].after == ("calibration",)
 
 
 def test_wrist_gains_go_to_the_sessions_with_wrist_gratings_only(tmp_path):
@@ -151,12 +164,12 @@ def test_a_reduced_experiment_runs_every_stage_through_the_real_stack(tmp_path, 
     assert 0.2 < results["none"]["mean_mm"] < 1.5
     assert results["feedback_kriging_6"]["mean_mm"] < 0.6 * results["none"]["mean_mm"]
     sessions = results["sessions"]
-    assert set(sessions) == {"open", "similarity", "similarity_a", "calibration", "feedback_3", "fk_3", "fk_3a",
-                             "feedback_6", "fk_6"}
+    assert set(sessions) == {"open", "similarity", "similarity_a", "calibration", "calibration_w", "feedback_3",
+                             "fk_3", "fk_3a", "feedback_6", "fk_6"}
     for name, s in sessions.items():
         # Settled before the program's timeout: always without a grating loop; with one, a
         # starved machine can make a point or two time out (measured anyway, counted).
-        open_loop = name in ("open", "similarity", "similarity_a", "calibration")
+        open_loop = name in ("open", "similarity", "similarity_a", "calibration", "calibration_w")
         assert s["settled"] >= (s["points"] if open_loop else 0.75 * s["points"]), name
         assert s["late"] == 0 and s["faulty"] == 0 and s["stop_reason"] == "stopped by user", name  # ended by us, not by RSI
         trace = list((tmp_path / "exp" / "sessions" / name / "traces").glob("*.csv"))

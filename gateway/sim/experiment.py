@@ -11,7 +11,9 @@ Sessions (one gateway start each; independent ones run in parallel, `--jobs`):
 
     open         mode none, no gratings: registration + sample + validation poses
     similarity   mode similarity (Kriging of open's sample errors), no gratings: validation
-    cal_G        mode none, gratings G read: each joint of G steps calib_steps x 1 deg
+    calibration  mode none, gratings of --gratings read: each of those joints steps
+                 calib_steps x 1 deg from the mastering pose
+    calibration_w  the same for the other joints of the six-grating set (runs beside it)
     feedback_G   mode feedback (calibrated gratings G): registration + sample poses
     fk_G         mode feedback+kriging (Kriging of feedback_G's errors): validation
 
@@ -249,7 +251,8 @@ class Experiment:
         self.errors: dict[str, np.ndarray] = {}
         self.extra_rows: dict[str, dict[str, Any]] = {}
         self.calibrations: dict[str, Any] = {}
-        self._calibration_owners: list[int] = []
+        self._calibration_owners: dict[str, list[int]] = {}  # per calibration session
+        self._calibration_reports: dict[int, Any] = {}  # joint -> CalibrationReport
         self.fit_notes: dict[str, dict[str, Any]] = {}
 
     # -- sessions ---------------------------------------------------------------------------
@@ -290,14 +293,22 @@ class Experiment:
         g = self.budget.gratings
         steps = self.options.calib_steps or g.calib_steps
         start = self.budget.compliance.mastering_pose_deg
-        calibrated = tuple(sorted(set().union(*self.grating_sets.values())))
-        cal_points, cal_names, self._calibration_owners = calibration_points(calibrated, start, steps,
-                                                                             g.calib_step_deg)
-        # One calibration session reads every grating installed for any condition: the same
-        # readheads serve the A1-A3 and the six-grating runs.
-        jobs["calibration"] = _Job(self._make_spec("calibration", cal_points, cal_names,
-                                                   ["calibration"] * len(cal_points), mode="none",
-                                                   grating_paths=self._paths(calibrated), min_dwell_s=0.3))
+        # The paper's calibration steps each joint alone from the mastering pose. The joints
+        # of --gratings are calibrated in one session, the six-grating condition's other
+        # joints in a second one that runs beside it; each reads only its own gratings.
+        main = self.grating_sets[""]
+        calibration_sets = {"calibration": main}
+        extra = tuple(sorted(set().union(*self.grating_sets.values()) - set(main)))
+        if extra:
+            calibration_sets["calibration_w"] = extra
+        for cal_name, cal_joints in calibration_sets.items():
+            cal_points, cal_names, self._calibration_owners[cal_name] = calibration_points(
+                cal_joints, start, steps, g.calib_step_deg)
+            jobs[cal_name] = _Job(self._make_spec(cal_name, cal_points, cal_names, ["calibration"] * len(cal_points),
+                                                  mode="none", grating_paths=self._paths(cal_joints),
+                                                  min_dwell_s=0.3))
+        needs = {suffix: tuple(n for n, j in calibration_sets.items() if set(j) & set(joints))
+                 for suffix, joints in self.grating_sets.items()}
         for suffix, joints in self.grating_sets.items():
             tag = suffix or "_3"
             cal_file = str(self.out_dir / f"gratings{suffix}.json")
@@ -312,7 +323,7 @@ class Experiment:
                 return self._spec(f"fk{tag}", ("validation",), ("validation",), mode="feedback+kriging",
                                   grating_paths=self._paths(joints), calibration_path=cal_file, model_path=model_file)
 
-            jobs[f"feedback{tag}"] = _Job(feedback_spec(), after=("calibration",), prepare=feedback_spec)
+            jobs[f"feedback{tag}"] = _Job(feedback_spec(), after=needs[suffix], prepare=feedback_spec)
             jobs[f"fk{tag}"] = _Job(fk_spec(), after=(f"feedback{tag}",), prepare=fk_spec)
             if self.options.approach and not suffix:
                 joints_a = APPROACH_CONDITIONS["feedback_kriging_approach"]
@@ -467,11 +478,11 @@ class Experiment:
             key = "similarity" if name == "similarity" else "similarity_approach"
             self.errors[key] = np.linalg.norm(self._set_errors(self.frames["open"], self._measured(result),
                                                                "validation"), axis=1)
-        elif name == "calibration":
-            self._calibrate(name, job)
+        elif name in self._calibration_owners:
+            joints = self._calibrate(name, job)
             progress.message("  grating calibration: " + ", ".join(
                 f"A{c['joint']} {c['counts_per_deg']:.1f} counts/deg (rms {c['residual_rms_deg'] * 1e3:.2f} mdeg)"
-                for c in self.calibrations["joints"]))
+                for c in self.calibrations["joints"] if c["joint"] in joints))
         elif name.startswith("feedback"):
             suffix = name[len("feedback"):]
             measured = self._measured(result)
@@ -490,17 +501,17 @@ class Experiment:
             self.errors[key] = np.linalg.norm(self._set_errors(self.frames[frame], self._measured(result),
                                                                "validation"), axis=1)
 
-    def _calibrate(self, name: str, job: _Job) -> None:
-        """Counts per degree and reference of every grating from the traced readings at the
-        calibration steps; one calibration file per grating set."""
+    def _calibrate(self, name: str, job: _Job) -> list[int]:
+        """Counts per degree and reference of the session's gratings from the traced readings
+        at the calibration steps; writes the calibration file of each grating set once all
+        of its joints are calibrated. Returns the joints calibrated."""
         result = job.result
         assert result is not None
         g = self.budget.gratings
         joints = sorted(job.spec.grating_paths)
         counts = grating_counts_at(read_trace(result.trace_dir), result, joints)
-        owners = self._calibration_owners  # the joint each calibration point steps
+        owners = self._calibration_owners[name]  # the joint each calibration point steps
         start = self.budget.compliance.mastering_pose_deg
-        calibrations = {}
         for joint in joints:
             rows = [k for k, owner in enumerate(owners) if owner == joint]
             try:
@@ -508,18 +519,21 @@ class Experiment:
                                            joint=joint - 1, cte_ppm_K=g.cte_ppm_K)
             except ValueError as exc:
                 raise ExperimentError(f"grating calibration of A{joint} from {result.trace_dir}: {exc}") from exc
-            calibrations[joint] = report
-        files = {}
+            self._calibration_reports[joint] = report
+        reports = self._calibration_reports
+        files = dict(self.calibrations.get("files", {}))
         for suffix, set_joints in self.grating_sets.items():
-            path = self.out_dir / f"gratings{suffix}.json"
-            save_calibrations(path, [calibrations[j].calibration for j in set_joints])
-            files[suffix or "_3"] = str(path)
-        self.calibrations = {"files": files, "steps": len(result.point_names) // max(1, len(joints)) - 1,
+            if (suffix or "_3") not in files and all(j in reports for j in set_joints):
+                path = self.out_dir / f"gratings{suffix}.json"
+                save_calibrations(path, [reports[j].calibration for j in set_joints])
+                files[suffix or "_3"] = str(path)
+        self.calibrations = {"files": files, "steps": len(owners) // max(1, len(joints)) - 1,
                              "joints": [{"joint": j, "counts_per_deg": r.calibration.counts_per_deg,
                                          "counts_per_deg_mean_difference": r.counts_per_deg_mean_difference,
                                          "zero_counts": r.calibration.zero_counts,
                                          "residual_rms_deg": r.calibration.residual_rms_deg}
-                                        for j, r in calibrations.items()]}
+                                        for j, r in sorted(reports.items())]}
+        return joints
 
     def _baselines(self, sample_base_mm: np.ndarray, validation_errors: np.ndarray, progress: _Progress) -> None:
         """Model-based calibration from the same (open-loop) samples, validated offline."""
@@ -610,7 +624,7 @@ class Experiment:
 
 def _critical_path_order(jobs: dict[str, _Job]) -> list[str]:
     """Job names, the longest chain of work still behind a job first: with two sessions at
-    a time, the six-grating chain (calibration, feedback_6, fk_6) then never waits behind a
+    a time, the six-grating chain (calibration_w, feedback_6, fk_6) then never waits behind a
     shorter one. A job's work is estimated as its points, times 1 + gratings / 3 (a grating
     session settles longer and each cycle costs more)."""
     dependents: dict[str, list[str]] = {name: [] for name in jobs}
