@@ -52,3 +52,52 @@ def without_main_import() -> Iterator[None]:
     finally:
         if main is not None:
             sys.modules["__main__"] = main
+
+
+def descendants(pid: int) -> list[int]:
+    """Every process below `pid` (children, grandchildren, ...), from /proc (Linux; [] elsewhere)."""
+    parents: dict[int, list[int]] = {}
+    try:
+        entries = os.listdir("/proc")
+    except OSError:
+        return []
+    for entry in entries:
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat", "rb") as stat:
+                # the name may hold spaces and parentheses: the fields follow the last ')'
+                fields = stat.read().rsplit(b")", 1)[1].split()
+        except (OSError, IndexError):
+            continue  # gone meanwhile
+        parents.setdefault(int(fields[1]), []).append(int(entry))
+    found: list[int] = []
+    frontier = [pid]
+    while frontier:
+        children = parents.get(frontier.pop(), [])
+        found.extend(children)
+        frontier.extend(children)
+    return found
+
+
+def pin_process_tree(cpus: set[int] | frozenset[int], pid: int | None = None) -> int:
+    """Restrict every thread of `pid` (default: this process) and of all its descendants to
+    `cpus`; threads and processes started later inherit it. Returns how many threads were
+    pinned (0 where the platform has no sched_setaffinity). Threads that exit meanwhile are
+    skipped."""
+    if not hasattr(os, "sched_setaffinity"):
+        return 0
+    root = os.getpid() if pid is None else pid
+    pinned = 0
+    for process in [root, *descendants(root)]:
+        try:
+            threads = [int(t) for t in os.listdir(f"/proc/{process}/task")]
+        except OSError:
+            continue
+        for thread in threads:
+            try:
+                os.sched_setaffinity(thread, cpus)  # a Linux thread id works as a pid here
+                pinned += 1
+            except OSError:
+                continue
+    return pinned

@@ -30,13 +30,14 @@ import argparse
 import json
 import math
 import multiprocessing as mp
+import os
 import queue
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable, Sequence, TextIO
+from typing import Any, Callable, Iterable, Sequence, TextIO
 
 import numpy as np
 
@@ -99,6 +100,7 @@ class ExperimentOptions:
     # PD gain kp (per 12 ms) of A4-A6 where they carry gratings. The paper's 0.05 is for
     # A1-A3; the wrists, with full backlash and little load, creep across it at kp e.
     wrist_kp: float = 0.15
+    pin: bool = True  # each running session on its own CPU (as far as there are CPUs)
 
 
 @dataclass
@@ -230,8 +232,6 @@ class Experiment:
         self.robot = nominal_robot(self.settings.smr_mm)
         self.kriging = self.settings.kriging
         if options.kriging_starts:
-            from dataclasses import replace
-
             self.kriging = replace(self.kriging, n_starts=options.kriging_starts,
                                    n_screen=max(self.kriging.n_screen, options.kriging_starts))
         n_inputs = 6 + (max(len(j) for j in APPROACH_CONDITIONS.values()) if options.approach else 0)
@@ -354,6 +354,7 @@ class Experiment:
         self._describe(jobs)
         progress = _Progress(self.out, {name: len(job.spec.points_deg) for name, job in jobs.items()})
         events = mp.get_context("spawn").Queue()
+        cpus = _usable_cpus() if self.options.pin else []
         running: dict[str, _Job] = {}
         finished: set[str] = set()
         try:
@@ -365,6 +366,8 @@ class Experiment:
                         continue
                     if job.prepare is not None:
                         job.spec = job.prepare()
+                    if cpus:
+                        job.spec = replace(job.spec, cpus=(_least_used_cpu(cpus, running.values()),))
                     job.process = start_session_process(job.spec, events)
                     running[name] = job
                     progress.update(name, state="running")
@@ -445,8 +448,6 @@ class Experiment:
         return approach_directions(q, HOME_DEG)[len(self.plans["registration"]):]
 
     def _fit(self, key: str, errors: np.ndarray, progress: _Progress, approach_joints: tuple[int, ...] = ()) -> Path:
-        from dataclasses import replace
-
         t0 = time.perf_counter()
         settings = replace(self.kriging, approach_joints=tuple(j - 1 for j in approach_joints))
         model = fit_error_model(self.plans["samples"].q_deg, errors, settings,
@@ -622,6 +623,25 @@ class Experiment:
         progress.message("\n".join(lines))
 
 
+def _usable_cpus() -> list[int]:
+    """The CPUs this process may run on, when there are at least two to share out."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except AttributeError:  # no sched_getaffinity on this platform: nothing is pinned
+        return []
+    return cpus if len(cpus) >= 2 else []
+
+
+def _least_used_cpu(cpus: Sequence[int], running: Iterable[_Job]) -> int:
+    """The CPU the fewest running sessions are pinned to (the lowest of a tie)."""
+    load = {cpu: 0 for cpu in cpus}
+    for job in running:
+        for cpu in job.spec.cpus:
+            if cpu in load:
+                load[cpu] += 1
+    return min(cpus, key=lambda cpu: (load[cpu], cpu))
+
+
 def _critical_path_order(jobs: dict[str, _Job]) -> list[str]:
     """Job names, the longest chain of work still behind a job first: with two sessions at
     a time, the six-grating chain (calibration_w, feedback_6, fk_6) then never waits behind a
@@ -721,6 +741,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the paper's 0.05). The wrists have their full backlash and little load: at 0.05 "
                              "they creep across it at kp x error after an overshoot")
     parser.add_argument("--jobs", type=_positive, default=2, help="sessions run at the same time (default 2)")
+    parser.add_argument("--no-pin", action="store_true",
+                        help="let the sessions' processes run on any CPU (default: once its gateway runs, each "
+                             "session is pinned to the CPU the fewest other sessions use; a lockstep session "
+                             "is a chain of wake-ups, cheaper on one core)")
     parser.add_argument("--kriging-starts", type=_positive, help="Kriging optimiser starts (default: [kriging] n_starts)")
     parser.add_argument("--no-baselines", action="store_true", help="skip the LM calibration baselines")
     parser.add_argument("--no-approach", action="store_true",
@@ -730,8 +754,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import os
-
     # The sessions' processes (spawned, so they read it) have no use for BLAS thread pools
     # on a 2-core machine; the Kriging fits limit themselves anyway.
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -741,7 +763,7 @@ def run(args: argparse.Namespace) -> int:
         paths=args.paths, realtime=args.realtime, jobs=args.jobs, calib_steps=args.calib_steps, out=args.out,
         kriging_starts=args.kriging_starts, baselines=not args.no_baselines, approach=not args.no_approach,
         poll_hz=args.poll_hz, sensor_sync_reads=args.sensor_sync_reads, coverage=args.coverage,
-        wrist_kp=args.wrist_kp)
+        wrist_kp=args.wrist_kp, pin=not args.no_pin)
     try:
         document = Experiment(options).run()
     except (ExperimentError, ValueError) as exc:

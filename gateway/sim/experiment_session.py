@@ -26,6 +26,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from gateway.procutil import pin_process_tree
 from gateway.states import GatewayState
 from gateway.supervisor import Gateway
 from sim_devices.budget import load_budget
@@ -73,6 +74,10 @@ class SessionSpec:
     # The E201 adapters' driver host ("": one process each). One process for all of them, a
     # thread per adapter, costs less CPU than six processes (docs/experiment.md, Runtime).
     e201_host: str = "e201-adapters"
+    # Once the gateway runs, every thread of the session (emulated cell, gateway processes)
+    # is pinned to these CPUs (empty: not pinned). A lockstep session is one chain of
+    # wake-ups; on one core they cost less than bouncing between cores (docs/experiment.md).
+    cpus: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if not (len(self.points_deg) == len(self.point_names) == len(self.run_kinds)):
@@ -179,6 +184,8 @@ def run_session(spec: SessionSpec, progress: Callable[[int], None] = lambda done
             encoding="utf-8")
         gateway = Gateway(str(cell_file), arm=True, log=lambda message: print(message, file=sys.stderr, flush=True))
         gateway.start()
+        if spec.cpus:
+            pin_process_tree(frozenset(spec.cpus))  # after start-up: imports use every core
         startup_s = time.monotonic() - started
         fault_resets = 0
         cycling_from = time.monotonic()
