@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 import threading
 import time
 
@@ -20,7 +21,7 @@ from gateway.sim.experiment import (
     _most_corrected_pose,
     calibration_points,
 )
-from gateway.sim.experiment_session import SessionResult, grating_counts_at
+from gateway.sim.experiment_session import SessionResult, SessionSpec, grating_counts_at
 from sim_devices.cell import CellSpec, EmulatedCell
 
 
@@ -99,6 +100,19 @@ def test_each_calibration_session_steps_and_reads_its_own_gratings(tmp_path):
     assert "calibration_w" not in six_only and six_only["feedback_3"].after == ("calibration",)
 
 
+def test_sessions_are_pinned_to_the_least_used_cpu():
+    from gateway.sim.experiment import _Job, _least_used_cpu
+
+    def job(*cpus):
+        return _Job(SessionSpec(name="x", out_dir="x", budget_path=None, seed=1, points_deg=(), point_names=(),
+                                run_kinds=(), cpus=cpus))
+
+    assert _least_used_cpu([0, 1], []) == 0
+    assert _least_used_cpu([0, 1], [job(0)]) == 1
+    assert _least_used_cpu([0, 1, 2], [job(0), job(1), job(0)]) == 2
+    assert _least_used_cpu([0, 1], [job(0), job(1)]) == 0
+
+
 def test_wrist_gains_go_to_the_sessions_with_wrist_gratings_only(tmp_path):
     jobs = Experiment(ExperimentOptions(out=str(tmp_path), wrist_kp=0.2))._jobs()
     assert jobs["feedback_6"].spec.kp == (0.05, 0.05, 0.05, 0.2, 0.2, 0.2)
@@ -172,6 +186,7 @@ def test_a_reduced_experiment_runs_every_stage_through_the_real_stack(tmp_path, 
         open_loop = name in ("open", "similarity", "similarity_a", "calibration", "calibration_w")
         assert s["settled"] >= (s["points"] if open_loop else 0.75 * s["points"]), name
         assert s["late"] == 0 and s["faulty"] == 0 and s["stop_reason"] == "stopped by user", name  # ended by us, not by RSI
+        assert len(s["cpus"]) == (1 if len(os.sched_getaffinity(0)) >= 2 else 0), name  # pinned where it can be
         trace = list((tmp_path / "exp" / "sessions" / name / "traces").glob("*.csv"))
         assert trace, f"session {name} left no cycle trace"
         rows = (tmp_path / "exp" / "sessions" / name / "tracker.csv").read_text().splitlines()

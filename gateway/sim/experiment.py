@@ -34,7 +34,9 @@ import os
 import queue
 import shutil
 import sys
+import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence, TextIO
@@ -118,9 +120,11 @@ class ExperimentError(RuntimeError):
 
 
 class _Progress:
-    """One line per session (redrawn in place on a terminal), plus plain messages."""
+    """One line per session (redrawn in place on a terminal), plus plain messages; the
+    scheduler and the analysis thread both write through it."""
 
     def __init__(self, out: TextIO, totals: dict[str, int]) -> None:
+        self._lock = threading.RLock()
         self.out = out
         self.totals = dict(totals)
         self.done = {name: 0 for name in totals}
@@ -131,6 +135,10 @@ class _Progress:
         self.started = time.monotonic()
 
     def update(self, name: str, done: int | None = None, state: str | None = None) -> None:
+        with self._lock:
+            self._update(name, done, state)
+
+    def _update(self, name: str, done: int | None, state: str | None) -> None:
         if done is not None:
             self.done[name] = done
         if state is not None:
@@ -145,6 +153,10 @@ class _Progress:
                 self.out.flush()
 
     def message(self, text: str) -> None:
+        with self._lock:
+            self._message(text)
+
+    def _message(self, text: str) -> None:
         if self.tty and self._drawn:
             self.out.write(f"\x1b[{self._drawn}F\x1b[J")
             self._drawn = 0
@@ -356,13 +368,24 @@ class Experiment:
         events = mp.get_context("spawn").Queue()
         cpus = _usable_cpus() if self.options.pin else []
         running: dict[str, _Job] = {}
-        finished: set[str] = set()
+        finished: set[str] = set()  # sessions done and analysed: their dependents may start
+        # The analysis after a session (registration, calibration, Kriging fits: seconds)
+        # runs in one worker thread, in the order sessions finish, so that sessions whose
+        # inputs are ready start meanwhile instead of waiting behind it.
+        analysis = ThreadPoolExecutor(max_workers=1, thread_name_prefix="experiment-analysis")
+        analysing: dict[str, Future] = {}
+        ended: list[Any] = []  # session processes that reported and are exiting
         try:
             while len(finished) < len(jobs):
+                for name, future in list(analysing.items()):
+                    if future.done():
+                        del analysing[name]
+                        future.result()  # an ExperimentError of the analysis ends the run here
+                        finished.add(name)
                 for name in order:
                     job = jobs[name]
-                    if (name in finished or name in running or len(running) >= self.options.jobs
-                            or not all(a in finished for a in job.after)):
+                    if (name in finished or name in running or name in analysing or job.result is not None
+                            or len(running) >= self.options.jobs or not all(a in finished for a in job.after)):
                         continue
                     if job.prepare is not None:
                         job.spec = job.prepare()
@@ -372,7 +395,7 @@ class Experiment:
                     running[name] = job
                     progress.update(name, state="running")
                 try:
-                    kind, name, payload = events.get(timeout=0.5)
+                    kind, name, payload = events.get(timeout=0.1 if analysing else 0.5)
                 except queue.Empty:
                     for name, job in running.items():
                         if not job.process.is_alive() and job.process.exitcode not in (0, None):
@@ -383,24 +406,26 @@ class Experiment:
                 if kind == "progress":
                     progress.update(name, done=payload)
                     continue
-                job.process.join(30)
                 running.pop(name, None)
+                ended.append(job.process)  # joined at the end: its slot is free already
                 if kind == "failed":
                     raise ExperimentError(f"session {name} failed: {payload}; see {Path(job.spec.out_dir) / 'gateway.log'}")
                 job.result = SessionResult(**payload)
-                finished.add(name)
                 state = f"done in {job.result.wall_s:.1f} s (robot {job.result.robot_time_s:.0f} s)"
                 if not job.result.completed:
                     raise ExperimentError(f"session {name} did not complete ({len(job.result.measure_ipoc)} of "
                                           f"{len(job.spec.points_deg)} points, controller stopped: "
                                           f"{job.result.stop_reason}); see {Path(job.spec.out_dir) / 'gateway.log'}")
                 progress.update(name, state=state)
-                self._after(name, job, progress)
+                analysing[name] = analysis.submit(self._after, name, job, progress)
         finally:
+            analysis.shutdown(wait=True, cancel_futures=True)
             for job in running.values():
                 if job.process is not None and job.process.is_alive():
                     job.process.terminate()
                     job.process.join(10)
+            for process in ended:
+                process.join(30)
         return self._finish(jobs, time.monotonic() - started, progress)
 
     def _describe(self, jobs: dict[str, _Job]) -> None:
@@ -574,7 +599,8 @@ class Experiment:
                                 "fault_resets": r.fault_resets,
                                 "settled": int(sum(r.settled)),
                                 "settle_s_median": _median([s for s in r.settle_s if s is not None]),
-                                "gateway_counters": r.gateway_counters, "trace_dir": r.trace_dir}
+                                "gateway_counters": r.gateway_counters, "trace_dir": r.trace_dir,
+                                "cycling_s": r.cycling_s, "cpus": list(jobs[name].spec.cpus)}
                          for name, r in sessions.items()},
             "registration": {k: {"rms_mm": r.rms_mm, "max_mm": r.max_mm, "n_points": r.n_points}
                              for k, r in self.frames.items()},
