@@ -384,8 +384,13 @@ class Experiment:
                         finished.add(name)
                 for name in order:
                     job = jobs[name]
-                    if (name in finished or name in running or name in analysing or job.result is not None
-                            or len(running) >= self.options.jobs or not all(a in finished for a in job.after)):
+                    if name in running or job.result is not None:
+                        continue
+                    if len(running) >= self.options.jobs:
+                        break
+                    if not all(a in finished for a in job.after):
+                        if all(a in finished or a in analysing for a in job.after):
+                            break  # ready once an analysis ends: no shorter job takes its CPU meanwhile
                         continue
                     if job.prepare is not None:
                         job.spec = job.prepare()
