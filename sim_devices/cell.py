@@ -233,6 +233,12 @@ class EmulatedCell:
                 # machine stretches that); it is late only when the cycle itself is.
                 held_ms = 1e3 * (self.spec.reply_timeout_s + self.spec.sensor_sync_timeout_s)
                 reply_timeout_ms = max(reply_timeout_ms or 0.0, held_ms)
+                # Virtual time waits for the held reads, so a sample's wall-clock age says
+                # nothing of its age in robot time unless the barrier gave up: a hiccup of
+                # the machine (tens or hundreds of ms) must not make a fresh sample stale
+                # and turn runs of the same seed into different ones. A sample the barrier
+                # gave up on (after sensor_sync_timeout_s) is still stale before it is used.
+                entry["stale_after_ms"] = max(20.0, 500.0 * self.spec.sensor_sync_timeout_s)
             if reply_timeout_ms is not None:
                 entry["reply_timeout_ms"] = float(reply_timeout_ms)
         elif path == "cia406":

@@ -99,3 +99,21 @@ def test_a_silent_host_times_out_the_cycle_and_set_up_commands_are_answered_at_o
             os.close(host)
     finally:
         emulator.close()
+
+
+def test_held_reads_get_a_stale_limit_the_barrier_timeout_still_trips():
+    from sim_devices.cell import CellSpec, EmulatedCell
+
+    def e201_entries(**spec):
+        with EmulatedCell(CellSpec(gateway_port=1, paths={1: "e201-tcp"}, lockstep=True, sync_sensors=True,
+                                   **spec)) as cell:  # started: the devices and their entries exist
+            return [e for e in cell.encoders if e["type"] == "e201"]
+
+    # The experiment's barrier waits up to 1 s: a machine hiccup shorter than half of that
+    # leaves a held sample fresh, one the barrier gave up on is stale before it is used.
+    (held,) = e201_entries(sensor_sync_timeout_s=1.0)
+    assert held["stale_after_ms"] == 500.0 and held["reply_timeout_ms"] >= 1000.0
+    (short,) = e201_entries()  # a 20 ms barrier keeps the gateway's default limit
+    assert short["stale_after_ms"] == 20.0
+    (free,) = e201_entries(hold_e201_reads=False, sensor_sync_timeout_s=1.0)
+    assert "stale_after_ms" not in free  # polled freely: wall-clock age is the sample's age
