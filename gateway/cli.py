@@ -37,9 +37,14 @@ def _config_check(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
+    from gateway.driver_host import group_by_link
+
     joints = ", ".join(f"J{e.joint} {e.type}" for e in config.encoders) or "none"
+    groups = group_by_link([e.options for e in config.encoders])
+    hosts = ", ".join(f"{name} ({' '.join('J' + str(o['joint']) for o in group)})" for name, group in groups.items())
     print(f"{args.file}: ok (rsi {config.rsi.mode} {config.rsi.cycle_ms} ms on port {config.rsi.port}, "
-          f"robot {config.rsi.robot_ip}; gratings: {joints}; sha256 {config.sha256[:12]})")
+          f"robot {config.rsi.robot_ip}; gratings: {joints}; driver processes: {hosts or 'none'}; "
+          f"sha256 {config.sha256[:12]})")
     return 0
 
 

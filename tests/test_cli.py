@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -35,6 +36,16 @@ def test_config_check_good_file():
     result = run("config", "check", "deploy/examples/cell.toml")
     assert result.returncode == 0, result.stderr
     assert "ok" in result.stdout and "J1 e201" in result.stdout
+    assert "driver processes: e201-j1 (J1), e201-j2 (J2), e201-j3 (J3)" in result.stdout
+
+
+def test_config_check_shows_encoders_sharing_a_driver_host(tmp_path):
+    text = (Path(__file__).resolve().parent.parent / "deploy" / "examples" / "cell.toml").read_text().replace("# host = \"usb\"", "host = \"usb\"", 1)
+    cell = tmp_path / "cell.toml"
+    cell.write_text(text.replace('url = "/dev/hilgw-e201-a2"', 'url = "/dev/hilgw-e201-a2"\nhost = "usb"', 1))
+    result = run("config", "check", str(cell))
+    assert result.returncode == 0, result.stderr
+    assert "driver processes: host-usb (J1 J2), e201-j3 (J3)" in result.stdout
 
 
 def test_config_check_bad_file_exits_2_and_names_the_key(tmp_path):
