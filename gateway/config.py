@@ -347,17 +347,14 @@ def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256
 
 
 def _check_hosts(encoders: Sequence[Mapping[str, Any]]) -> None:
-    # One process opens a CAN channel: encoders sharing a channel cannot be split over hosts.
-    first: dict[str, tuple[int, str]] = {}
-    for index, options in enumerate(encoders):
-        channel = options.get("channel")
-        if not channel:
-            continue
-        link = f"{options.get('interface', 'can')}:{channel}"
-        other_index, other_host = first.setdefault(link, (index, options["host"]))
-        if options["host"] != other_host:
-            raise ConfigError(f"encoders[{index}].host", options["host"],
-                              f"the host of encoders[{other_index}] ({other_host!r}), which shares CAN channel {channel}")
+    from gateway.driver_host import host_conflict
+
+    conflict = host_conflict(encoders)
+    if conflict is not None:
+        index, earlier = conflict
+        raise ConfigError(f"encoders[{index}].host", encoders[index]["host"],
+                          f"the host of encoders[{earlier}] ({encoders[earlier]['host']!r}), which shares CAN "
+                          f"channel {encoders[index]['channel']}")
 
 
 def _check_limits(limits: LimitsConfig) -> None:

@@ -120,25 +120,41 @@ def start_hosts(groups: Mapping[str, Sequence[Mapping[str, Any]]], board: Sample
     return hosts
 
 
+def _link(options: Mapping[str, Any]) -> str:
+    """The adapter or bus an encoder is read through: its CAN channel, else the encoder itself."""
+    if options.get("channel"):
+        return f"{options.get('interface', 'can')}:{options['channel']}"
+    return f"{options['type']}-j{options['joint']}"
+
+
+def host_conflict(encoders: Sequence[Mapping[str, Any]]) -> tuple[int, int] | None:
+    """(index, earlier index) of the first encoder that names another host than an earlier
+    one on the same CAN channel (a channel is opened by one process), else None."""
+    first: dict[str, int] = {}
+    for index, options in enumerate(encoders):
+        if not options.get("channel"):
+            continue
+        earlier = first.setdefault(_link(options), index)
+        if (options.get("host") or "") != (encoders[earlier].get("host") or ""):
+            return index, earlier
+    return None
+
+
 def group_by_link(encoders: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:
     """One host per adapter or bus (CAN encoders on the same channel share a host), unless
     encoders name a `host`: those with the same name share one process, each driver in its
     own thread. Six USB adapters in one host cost less CPU than six processes
     (docs/commissioning.md); a crash there takes all of them down until the restart.
 
-    Raises ValueError when encoders on one CAN channel name different hosts: a channel is
-    opened by one process.
+    Raises ValueError when encoders on one CAN channel name different hosts (host_conflict).
     """
+    conflict = host_conflict(encoders)
+    if conflict is not None:
+        index, earlier = conflict
+        raise ValueError(f"encoders {earlier} and {index} share CAN channel {_link(encoders[index])} but name "
+                         "different hosts: a channel belongs to one host")
     groups: dict[str, list[Mapping[str, Any]]] = {}
-    channel_host: dict[str, str] = {}
     for options in encoders:
-        link = (f"{options.get('interface', 'can')}:{options['channel']}" if options.get("channel")
-                else f"{options['type']}-j{options['joint']}")
         named = options.get("host") or ""
-        key = f"host-{named}" if named else link
-        if options.get("channel"):
-            if channel_host.setdefault(link, key) != key:
-                raise ValueError(f"encoders on CAN channel {link} name different hosts "
-                                 f"({channel_host[link]!r}, {key!r}): a channel belongs to one host")
-        groups.setdefault(key, []).append(options)
+        groups.setdefault(f"host-{named}" if named else _link(options), []).append(options)
     return groups

@@ -168,8 +168,6 @@ _KR210_AXES = np.array([
     (0.0, 0.0, -1.0), (0.0, 1.0, 0.0), (0.0, 1.0, 0.0),
     (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (-1.0, 0.0, 0.0),
 ])
-_KR210_CHAIN = tuple((tuple(map(float, origin)), tuple(map(float, axis)))
-                     for origin, axis in zip(_KR210_ORIGINS_M, _KR210_AXES))
 
 
 def _coordinate_axis(axis: Sequence[float]) -> tuple[int, float]:
@@ -180,7 +178,9 @@ def _coordinate_axis(axis: Sequence[float]) -> tuple[int, float]:
     return index, math.copysign(1.0, axis[index])
 
 
-_KR210_FAST_CHAIN = tuple((origin, *_coordinate_axis(axis)) for origin, axis in _KR210_CHAIN)
+#: (origin xyz m, axis index, axis sign) per joint
+_KR210_CHAIN = tuple((tuple(map(float, origin)), *_coordinate_axis(tuple(map(float, axis))))
+                     for origin, axis in zip(_KR210_ORIGINS_M, _KR210_AXES))
 
 
 def kr210_flange_pose_mm_deg(axes_deg: Sequence[float]) -> tuple[float, ...]:
@@ -194,7 +194,7 @@ def kr210_flange_pose_mm_deg(axes_deg: Sequence[float]) -> tuple[float, ...]:
     c1x, c1y, c1z = 0.0, 1.0, 0.0
     c2x, c2y, c2z = 0.0, 0.0, 1.0
     px = py = pz = 0.0
-    for ((ox, oy, oz), index, sign), angle_deg in zip(_KR210_FAST_CHAIN, axes_deg):
+    for ((ox, oy, oz), index, sign), angle_deg in zip(_KR210_CHAIN, axes_deg):
         px += c0x * ox + c1x * oy + c2x * oz
         py += c0y * ox + c1y * oy + c2y * oz
         pz += c0z * ox + c1z * oy + c2z * oz
