@@ -209,3 +209,66 @@ def test_a_reduced_experiment_runs_every_stage_through_the_real_stack(tmp_path, 
     assert "0.572" in table and "feedback_kriging_6" in table  # the paper's figure beside ours
     assert "ours beside the paper's Table 1" in printed and "0 late, 0 faulty" in printed
     assert results["baselines"]["lm_calibration"]["mean_mm"] > 0
+
+
+class _FinishedAtOnce:
+    """Stands in for a session process: reports its session done as soon as it starts."""
+
+    def __init__(self, spec, events, started):
+        from dataclasses import asdict
+
+        started.append((spec.name, time.monotonic()))
+        n = len(spec.points_deg)
+        result = SessionResult(name=spec.name, out_dir=spec.out_dir, point_names=list(spec.point_names),
+                               settled=[True] * n, settle_s=[0.1] * n, measure_ipoc=list(range(n)),
+                               arrive_ipoc=list(range(n)), tracker_csv="", trace_dir="", cycles=n, late=0, faulty=0,
+                               stopped=True, stop_reason="stopped by user", robot_time_s=0.0, wall_s=0.0,
+                               gateway_counters={}, state_at_end="PASSIVE", completed=True)
+        events.put(("done", spec.name, asdict(result)))
+        self.exitcode = 0
+
+    def is_alive(self):
+        return False
+
+    def join(self, timeout=None):
+        pass
+
+
+def _scheduled(tmp_path, monkeypatch, after):
+    import gateway.sim.experiment as experiment_module
+
+    started = []
+    monkeypatch.setattr(experiment_module, "start_session_process",
+                        lambda spec, events: _FinishedAtOnce(spec, events, started))
+    experiment = Experiment(ExperimentOptions(out=str(tmp_path), samples=30, validation=3, registration=3,
+                                              calib_steps=1, approach=False, baselines=False, six=False, pin=False))
+    monkeypatch.setattr(experiment, "_after", after)
+    monkeypatch.setattr(experiment, "_finish", lambda jobs, runtime_s, progress: {"late": 0, "faulty": 0})
+    return experiment, started
+
+
+def test_sessions_start_while_an_earlier_session_is_analysed(tmp_path, monkeypatch):
+    analysed = []
+
+    def slow_analysis(name, job, progress):
+        if name == "open":
+            time.sleep(2.0)  # open's Kriging fits
+        analysed.append((name, time.monotonic()))
+
+    experiment, started = _scheduled(tmp_path, monkeypatch, slow_analysis)
+    experiment.run()
+    begun = dict(started)
+    done = dict(analysed)
+    assert set(begun) == set(done) == {"open", "similarity", "calibration", "feedback_3", "fk_3"}
+    # calibration and the grating chain do not wait for open's analysis; similarity does
+    assert begun["fk_3"] < done["open"] and begun["similarity"] > done["open"]
+
+
+def test_an_error_in_the_analysis_ends_the_run(tmp_path, monkeypatch):
+    def failing(name, job, progress):
+        if name == "calibration":
+            raise ExperimentError("grating calibration of A2 from x: too few readings")
+
+    experiment, _ = _scheduled(tmp_path, monkeypatch, failing)
+    with pytest.raises(ExperimentError, match="grating calibration of A2"):
+        experiment.run()

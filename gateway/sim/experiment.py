@@ -265,6 +265,7 @@ class Experiment:
         self.calibrations: dict[str, Any] = {}
         self._calibration_owners: dict[str, list[int]] = {}  # per calibration session
         self._calibration_reports: dict[int, Any] = {}  # joint -> CalibrationReport
+        self._calibration_lock = threading.Lock()  # two calibration sessions may be analysed at once
         self.fit_notes: dict[str, dict[str, Any]] = {}
 
     # -- sessions ---------------------------------------------------------------------------
@@ -370,9 +371,10 @@ class Experiment:
         running: dict[str, _Job] = {}
         finished: set[str] = set()  # sessions done and analysed: their dependents may start
         # The analysis after a session (registration, calibration, Kriging fits: seconds)
-        # runs in one worker thread, in the order sessions finish, so that sessions whose
-        # inputs are ready start meanwhile instead of waiting behind it.
-        analysis = ThreadPoolExecutor(max_workers=1, thread_name_prefix="experiment-analysis")
+        # runs in worker threads, so that sessions whose inputs are ready start meanwhile
+        # instead of waiting behind it, and a long fit does not hold up a short one. Each
+        # analysis writes its own keys of the results; calibrations merge under a lock.
+        analysis = ThreadPoolExecutor(max_workers=2, thread_name_prefix="experiment-analysis")
         analysing: dict[str, Future] = {}
         ended: list[Any] = []  # session processes that reported and are exiting
         try:
@@ -543,6 +545,7 @@ class Experiment:
         counts = grating_counts_at(read_trace(result.trace_dir), result, joints)
         owners = self._calibration_owners[name]  # the joint each calibration point steps
         start = self.budget.compliance.mastering_pose_deg
+        reports_of_session = {}
         for joint in joints:
             rows = [k for k, owner in enumerate(owners) if owner == joint]
             try:
@@ -550,7 +553,14 @@ class Experiment:
                                            joint=joint - 1, cte_ppm_K=g.cte_ppm_K)
             except ValueError as exc:
                 raise ExperimentError(f"grating calibration of A{joint} from {result.trace_dir}: {exc}") from exc
-            self._calibration_reports[joint] = report
+            reports_of_session[joint] = report
+        with self._calibration_lock:
+            return self._merge_calibrations(reports_of_session, len(owners) // max(1, len(joints)) - 1)
+
+    def _merge_calibrations(self, reports_of_session: dict[int, Any], steps: int) -> list[int]:
+        """(Under the calibration lock.) Adds a session's reports and writes each grating
+        set's file once all of its joints are in."""
+        self._calibration_reports.update(reports_of_session)
         reports = self._calibration_reports
         files = dict(self.calibrations.get("files", {}))
         for suffix, set_joints in self.grating_sets.items():
@@ -558,13 +568,13 @@ class Experiment:
                 path = self.out_dir / f"gratings{suffix}.json"
                 save_calibrations(path, [reports[j].calibration for j in set_joints])
                 files[suffix or "_3"] = str(path)
-        self.calibrations = {"files": files, "steps": len(owners) // max(1, len(joints)) - 1,
+        self.calibrations = {"files": files, "steps": steps,
                              "joints": [{"joint": j, "counts_per_deg": r.calibration.counts_per_deg,
                                          "counts_per_deg_mean_difference": r.counts_per_deg_mean_difference,
                                          "zero_counts": r.calibration.zero_counts,
                                          "residual_rms_deg": r.calibration.residual_rms_deg}
                                         for j, r in sorted(reports.items())]}
-        return joints
+        return sorted(reports_of_session)
 
     def _baselines(self, sample_base_mm: np.ndarray, validation_errors: np.ndarray, progress: _Progress) -> None:
         """Model-based calibration from the same (open-loop) samples, validated offline."""
