@@ -15,7 +15,7 @@ $(STAMP): requirements.lock pyproject.toml
 	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
-# The main job: the paper's experiment on the digital twin through the real stack (97-111 s
+# The main job: the paper's experiment on the digital twin through the real stack (97-117 s
 # per seed on 2 cores; `hilgw demo` is the one-minute look at the closed loop).
 demo: $(STAMP)
 	$(VENV)/bin/hilgw sim experiment --out out/experiment
