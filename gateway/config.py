@@ -346,9 +346,27 @@ def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256
                       status=status, metrics=metrics)
 
 
-def _check_hosts(encoders: Sequence[Mapping[str, Any]]) -> None:
-    from gateway.driver_host import host_conflict
+def encoder_link(options: Mapping[str, Any]) -> str:
+    """The adapter or bus an encoder is read through: its CAN channel, else the encoder itself."""
+    if options.get("channel"):
+        return f"{options.get('interface', 'can')}:{options['channel']}"
+    return f"{options['type']}-j{options['joint']}"
 
+
+def host_conflict(encoders: Sequence[Mapping[str, Any]]) -> tuple[int, int] | None:
+    """(index, earlier index) of the first encoder that names another host than an earlier
+    one on the same CAN channel (a channel is opened by one process), else None."""
+    first: dict[str, int] = {}
+    for index, options in enumerate(encoders):
+        if not options.get("channel"):
+            continue
+        earlier = first.setdefault(encoder_link(options), index)
+        if (options.get("host") or "") != (encoders[earlier].get("host") or ""):
+            return index, earlier
+    return None
+
+
+def _check_hosts(encoders: Sequence[Mapping[str, Any]]) -> None:
     conflict = host_conflict(encoders)
     if conflict is not None:
         index, earlier = conflict

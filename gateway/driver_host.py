@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 from drivers.registry import open_encoder
+from gateway.config import encoder_link, host_conflict
 from gateway.procutil import die_with_parent, without_main_import
 from gateway.sample_board import CounterBoard, SampleBoard
 from gateway.stop_flag import StopFlag
@@ -120,26 +121,6 @@ def start_hosts(groups: Mapping[str, Sequence[Mapping[str, Any]]], board: Sample
     return hosts
 
 
-def _link(options: Mapping[str, Any]) -> str:
-    """The adapter or bus an encoder is read through: its CAN channel, else the encoder itself."""
-    if options.get("channel"):
-        return f"{options.get('interface', 'can')}:{options['channel']}"
-    return f"{options['type']}-j{options['joint']}"
-
-
-def host_conflict(encoders: Sequence[Mapping[str, Any]]) -> tuple[int, int] | None:
-    """(index, earlier index) of the first encoder that names another host than an earlier
-    one on the same CAN channel (a channel is opened by one process), else None."""
-    first: dict[str, int] = {}
-    for index, options in enumerate(encoders):
-        if not options.get("channel"):
-            continue
-        earlier = first.setdefault(_link(options), index)
-        if (options.get("host") or "") != (encoders[earlier].get("host") or ""):
-            return index, earlier
-    return None
-
-
 def group_by_link(encoders: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:
     """One host per adapter or bus (CAN encoders on the same channel share a host), unless
     encoders name a `host`: those with the same name share one process, each driver in its
@@ -151,10 +132,10 @@ def group_by_link(encoders: Sequence[Mapping[str, Any]]) -> dict[str, list[Mappi
     conflict = host_conflict(encoders)
     if conflict is not None:
         index, earlier = conflict
-        raise ValueError(f"encoders {earlier} and {index} share CAN channel {_link(encoders[index])} but name "
+        raise ValueError(f"encoders {earlier} and {index} share CAN channel {encoder_link(encoders[index])} but name "
                          "different hosts: a channel belongs to one host")
     groups: dict[str, list[Mapping[str, Any]]] = {}
     for options in encoders:
         named = options.get("host") or ""
-        groups.setdefault(f"host-{named}" if named else _link(options), []).append(options)
+        groups.setdefault(f"host-{named}" if named else encoder_link(options), []).append(options)
     return groups
