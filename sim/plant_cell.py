@@ -111,7 +111,7 @@ class PlantCell:
 def _feedback_loop(
     ethernet: EthernetConfig,
     samples: SampleSource,
-    controller: GratingPd,
+    compensator: GratingPd,
     *,
     robot_ip: str,
     mode: CorrectionMode,
@@ -140,7 +140,7 @@ def _feedback_loop(
         settings,
         samples,
         {j: (lambda c: c / COUNTS_PER_DEG) for j in (1, 2, 3)},
-        controller,
+        compensator,
         SafetyStage(SafetyLimits(step_deg=STEP_DEG, total_deg=0.5)),
         log=log,
         clock_ns=clock_ns,

@@ -36,7 +36,7 @@ class Board:
         return self._fields(self.good.get(joint))
 
 
-class FakeController:
+class FakeCompensator:
     def __init__(self, increment=(0.001, -0.002, 0.0005, 0, 0, 0)):
         self.increment = list(increment)
         self.starts, self.resets, self.steps = [], 0, []
@@ -53,7 +53,7 @@ class FakeController:
         return list(self.increment)
 
 
-def make_loop(mode=CorrectionMode.ABSOLUTE, controller=None, board=None, loop_options=None, **overrides):
+def make_loop(mode=CorrectionMode.ABSOLUTE, compensator=None, board=None, loop_options=None, **overrides):
     """A loop on the test board; `overrides` go to LoopSettings, `loop_options` to CycleLoop."""
     settings = LoopSettings(
         robot_ip=ROBOT[0],
@@ -71,7 +71,7 @@ def make_loop(mode=CorrectionMode.ABSOLUTE, controller=None, board=None, loop_op
         settings,
         board,
         {j: (lambda c: c / 1000.0) for j in (1, 2, 3)},
-        controller if controller is not None else FakeController(),
+        compensator if compensator is not None else FakeCompensator(),
         SafetyStage(SafetyLimits(step_deg=0.005, total_deg=0.5)),
         **{"log": lambda m: None, "clock_ns": lambda: 0, **(loop_options or {})},
     )
@@ -96,30 +96,30 @@ def reply(loop, ipoc, aspos=HOME, address=ROBOT, now_ns=1000):
 
 
 def test_passive_answers_every_packet_with_a_hold():
-    controller = FakeController()
-    loop, _ = make_loop(controller=controller)
+    compensator = FakeCompensator()
+    loop, _ = make_loop(compensator=compensator)
     for k in range(10):
         sen = reply(loop, 1000 + k)
         assert sen.correction == (0.0,) * 6 and sen.ipoc == 1000 + k
         assert sen.text_values["Settled"] is False and sen.text_values["Stop"] is False
-    assert loop.state is GatewayState.PASSIVE and not controller.steps
+    assert loop.state is GatewayState.PASSIVE and not compensator.steps
     assert loop.hold_reason & HoldReason.NOT_ARMED
 
 
 @pytest.mark.parametrize("mode", [CorrectionMode.ABSOLUTE, CorrectionMode.RELATIVE])
 def test_armed_arrival_then_corrections_in_either_mode(mode):
-    controller = FakeController()
-    loop, _ = make_loop(mode=mode, controller=controller)
+    compensator = FakeCompensator()
+    loop, _ = make_loop(mode=mode, compensator=compensator)
     loop.arm()
     sent = []
     for k in range(8):
         aspos = [a + loop.total_deg[i] for i, a in enumerate(HOME)]  # the robot adds our correction
         sent.append(reply(loop, 2000 + k, aspos).correction)
-    assert len(controller.starts) == 1
-    q, held = controller.starts[0]
+    assert len(compensator.starts) == 1
+    q, held = compensator.starts[0]
     assert q == pytest.approx(HOME) and held == [0.0] * 6
-    assert controller.steps[0][:3] == [1.0, 2.0, 3.0] and math.isnan(controller.steps[0][3])
-    n_steps = len(controller.steps)
+    assert compensator.steps[0][:3] == [1.0, 2.0, 3.0] and math.isnan(compensator.steps[0][3])
+    n_steps = len(compensator.steps)
     assert n_steps == 8 - 3  # cycles 0..2 detect the standstill, then every cycle steps
     assert loop.total_deg[0] == pytest.approx(0.001 * n_steps)
     if mode is CorrectionMode.ABSOLUTE:
@@ -133,13 +133,13 @@ def test_armed_arrival_then_corrections_in_either_mode(mode):
 @pytest.mark.parametrize("mode", [CorrectionMode.ABSOLUTE, CorrectionMode.RELATIVE])
 @pytest.mark.parametrize("fault", ["crc-old-good", "timeout-old-good", "readhead-error", "stale", "missing"])
 def test_unusable_sample_holds_and_never_reaches_the_controller(mode, fault):
-    controller = FakeController()
-    loop, board = make_loop(mode=mode, controller=controller)
+    compensator = FakeCompensator()
+    loop, board = make_loop(mode=mode, compensator=compensator)
     loop.arm()
     for k in range(6):
         reply(loop, 3000 + k, [a + loop.total_deg[i] for i, a in enumerate(HOME)])
     held = list(loop.total_deg)
-    steps_before = len(controller.steps)
+    steps_before = len(compensator.steps)
     now = 1000
     if fault in ("crc-old-good", "timeout-old-good"):
         # The link failed and the newest good sample is 100 ms old: too old to stand in.
@@ -163,7 +163,7 @@ def test_unusable_sample_holds_and_never_reaches_the_controller(mode, fault):
             )
     aspos = [a + held[i] for i, a in enumerate(HOME)]
     sen = reply(loop, 3006, aspos, now_ns=now)
-    assert len(controller.steps) == steps_before
+    assert len(compensator.steps) == steps_before
     assert loop.state is GatewayState.DEGRADED and loop.hold_reason & HoldReason.SAMPLE_UNUSABLE
     expected = tuple(held) if mode is CorrectionMode.ABSOLUTE else (0.0,) * 6
     assert sen.correction == pytest.approx(expected)
@@ -171,27 +171,27 @@ def test_unusable_sample_holds_and_never_reaches_the_controller(mode, fault):
 
 @pytest.mark.parametrize("flag", [SampleFlags.CRC_ERROR, SampleFlags.TIMEOUT])
 def test_fresh_good_sample_stands_in_for_a_failed_poll(flag):
-    controller = FakeController()
-    loop, board = make_loop(controller=controller)
+    compensator = FakeCompensator()
+    loop, board = make_loop(compensator=compensator)
     loop.arm()
     for k in range(6):
         reply(loop, 3100 + k, [a + loop.total_deg[i] for i, a in enumerate(HOME)])
     board.good[2] = EncoderSample(2500, 0.0, SampleFlags.NONE, 5_000_000, 8, 2)  # 5 ms old at t = 10 ms
     board.samples[2] = EncoderSample(2500, 0.0, flag, 9_000_000, 9, 2)
-    steps = len(controller.steps)
+    steps = len(compensator.steps)
     reply(loop, 3106, [a + loop.total_deg[i] for i, a in enumerate(HOME)], now_ns=10_000_000)
-    assert len(controller.steps) == steps + 1 and controller.steps[-1][1] == 2.5
+    assert len(compensator.steps) == steps + 1 and compensator.steps[-1][1] == 2.5
     assert loop.state is GatewayState.ARMED
 
 
 def test_moving_robot_holds_and_replans_on_the_next_arrival():
-    controller = FakeController()
-    loop, _ = make_loop(controller=controller)
+    compensator = FakeCompensator()
+    loop, _ = make_loop(compensator=compensator)
     loop.arm()
     ipoc = 100
     for k in range(5):
         reply(loop, ipoc := ipoc + 1, [a + loop.total_deg[i] for i, a in enumerate(HOME)])
-    steps = len(controller.steps)
+    steps = len(compensator.steps)
     held = list(loop.total_deg)
     for k in range(4):  # the program moves A1
         sen = reply(
@@ -201,12 +201,12 @@ def test_moving_robot_holds_and_replans_on_the_next_arrival():
         )
         assert sen.correction == pytest.approx(tuple(held))
         assert loop.hold_reason & HoldReason.MOVING
-    assert len(controller.steps) == steps and controller.resets >= 1
+    assert len(compensator.steps) == steps and compensator.resets >= 1
     target = [HOME[0] + 0.4] + HOME[1:]
     for k in range(4):
         reply(loop, ipoc := ipoc + 1, [a + loop.total_deg[i] for i, a in enumerate(target)])
-    assert len(controller.starts) == 2
-    assert controller.starts[1][0] == pytest.approx(target) and controller.starts[1][1] == pytest.approx(held)
+    assert len(compensator.starts) == 2
+    assert compensator.starts[1][0] == pytest.approx(target) and compensator.starts[1][1] == pytest.approx(held)
 
 
 def test_duplicates_reordering_wrong_source_and_hostile_xml_get_no_reply():
@@ -233,8 +233,8 @@ def test_other_port_takes_over_only_after_silence():
 
 
 def test_new_session_resets_the_correction():
-    controller = FakeController()
-    loop, _ = make_loop(controller=controller)
+    compensator = FakeCompensator()
+    loop, _ = make_loop(compensator=compensator)
     loop.arm()
     for k in range(8):
         reply(loop, 90_000 + k, [a + loop.total_deg[i] for i, a in enumerate(HOME)])
@@ -244,13 +244,13 @@ def test_new_session_resets_the_correction():
     assert reply(loop, 7, now_ns=20_000_000) is None
     sen = reply(loop, 8, now_ns=24_000_000)
     assert sen.correction == (0.0,) * 6 and loop.total_deg == [0.0] * 6
-    assert controller.resets >= 1 and loop.counters["sessions"] == 2
+    assert compensator.resets >= 1 and loop.counters["sessions"] == 2
 
 
 @pytest.mark.parametrize("increment,clamp", [((0.02, 0, 0, 0, 0, 0), "step"), ((math.nan, 0, 0, 0, 0, 0), "nan")])
 def test_controller_output_is_clamped_or_held(increment, clamp):
-    controller = FakeController(increment)
-    loop, _ = make_loop(controller=controller)
+    compensator = FakeCompensator(increment)
+    loop, _ = make_loop(compensator=compensator)
     loop.arm()
     for k in range(4):
         sen = reply(loop, 40 + k, [a + loop.total_deg[i] for i, a in enumerate(HOME)])
@@ -263,8 +263,8 @@ def test_controller_output_is_clamped_or_held(increment, clamp):
 
 
 def test_total_limit_breach_faults_holds_and_sends_stop_when_configured():
-    controller = FakeController((0.004, 0, 0, 0, 0, 0))
-    loop, _ = make_loop(controller=controller, stop_on_fault=True)
+    compensator = FakeCompensator((0.004, 0, 0, 0, 0, 0))
+    loop, _ = make_loop(compensator=compensator, stop_on_fault=True)
     loop.arm()
     sen = None
     for k in range(200):
@@ -290,11 +290,11 @@ def test_persistent_degradation_becomes_fault():
 
 
 def test_controller_exception_becomes_fault_not_crash():
-    class Broken(FakeController):
+    class Broken(FakeCompensator):
         def step(self, angles):
             raise ZeroDivisionError("boom")
 
-    loop, _ = make_loop(controller=Broken())
+    loop, _ = make_loop(compensator=Broken())
     loop.arm()
     for k in range(5):
         sen = reply(loop, 80 + k)
@@ -302,7 +302,7 @@ def test_controller_exception_becomes_fault_not_crash():
     assert loop.counters["internal_errors"] == 1
 
 
-class BeginningController(FakeController):
+class BeginningController(FakeCompensator):
     def __init__(self):
         super().__init__()
         self.begins = []
@@ -312,18 +312,18 @@ class BeginningController(FakeController):
 
 
 def test_the_controller_learns_the_start_pose_once_per_session():
-    controller = BeginningController()
-    loop, _ = make_loop(controller=controller)
+    compensator = BeginningController()
+    loop, _ = make_loop(compensator=compensator)
     loop.arm()
     moved = [a + 1.0 for a in HOME]
     for k in range(5):
         reply(loop, 5000 + k)
     for k in range(5):
         reply(loop, 5005 + k, moved)
-    assert controller.begins == [HOME]  # the first packet's pose, not every pose
-    reply(loop, 100, moved, now_ns=20_000_000)  # IPOC went back: the controller restarted, a new session
+    assert compensator.begins == [HOME]  # the first packet's pose, not every pose
+    reply(loop, 100, moved, now_ns=20_000_000)  # IPOC went back: the robot controller restarted, a new session
     reply(loop, 101, moved, now_ns=24_000_000)
-    assert controller.begins[1:] == [moved]
+    assert compensator.begins[1:] == [moved]
 
 
 def test_no_other_process_can_share_the_rsi_port():

@@ -41,7 +41,7 @@ class Cell:
 
 
 class Servo:
-    """A controller that drives each grating joint toward its plan target (a P step)."""
+    """A compensator that drives each grating joint toward its plan target (a P step)."""
 
     def __init__(self):
         self.target = None

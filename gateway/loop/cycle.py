@@ -2,7 +2,7 @@
 
 Robot-paced: the loop blocks on the socket (with a one-cycle timeout to notice silence),
 drains to the newest datagram, and answers it from data that is already there: the latest
-grating samples sit in shared memory, the controller step is a few microseconds. Everything
+grating samples sit in shared memory, the compensator step is a few microseconds. Everything
 that is not needed for the reply (trace record, status, transition messages, commands)
 happens after the reply has left.
 
@@ -48,14 +48,14 @@ _H_NONE = int(HoldReason.NONE)
 _H_NOT_ARMED = int(HoldReason.NOT_ARMED)
 _H_SAMPLE_UNUSABLE = int(HoldReason.SAMPLE_UNUSABLE)
 _H_ROBOT_DATA = int(HoldReason.ROBOT_DATA)
-_H_CONTROLLER = int(HoldReason.CONTROLLER)
+_H_COMPENSATOR = int(HoldReason.COMPENSATOR)
 _H_FAULT = int(HoldReason.FAULT)
 _H_NEW_SESSION = int(HoldReason.NEW_SESSION)
 _H_MOVING = int(HoldReason.MOVING)
 _F_SETTLED, _F_ARRIVED = int(TraceFlags.SETTLED), int(TraceFlags.ARRIVED)  # trace flags as plain ints
 
 
-class Controller(Protocol):
+class Compensator(Protocol):
     """What the loop needs of control.compensation.Compensator."""
 
     def start(self, q_commanded_deg: Sequence[float], held_correction_deg: Sequence[float] | None = None) -> object: ...
@@ -104,7 +104,7 @@ class LoopSettings:
     # (a stuck readhead or adapter: no protocol flag can say so). None = off.
     frozen_motion_deg: float | None = None
     # Joints whose grating health gates the state (DEGRADED / FAULT) and the corrections: the
-    # ones the controller drives from its grating. None = every grating joint. In modes that
+    # ones the compensator drives from its grating. None = every grating joint. In modes that
     # use no grating (none, similarity: gratings only read and traced, e.g. while calibrating
     # them) nothing depends on them, so their problems hold nothing.
     gated_joints: tuple[int, ...] | None = None
@@ -150,7 +150,7 @@ class CycleLoop:
         settings: LoopSettings,
         samples: SampleSource,
         to_angle_deg: dict[int, Callable[[int], float]],
-        controller: Controller | None,
+        compensator: Compensator | None,
         safety: SafetyStage,
         *,
         trace: TraceSink | None = None,
@@ -170,7 +170,7 @@ class CycleLoop:
         self.settings = settings
         self.samples = samples
         self.to_angle_deg = to_angle_deg
-        self.controller = controller
+        self.compensator = compensator
         self.safety = safety
         self.trace = trace
         self.status = status
@@ -220,7 +220,7 @@ class CycleLoop:
         self._last_step_deg = 0.0
         self.arrived = False
         self._begin_pending = True
-        self._controller_begin = getattr(controller, "begin", None)
+        self._compensator_begin = getattr(compensator, "begin", None)
         self.settled = False
         self.robot_port: int | None = None
         self._last_valid_ns = 0
@@ -372,18 +372,18 @@ class CycleLoop:
             desired[axis] = mid[axis]
             increments[axis] = 0.0
         settled = False
-        if state is GatewayState.ARMED and not hold and self.controller is not None:
+        if state is GatewayState.ARMED and not hold and self.compensator is not None:
             try:
-                step = self.controller.step(self._angles)
+                step = self.compensator.step(self._angles)
                 for axis in range(6):
                     if corrected[axis]:
                         increments[axis] = step[axis]
                         desired[axis] = mid[axis] + step[axis]
-                settled = self.controller.settled
-            except Exception as exc:  # a controller bug must become a hold, never a crash
+                settled = self.compensator.settled
+            except Exception as exc:  # a compensator bug must become a hold, never a crash
                 c[_C_INTERNAL] += 1
-                self.machine.fault(f"controller failed: {exc!r}")
-                hold |= _H_CONTROLLER
+                self.machine.fault(f"compensator failed: {exc!r}")
+                hold |= _H_COMPENSATOR
         elif hold & ~_H_NOT_ARMED & 0xFFFF and state is not GatewayState.PASSIVE:
             c[_C_HOLDS] += 1
         if self._absolute and not self.safety.window_exists(low, high):
@@ -500,8 +500,8 @@ class CycleLoop:
         self._still_cycles = 0
         self.arrived = False
         self._begin_pending = True
-        if self.controller is not None:
-            self.controller.reset()
+        if self.compensator is not None:
+            self.compensator.reset()
 
     def _update_program_pose(self, aspos: Sequence[float] | None) -> int:
         """Track the program's own setpoint and detect arrival (standstill for N cycles)."""
@@ -523,8 +523,8 @@ class CycleLoop:
             previous[axis] = program[axis] = value
         if self._begin_pending:  # once per session: where the robot stood when it began
             self._begin_pending = False
-            if self._controller_begin is not None:
-                self._controller_begin(program)
+            if self._compensator_begin is not None:
+                self._compensator_begin(program)
         if moved:
             self._still_cycles = 0
             self._leave_pose()
@@ -532,21 +532,21 @@ class CycleLoop:
         self._still_cycles += 1
         if not self.arrived and self._still_cycles >= self.settings.standstill_cycles:
             self.arrived = True
-            if self.controller is not None:
+            if self.compensator is not None:
                 try:
-                    self.controller.start(program, self._applied_mid)
+                    self.compensator.start(program, self._applied_mid)
                 except Exception as exc:  # e.g. a singular pose: no plan, hold, say why
                     self.arrived = False
                     self.counters.values[_C_INTERNAL] += 1
                     self._messages.append(f"no compensation plan at {program}: {exc}")
-                    return _H_CONTROLLER
+                    return _H_COMPENSATOR
         return _H_NONE
 
     def _leave_pose(self) -> None:
         if self.arrived:
             self.arrived = False
-            if self.controller is not None:
-                self.controller.reset()
+            if self.compensator is not None:
+                self.compensator.reset()
 
     def _setpoint_for_limits(self, aspos: Sequence[float] | None) -> Sequence[float] | None:
         return self._program_deg if aspos is not None and len(aspos) >= 6 else None
@@ -702,7 +702,7 @@ class CycleLoop:
     def _update_errors(self) -> None:
         """Per-joint loop error of this cycle (NaN when no pose is being compensated)."""
         errors = self._errors
-        state = getattr(getattr(self.controller, "loop", None), "state", None)
+        state = getattr(getattr(self.compensator, "loop", None), "state", None)
         last = getattr(state, "last_error_deg", None) if self.arrived else None
         for j in range(6):
             errors[j] = last[j] if last and j < len(last) and state.active[j] else math.nan
@@ -758,7 +758,7 @@ class CycleLoop:
                 record[slots.aspos[axis]] = _finite_or_nan(aspos, axis)
             if slots.corr[axis] >= 0:
                 record[slots.corr[axis]] = self.total_deg[axis]
-        plan = getattr(self.controller, "plan", None) if self.arrived else None
+        plan = getattr(self.compensator, "plan", None) if self.arrived else None
         for joint, (raw, angle, age, flags, target, error, increment, clamp) in slots.joints:
             j = joint - 1
             sample = self._samples[j]

@@ -28,13 +28,13 @@ class GatewayState(enum.IntEnum):
 
 
 class HoldReason(enum.IntFlag):
-    """Why this cycle held instead of applying the controller's output (traced per cycle)."""
+    """Why this cycle held instead of applying the compensator's output (traced per cycle)."""
 
     NONE = 0
     NOT_ARMED = 1 << 0
     SAMPLE_UNUSABLE = 1 << 1  # a grating sample was stale/flagged
     ROBOT_DATA = 1 << 2  # the robot's packet lacked or had unusable axis data
-    CONTROLLER = 1 << 3  # the controller failed or produced no output
+    COMPENSATOR = 1 << 3  # the compensator failed or produced no output
     FAULT = 1 << 4
     NEW_SESSION = 1 << 5
     MOVING = 1 << 6  # the robot is moving: no corrections while it travels
