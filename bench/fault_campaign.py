@@ -21,6 +21,9 @@ was taken. Every row must show 0.
 
 Writes bench/results/fault_campaign.json; prints the markdown table and writes it into
 docs/reliability.md (between the campaign markers).
+
+Why one module past 500 lines: a benchmark script, its fault rows and the trace checks that
+score them belong together.
 """
 
 from __future__ import annotations

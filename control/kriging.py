@@ -48,6 +48,9 @@ Model file (`save` / `Kriging.load`): a NumPy .npz, no pickles, holding
     X, Y, theta (groups x n), psi.
 Loading refits at the stored theta (the model is a pure function of X, Y, theta) and
 refuses the file if the recomputed psi differs from the stored one.
+
+Why one module past 500 lines: fit, predict, MSE, the optimiser and save/load of one model
+share its fitted state; the likelihood maths, the heavy part, is already its own module.
 """
 
 from __future__ import annotations

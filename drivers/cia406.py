@@ -32,6 +32,10 @@ unanswered ones are lost (`seq_gaps`). A TPDO with no SYNC left to answer (a sec
 producer, a device that sends more than it was asked) is flagged STALE. In cyclic
 mode, or with another SYNC producer, the time is the bus timestamp: honest on socketcan
 (kernel receive time), blind to delays before python-can on slcan.
+
+Why one module past 500 lines: the set-up, the SYNC/TPDO matching, the heartbeat and the
+resync are one device state machine sharing one lock and one queue; split, each part would
+reach into the others' state.
 """
 
 from __future__ import annotations

@@ -18,6 +18,9 @@ Two timing modes:
   next deadline or the cycle counts as late;
 * lockstep: the next `<Rob>` goes out as soon as the reply came (virtual time advances one
   cycle per exchange); `reply_timeout_s` bounds the wait so a dead peer cannot hang it.
+
+Why one module past 500 lines: one device, the KRC's RSI side (timing, HOLDON, AXISCORR,
+Delay, Timeout, sessions), whose rules act on one shared cycle state.
 """
 
 from __future__ import annotations

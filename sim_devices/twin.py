@@ -24,6 +24,9 @@ Model (per joint i, deg; tau_i the gravity torque the joint holds, Nm):
 tau comes from Pinocchio gravity of the nominal model carrying the link masses (kr210.md),
 the wrist mass and the payload, with the A2 balancer carrying a2_balancer_fraction of the
 unloaded arm's A2 torque evaluated at the elbow angle a2_balancer_q3_deg.
+
+Why one module past 500 lines: one robot's error model, drawn once from one budget; its
+terms are only meaningful together (the per-cycle dynamics are in twin_plant).
 """
 
 from __future__ import annotations

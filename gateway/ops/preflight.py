@@ -6,6 +6,9 @@ file that does not load is a failure too). Without --config only the PC is check
 
 Every check is a small function that reads its files under injectable roots (`SystemPaths`)
 and takes its commands as injectable callables, so tests feed fake /proc and /sys trees.
+
+Why one module past 500 lines: it is one table of about thirty small independent checks, each
+a short function against the same injectable roots; one file keeps the table in order.
 """
 
 from __future__ import annotations

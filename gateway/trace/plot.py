@@ -12,6 +12,9 @@ Two kinds of figure:
 Uses matplotlib's object API with the Agg canvas (no pyplot, no global backend switch), so it
 runs headless and inside other programs. Limits come from the cell file named in the trace's
 sidecar when it is still there; options override them.
+
+Why one module past 500 lines: both figures share the trace loading, the limits lookup and
+the panel helpers.
 """
 
 from __future__ import annotations

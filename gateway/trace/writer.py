@@ -25,6 +25,10 @@ Guarantees and how they are kept:
   problem), and opening/writing is retried every `retry_s`. Nothing raises out of `poll`.
 - Flight recorder: the last `flight_recorder_s` of records stay in memory; on the first FAULT
   record after a non-FAULT one they are dumped to `flight-<UTC time>.csv` plus sidecar.
+
+Why one module past 500 lines: every guarantee above is a property of one write path (buffer,
+segment, sidecar, repair, flight recorder); split, the invariants between them would cross
+module boundaries.
 """
 
 from __future__ import annotations
