@@ -34,6 +34,7 @@ import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 
 from control.error_map import condition_number
+from control.joints import axis_name, joint_indexes, joint_number
 from control.kinematics import GeometryErrors, Robot, RobotDescription, perturbed_description
 from control.kriging import Kriging
 from control.rotations import matrix_to_abc, rpy_to_matrix
@@ -243,7 +244,7 @@ def _pose_problem(
         return "joint_margin: " + ",".join(robot.description.joints[i].name for i in outside)
     if robot.n_joints >= 5 and abs(q[4]) < min_abs_q5_deg:
         return "wrist_singularity"
-    if condition_number(robot.position_jacobian(q), (0, 1, 2)) > max_condition:
+    if condition_number(robot.position_jacobian(q), (1, 2, 3)) > max_condition:
         return "condition"
     return q
 
@@ -401,7 +402,7 @@ def error_stats(norms_mm: ArrayLike) -> dict[str, float]:
 class KrigingSettings:
     """The compensation's Kriging settings ([kriging] of the budget file) plus options.
 
-    approach_joints: 0-based joints whose approach direction (+1/-1) becomes an extra
+    approach_joints: joint numbers (1 = A1) whose approach direction (+1/-1) becomes an extra
     Kriging input column (see kriging_inputs); empty = joint angles only, as in the paper.
     shared_theta: one theta for x, y, z (DACE, the paper's toolbox; default) or one per
     output (about 3x the fit time, no better on KR210-like data in bench_campaign).
@@ -440,7 +441,7 @@ def kriging_inputs(
     q_deg: ArrayLike, approach: ArrayLike | None = None, approach_joints: Sequence[int] = ()
 ) -> NDArray[np.float64]:
     """Kriging input rows: joint angles (deg), plus the approach direction (+1/-1) of each
-    joint in approach_joints as extra columns.
+    joint number in approach_joints (1 = A1) as extra columns, in that order.
 
     Why: lost motion shifts a joint by about +/- half its backlash depending on the side it
     came from; that is not a smooth function of q, so the joint angles alone cannot predict
@@ -456,10 +457,11 @@ def kriging_inputs(
     a = _matrix(approach, q.shape[1], "approach")
     if a.shape[0] != q.shape[0]:
         raise CampaignInputError(f"approach has {a.shape[0]} rows, q_deg {q.shape[0]}")
-    bad = [j for j in joints if not 0 <= j < q.shape[1]]
-    if bad:
-        raise CampaignInputError(f"approach_joints {bad} out of range 0..{q.shape[1] - 1}")
-    return np.hstack([q, a[:, joints]])
+    try:
+        columns = list(joint_indexes(joints, q.shape[1]))
+    except ValueError as exc:
+        raise CampaignInputError(f"approach_joints {joints}: {exc}") from None
+    return np.hstack([q, a[:, columns]])
 
 
 def fit_error_model(
@@ -561,10 +563,11 @@ PARAMETER_SCALES = {"zero": 0.01, "trans": 0.2, "rot": 0.01, "tool": 0.15}
 def parameter_pool(n_joints: int) -> list[str]:
     """All candidate geometric parameters, in selection priority order:
     zero offsets, joint origin translations, joint origin rotations, tool translation.
-    Names: "A2.zero_deg", "A3.trans_y_mm", "A1.rot_x_deg", "tool.y_mm" (joint i = A{i+1})."""
-    names = [f"A{i + 1}.zero_deg" for i in range(n_joints)]
-    names += [f"A{i + 1}.trans_{c}_mm" for i in range(n_joints) for c in "xyz"]
-    names += [f"A{i + 1}.rot_{c}_deg" for i in range(n_joints) for c in "xyz"]
+    Names: "A2.zero_deg", "A3.trans_y_mm", "A1.rot_x_deg", "tool.y_mm"; joints A1 first."""
+    axes = [axis_name(joint_number(index, n_joints)) for index in range(n_joints)]
+    names = [f"{axis}.zero_deg" for axis in axes]
+    names += [f"{axis}.trans_{c}_mm" for axis in axes for c in "xyz"]
+    names += [f"{axis}.rot_{c}_deg" for axis in axes for c in "xyz"]
     names += [f"tool.{c}_mm" for c in "xyz"]
     return names
 

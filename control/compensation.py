@@ -3,7 +3,7 @@
 Interface for the gateway ("targets in, increments out"):
 
     comp = Compensator(CompensationPlanner(robot, mode="feedback+kriging",
-                                           error_model=kriging, feedback_joints=(0, 1, 2)),
+                                           error_model=kriging, feedback_joints=(1, 2, 3)),
                        loop_config=JointLoopConfig.paper_for_cycle(0.012))
     plan = comp.start(q_commanded_deg)   # once, when the robot has arrived at the commanded
                                          # pose (corrections are not changed during motion)
@@ -25,7 +25,7 @@ Modes (the planner, on arrival at a pose q with the nominal robot and an error m
 - "feedback+kriging":  the paper's method: grating loop on the feedback joints to q - dq;
                        correction joints without a grating get -dq open loop.
 Open-loop increments are bounded by the loop's coarse step per cycle, like the loop itself.
-Joint indices are 0-based (0 = A1). The error model is anything with predict(q (6,)) -> (3,)
+Joints are given by their numbers (1 = A1); arrays are A1 first. The error model is anything with predict(q (6,)) -> (3,)
 in mm (control.kriging.Kriging): the error it predicts is measured minus nominal position.
 
 Approach inputs (`approach_joints`): lost motion puts a joint on one side of its backlash or
@@ -49,6 +49,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from control.error_map import ErrorMap
 from control.joint_loop import JointLoop, JointLoopConfig
+from control.joints import checked_joint_number, joint_indexes
 from control.kinematics import Robot
 
 
@@ -76,7 +77,7 @@ class CompensationPlan:
     predicted_error_mm: NDArray[np.float64]
     joint_error_deg: NDArray[np.float64]  # dq: error map of predicted_error_mm
     target_deg: NDArray[np.float64]  # where each joint should end: commanded - dq
-    feedback_joints: tuple[int, ...]  # joints held by the grating loop (to target_deg)
+    feedback_joints: tuple[int, ...]  # joint numbers held by the grating loop (to target_deg)
     open_loop_offset_deg: NDArray[np.float64]  # total open-loop move of the other joints
 
 
@@ -88,7 +89,7 @@ class CompensationPlanner:
         robot: Robot,
         mode: CompensationMode | str = CompensationMode.FEEDBACK_KRIGING,
         error_model: ErrorModel | None = None,
-        feedback_joints: Sequence[int] = (0, 1, 2),
+        feedback_joints: Sequence[int] = (1, 2, 3),
         correction_joints: Sequence[int] | None = None,
         max_condition: float = 50.0,
         approach_joints: Sequence[int] = (),
@@ -111,12 +112,15 @@ class CompensationPlanner:
         self.error_model = error_model if uses_model else None
         self.approach_joints = _joint_set(approach_joints, self.n_joints, "approach_joints") if uses_model else ()
         # The paper corrects the joints that carry gratings (A1..A3); with similarity only A1..A3.
-        default_correction = self.feedback_joints if (uses_gratings and self.feedback_joints) else (0, 1, 2)
+        default_correction = self.feedback_joints if (uses_gratings and self.feedback_joints) else (1, 2, 3)
         self.correction_joints = _joint_set(
             correction_joints if correction_joints is not None else default_correction,
             self.n_joints,
             "correction_joints",
         )
+        self._approach_indexes = list(joint_indexes(self.approach_joints, self.n_joints))
+        open_loop = [j for j in self.correction_joints if j not in self.feedback_joints]
+        self._open_loop_indexes = list(joint_indexes(open_loop, self.n_joints))
         self.error_map = (
             ErrorMap(
                 robot,
@@ -142,14 +146,13 @@ class CompensationPlanner:
                 a = np.asarray(approach if approach is not None else np.ones(self.n_joints), dtype=float).reshape(-1)
                 if a.shape != (self.n_joints,):
                     raise ValueError(f"approach must have {self.n_joints} values, got {a.shape}")
-                x = np.concatenate([q, a[list(self.approach_joints)]])
+                x = np.concatenate([q, a[self._approach_indexes]])
             error = np.asarray(self.error_model.predict(x), dtype=float).reshape(-1)
             if error.shape != (3,) or not np.all(np.isfinite(error)):
                 raise ValueError(f"error model must predict 3 finite components (mm), got {error.tolist()}")
             dq = self.error_map.joint_error(q, error)
         offset = np.zeros(self.n_joints)
-        open_loop = [j for j in self.correction_joints if j not in self.feedback_joints]
-        offset[open_loop] = -dq[open_loop]
+        offset[self._open_loop_indexes] = -dq[self._open_loop_indexes]
         return CompensationPlan(self.mode, q.copy(), error, dq, q - dq, self.feedback_joints, offset)
 
 
@@ -190,7 +193,7 @@ class Compensator:
         plan = self.planner.plan(q, self.approach)
         self.plan = plan
         mask = np.zeros(self.n_joints, dtype=bool)
-        mask[list(plan.feedback_joints)] = True
+        mask[list(joint_indexes(plan.feedback_joints, self.n_joints))] = True
         if mask.any():
             self.loop.set_target(plan.target_deg, mask.tolist())
         else:
@@ -243,7 +246,12 @@ class Compensator:
 
 
 def _joint_set(joints: Sequence[int], n_joints: int, name: str) -> tuple[int, ...]:
-    values = tuple(int(j) for j in joints)
-    if len(set(values)) != len(values) or any(j < 0 or j >= n_joints for j in values):
-        raise ValueError(f"{name} must be distinct 0-based joint indices below {n_joints}, got {list(joints)}")
-    return tuple(sorted(values))
+    """Distinct joint numbers 1..n_joints, sorted."""
+    values = tuple(joints)
+    try:
+        checked = tuple(checked_joint_number(j, n_joints) for j in values)
+    except ValueError:
+        checked = ()
+    if len(checked) != len(values) or len(set(checked)) != len(checked):
+        raise ValueError(f"{name} must be distinct joint numbers 1..{n_joints} (1 = A1), got {list(joints)}")
+    return tuple(sorted(checked))

@@ -3,8 +3,8 @@
 The paper's model (first order, least squares on a joint subset X, default A1..A3):
     dX = (Jp^T Jp)^-1 Jp^T dP,      Jp = d P / d X  (nominal model, commanded pose)
 with dP = measured - nominal position (mm) and Jp in mm/deg, so dX is in deg. To remove the
-error, command q - dX (the compensation planner does that). Joint indices are 0-based:
-(0, 1, 2) means A1, A2, A3.
+error, command q - dX (the compensation planner does that). Joints are given by their
+numbers: (1, 2, 3) means A1, A2, A3.
 
 `paper_joint_error` is exactly that form and refuses near-singular poses (condition number
 of Jp above max_condition) or subsets it cannot solve (more joints than error components).
@@ -20,9 +20,10 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from control.joints import joint_indexes
 from control.kinematics import Robot
 
-DEFAULT_JOINTS = (0, 1, 2)
+DEFAULT_JOINTS = (1, 2, 3)  # A1..A3, the paper's
 DEFAULT_MAX_CONDITION = 50.0
 
 
@@ -43,17 +44,18 @@ def _check(
         raise ValueError(
             f"jacobian must be {err.shape[0]} x n_joints for an error of {err.shape[0]} components, got {jac.shape}"
         )
-    idx = np.asarray(joints, dtype=np.intp).reshape(-1)
-    if idx.size == 0 or len(set(idx.tolist())) != idx.size or np.any(idx < 0) or np.any(idx >= jac.shape[1]):
-        raise ValueError(f"joints must be distinct 0-based indices below {jac.shape[1]}, got {list(joints)}")
+    if len(joints) == 0 or len(set(joints)) != len(joints):
+        raise ValueError(f"joints must be distinct joint numbers 1..{jac.shape[1]}, got {list(joints)}")
+    idx = np.asarray(joint_indexes(joints, jac.shape[1]), dtype=np.intp)
     if not np.all(np.isfinite(jac)) or not np.all(np.isfinite(err)):
         raise ValueError(f"jacobian and error must be finite (error_mm={err.tolist()})")
     return jac, err, idx
 
 
 def condition_number(jacobian_mm_per_deg: ArrayLike, joints: Sequence[int] = DEFAULT_JOINTS) -> float:
-    """2-norm condition number of the columns `joints` of the Jacobian."""
-    sub = np.asarray(jacobian_mm_per_deg, dtype=float)[:, list(joints)]
+    """2-norm condition number of the Jacobian's columns of joint numbers `joints`."""
+    jac = np.asarray(jacobian_mm_per_deg, dtype=float)
+    sub = jac[:, list(joint_indexes(joints, jac.shape[1]))]
     s = np.linalg.svd(sub, compute_uv=False)
     return float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
 
@@ -72,10 +74,10 @@ def paper_joint_error(
             "with (Jp^T Jp)^-1: use damped_joint_error"
         )
     sub = jac[:, idx]
-    cond = condition_number(jac, idx.tolist())
+    cond = condition_number(jac, joints)
     if not cond <= max_condition:
         raise SingularPoseError(
-            f"pose too close to a singularity for joints {[int(i) for i in idx]}: "
+            f"pose too close to a singularity for joints {list(joints)}: "
             f"condition number {cond:.3g} > {max_condition:g}",
             cond,
         )

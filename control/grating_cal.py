@@ -12,10 +12,11 @@ The arc is treated as a circle on the joint axis, as in the paper; eccentricity 
 errors stay in the residuals (smooth in q: the Kriging model absorbs them).
 
 Calibration file (JSON, `save_calibrations` / `load_calibrations`):
-    {"format": "hilgw-grating-calibration", "format_version": 1,
-     "joints": [{"joint": 0, "counts_per_deg": ..., "zero_counts": ..., "method": ...,
+    {"format": "hilgw-grating-calibration", "format_version": 2,
+     "joints": [{"joint": 1, "counts_per_deg": ..., "zero_counts": ..., "method": ...,
                  "n_steps": 60, "step_deg": 1.0, "residual_rms_deg": ..., "cte_ppm_K": 0.0}, ...]}
-"joint" is 0-based (0 = A1).
+"joint" is the joint number (1 = A1), as everywhere else. Version 1 files (written before
+that rule) stored 0-based joints (0 = A1); they are still read, their joints converted.
 """
 
 from __future__ import annotations
@@ -30,16 +31,19 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from control.atomic_file import write_text_atomic
+from control.joints import JOINT_NUMBERS, checked_joint_number, joint_index, joint_number
 
 FORMAT_NAME = "hilgw-grating-calibration"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: format_version -> how its "joint" field counts: 2 stores joint numbers, 1 stored 0-based indexes.
+_READ_VERSIONS = {1: "0-based joint indexes (0 = A1)", 2: "joint numbers (1 = A1)"}
 
 Method = Literal["least_squares", "mean_difference"]
 
 
 @dataclass(frozen=True)
 class GratingCalibration:
-    """Counts <-> joint angle for one joint's grating."""
+    """Counts <-> joint angle for one joint's grating; `joint` is the joint number (1 = A1)."""
 
     joint: int
     counts_per_deg: float
@@ -88,11 +92,12 @@ def calibrate_grating(
     readings_counts: ArrayLike,
     start_deg: float,
     step_deg: float = 1.0,
-    joint: int = 0,
+    joint: int = 1,
     method: Method = "least_squares",
     cte_ppm_K: float = 0.0,
 ) -> CalibrationReport:
-    """Calibrate from N + 1 readings taken at start_deg + i * step_deg (i = 0..N)."""
+    """Calibrate from N + 1 readings taken at start_deg + i * step_deg (i = 0..N) of joint number `joint`."""
+    joint = checked_joint_number(joint)  # refuses a 0-based or foreign joint before the work
     counts = np.asarray(readings_counts, dtype=float).reshape(-1)
     if counts.size < 2:
         raise ValueError(f"need at least 2 readings (start + 1 step), got {counts.size}")
@@ -122,7 +127,7 @@ def calibrate_grating(
     zero = float(np.mean(counts - slope * angles))
     residuals = counts - (zero + slope * angles)
     cal = GratingCalibration(
-        joint=int(joint),
+        joint=joint,
         counts_per_deg=slope,
         zero_counts=zero,
         method=method,
@@ -141,50 +146,70 @@ def joint_angles_deg(
     n_joints: int = 6,
     delta_temperature_K: float = 0.0,
 ) -> NDArray[np.float64]:
-    """Joint angles (deg) of the joints with a grating reading; NaN for the others."""
+    """Joint angles (deg, array of n_joints, A1 first) of the joints with a grating reading; NaN
+    for the others. Both mappings are keyed by joint number (1 = A1)."""
     out = np.full(n_joints, np.nan)
     for joint, counts in counts_by_joint.items():
         if joint not in calibrations:
             raise KeyError(f"no grating calibration for joint {joint} (have {sorted(calibrations)})")
-        out[joint] = calibrations[joint].counts_to_deg(counts, delta_temperature_K)
+        out[joint_index(joint, n_joints)] = calibrations[joint].counts_to_deg(counts, delta_temperature_K)
     return out
 
 
 def calibrations_to_json(calibrations: Iterable[GratingCalibration]) -> str:
-    """JSON text of the calibration file."""
+    """JSON text of the calibration file (current format_version)."""
     joints = sorted(calibrations, key=lambda c: c.joint)
     if len({c.joint for c in joints}) != len(joints):
         raise ValueError(f"duplicate joint in calibrations: {[c.joint for c in joints]}")
+    for c in joints:
+        if c.joint not in JOINT_NUMBERS:
+            raise ValueError(f"calibration joint {c.joint!r} is not a joint number {JOINT_NUMBERS} (1 = A1)")
     return json.dumps(
         {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "joints": [asdict(c) for c in joints]}, indent=2
     )
 
 
-def calibrations_from_json(text: str) -> dict[int, GratingCalibration]:
-    """Parse the calibration file's JSON text (validates format, version and fields)."""
+def calibrations_from_json(text: str, source: str = "calibration document") -> dict[int, GratingCalibration]:
+    """Parse the calibration file's JSON text -> {joint number: GratingCalibration}.
+
+    Validates format, version and fields; reads format_version 1 (0-based joints) and 2
+    (joint numbers). `source` (the file name) starts every error message."""
     doc = json.loads(text)
     if not isinstance(doc, dict) or doc.get("format") != FORMAT_NAME:
         raise ValueError(
-            f"not a {FORMAT_NAME} document (format={doc.get('format') if isinstance(doc, dict) else None!r})"
+            f"{source}: not a {FORMAT_NAME} document "
+            f"(format={doc.get('format') if isinstance(doc, dict) else None!r})"
         )
-    if doc.get("format_version") != FORMAT_VERSION:
+    version = doc.get("format_version")
+    if isinstance(version, bool) or version not in _READ_VERSIONS:
+        readable = "; ".join(f"{v} ({how})" for v, how in _READ_VERSIONS.items())
         raise ValueError(
-            f"format_version {doc.get('format_version')!r} is not supported (this code reads {FORMAT_VERSION})"
+            f"{source}: {FORMAT_NAME} format_version {version!r} is not supported "
+            f"(this code reads format_version {readable})"
         )
     known = set(GratingCalibration.__dataclass_fields__)
     out: dict[int, GratingCalibration] = {}
     for k, entry in enumerate(doc.get("joints", [])):
         unknown = set(entry) - known
         if unknown:
-            raise ValueError(f"joints[{k}]: unknown keys {sorted(unknown)}")
+            raise ValueError(f"{source}: joints[{k}]: unknown keys {sorted(unknown)}")
         for key in ("joint", "counts_per_deg", "zero_counts"):
             if key not in entry:
-                raise ValueError(f"joints[{k}]: missing key {key!r}")
-        cal = GratingCalibration(**entry)
+                raise ValueError(f"{source}: joints[{k}]: missing key {key!r}")
+        try:
+            joint = joint_number(entry["joint"]) if version == 1 else checked_joint_number(entry["joint"])
+        except (TypeError, ValueError) as exc:
+            raise ValueError(
+                f"{source}: joints[{k}]: joint {entry['joint']!r} is not one of format_version {version}'s "
+                f"{_READ_VERSIONS[version]} ({exc})"
+            ) from None
+        cal = GratingCalibration(**{**entry, "joint": joint})
         if not (math.isfinite(cal.counts_per_deg) and cal.counts_per_deg != 0 and math.isfinite(cal.zero_counts)):
-            raise ValueError(f"joints[{k}]: counts_per_deg must be finite non-zero and zero_counts finite, got {entry}")
+            raise ValueError(
+                f"{source}: joints[{k}]: counts_per_deg must be finite non-zero and zero_counts finite, got {entry}"
+            )
         if cal.joint in out:
-            raise ValueError(f"joints[{k}]: joint {cal.joint} appears twice")
+            raise ValueError(f"{source}: joints[{k}]: joint {cal.joint} appears twice")
         out[cal.joint] = cal
     return out
 
@@ -195,5 +220,5 @@ def save_calibrations(path: str | Path, calibrations: Iterable[GratingCalibratio
 
 
 def load_calibrations(path: str | Path) -> dict[int, GratingCalibration]:
-    """Read a calibration file -> {joint index: GratingCalibration}."""
-    return calibrations_from_json(Path(path).read_text(encoding="utf-8"))
+    """Read a calibration file (format_version 1 or 2) -> {joint number: GratingCalibration}."""
+    return calibrations_from_json(Path(path).read_text(encoding="utf-8"), source=str(path))

@@ -1,7 +1,7 @@
 """The paper's per-joint grating loop: coarse fixed steps, then PD, with settled detection.
 
 Per cycle and per active joint, with e(n) = target - measured (deg):
-    |e(n)| >= fine_threshold_deg:  u(n) = sign(e(n)) * coarse_step_deg          (coarse phase)
+    |e(n)| >= coarse_threshold_deg:  u(n) = sign(e(n)) * coarse_step_deg          (coarse phase)
     otherwise:                     u(n) = kp e(n) + kd (e(n) - e(n-1))          (PD phase)
 and |u(n)| is bounded by coarse_step_deg in both phases (large steps make the robot vibrate).
 u(n) is the correction *increment* for this cycle in deg; the gateway adds it to its RSI
@@ -24,13 +24,15 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from control.joints import joint_indexes, joint_number
+
 
 @dataclass(frozen=True)
 class JointLoopConfig:
     """Controller parameters; scalars apply to every joint, sequences give one per joint."""
 
     coarse_step_deg: float | Sequence[float] = 0.003
-    fine_threshold_deg: float | Sequence[float] = 0.01
+    coarse_threshold_deg: float | Sequence[float] = 0.01
     kp: float | Sequence[float] = 0.05
     kd: float | Sequence[float] = 0.05
     tolerance_deg: float | Sequence[float] = 0.0005
@@ -56,7 +58,7 @@ class JointLoopConfig:
     def per_joint(self, n_joints: int) -> dict[str, list[float]]:
         """Every per-joint parameter expanded to n_joints floats (validated)."""
         out: dict[str, list[float]] = {}
-        for name in ("coarse_step_deg", "fine_threshold_deg", "kp", "kd", "tolerance_deg"):
+        for name in ("coarse_step_deg", "coarse_threshold_deg", "kp", "kd", "tolerance_deg"):
             values = (
                 np.broadcast_to(np.asarray(getattr(self, name), dtype=float), (n_joints,))
                 if np.ndim(getattr(self, name)) == 0
@@ -99,7 +101,7 @@ class JointLoop:
         self.config = config
         p = config.per_joint(n_joints)
         self._step = p["coarse_step_deg"]
-        self._threshold = p["fine_threshold_deg"]
+        self._threshold = p["coarse_threshold_deg"]
         self._kp = p["kp"]
         self._kd = p["kd"]
         self._tol = p["tolerance_deg"]
@@ -107,8 +109,8 @@ class JointLoop:
         self.state = JointLoopState([0.0] * n_joints, [False] * n_joints, [None] * n_joints, [False] * n_joints)
 
     def set_target(self, target_deg: ArrayLike, active: Sequence[bool] | Sequence[int] | None = None) -> None:
-        """New targets (deg) for the joints in `active` (mask of n bools, or joint indices;
-        None: all). Clears derivative memory and the settle counter."""
+        """New targets (deg, n values, A1 first) for the joints in `active` (mask of n bools, or
+        joint numbers 1..n; None: all). Clears derivative memory and the settle counter."""
         target = np.asarray(target_deg, dtype=float).reshape(-1)
         if target.shape != (self.n_joints,):
             raise ValueError(f"target_deg must have {self.n_joints} values, got shape {np.shape(target_deg)}")
@@ -132,10 +134,10 @@ class JointLoop:
                 raise ValueError(f"active mask must have {self.n_joints} values, got {arr.tolist()}")
             return arr.copy()
         mask = np.zeros(self.n_joints, dtype=bool)
-        idx = arr.astype(int).reshape(-1)
-        if np.any(idx < 0) or np.any(idx >= self.n_joints):
-            raise ValueError(f"active joint indices must be in 0..{self.n_joints - 1}, got {arr.tolist()}")
-        mask[idx] = True
+        try:
+            mask[list(joint_indexes(arr.reshape(-1).tolist(), self.n_joints))] = True
+        except ValueError as exc:
+            raise ValueError(f"active joints must be joint numbers 1..{self.n_joints}, got {arr.tolist()}: {exc}") from None
         return mask
 
     def step(self, measured_deg: Sequence[float]) -> list[float]:
@@ -150,7 +152,8 @@ class JointLoop:
                 continue
             measured = float(measured_deg[j])
             if not math.isfinite(measured):
-                raise ValueError(f"measured_deg[{j}] is {measured} (joint {j} is under grating control)")
+                joint = joint_number(j, self.n_joints)
+                raise ValueError(f"measured_deg[{j}] is {measured} (joint {joint} is under grating control)")
             e = st.target_deg[j] - measured
             errors[j] = e
             step = self._step[j]

@@ -27,6 +27,11 @@ def joint_indexes(joints: Iterable[int], n_joints: int = N_JOINTS) -> tuple[int,
     return tuple(joint_index(joint, n_joints) for joint in joints)
 
 
+def checked_joint_number(joint: int, n_joints: int = N_JOINTS) -> int:
+    """`joint` as an int once it is known to be a joint number 1..n_joints (else ValueError)."""
+    return joint_number(joint_index(joint, n_joints), n_joints)
+
+
 def joint_number(index: int, n_joints: int = N_JOINTS) -> int:
     """The joint number (1-based) of array index `index`."""
     if isinstance(index, bool) or int(index) != index or not 0 <= index < n_joints:
@@ -41,5 +46,4 @@ def joint_numbers(indexes: Iterable[int], n_joints: int = N_JOINTS) -> tuple[int
 
 def axis_name(joint: int) -> str:
     """KUKA's name of joint number `joint`: A1..A6."""
-    joint_index(joint)
-    return f"A{joint}"
+    return f"A{checked_joint_number(joint)}"

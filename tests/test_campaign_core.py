@@ -150,6 +150,14 @@ def test_error_stats_and_approach_directions() -> None:
     np.testing.assert_array_equal(approach_directions(q, [0.0, 0.0]), [[1, 1], [-1, 1], [-1, 1], [1, -1]])
 
 
+def test_approach_joints_are_joint_numbers() -> None:
+    q = np.array([[1.0, 2.0], [3.0, 4.0]])
+    a = np.array([[1.0, -1.0], [-1.0, 1.0]])
+    np.testing.assert_array_equal(kriging_inputs(q, a, (2,)), [[1.0, 2.0, -1.0], [3.0, 4.0, 1.0]])  # A2's column
+    with pytest.raises(CampaignInputError, match=r"approach_joints \[0\]: joint 0 is not a joint number 1..2"):
+        kriging_inputs(q, a, (0,))
+
+
 def test_end_to_end_registration_kriging_far_below_uncompensated(nominal: Robot, campaign) -> None:
     rng, reg_plan, samples, validation = campaign
     cell = SyntheticCell.draw(nominal.description, seed=7, non_geometric=False)
@@ -194,7 +202,7 @@ def test_approach_inputs_capture_lost_motion(nominal: Robot, campaign) -> None:
     e_s = cell.true_positions_mm(q_s, a_s) - nominal.fk_batch(q_s)[0]
     e_v = cell.true_positions_mm(q_v, a_v) - nominal.fk_batch(q_v)[0]
     plain = validate(fit_error_model(q_s, e_s, FAST), q_v, e_v).stats
-    settings = KrigingSettings(n_starts=3, n_screen=30, shared_theta=True, approach_joints=(0, 1, 2, 3, 4, 5))
+    settings = KrigingSettings(n_starts=3, n_screen=30, shared_theta=True, approach_joints=(1, 2, 3, 4, 5, 6))
     with_approach = fit_error_model(q_s, e_s, settings, approach=a_s)
     assert with_approach.theta.shape == (12,)
     better = validate(with_approach, q_v, e_v, inputs=kriging_inputs(q_v, a_v, settings.approach_joints)).stats

@@ -75,7 +75,7 @@ def test_feedback_drives_the_gratings_to_the_commanded_angles(robot) -> None:
     comp = Compensator(CompensationPlanner(robot, mode="feedback"))
     plant = JointServoPlant(Q, ServoPlantConfig(output_offset_deg=[0.02, -0.015, 0.01, 0.01, 0, 0], backlash_deg=0.017))
     plan = comp.start(Q)
-    assert plan.feedback_joints == (0, 1, 2)
+    assert plan.feedback_joints == (1, 2, 3)
     np.testing.assert_array_equal(plan.target_deg, Q)
     run(comp, plant)
     assert np.all(np.abs(plant.measure()[:3] - Q[:3]) < 0.0005)
@@ -99,13 +99,13 @@ def test_feedback_kriging_targets_commanded_minus_dq(robot) -> None:
 def test_gratings_on_all_six_joints_use_minimum_norm_mapping(robot) -> None:
     error = np.array([0.3, 0.1, -0.2])
     planner = CompensationPlanner(
-        robot, mode="feedback+kriging", error_model=ConstantError(error), feedback_joints=range(6)
+        robot, mode="feedback+kriging", error_model=ConstantError(error), feedback_joints=range(1, 7)
     )
     plan = planner.plan(Q)
     jac = robot.position_jacobian(Q)
     np.testing.assert_allclose(jac @ plan.joint_error_deg, error, atol=1e-10)
     np.testing.assert_allclose(plan.joint_error_deg, np.linalg.pinv(jac) @ error, rtol=1e-9, atol=1e-14)
-    assert plan.feedback_joints == (0, 1, 2, 3, 4, 5)
+    assert plan.feedback_joints == (1, 2, 3, 4, 5, 6)
 
 
 def test_correction_joint_without_grating_is_moved_open_loop(robot) -> None:
@@ -114,8 +114,8 @@ def test_correction_joint_without_grating_is_moved_open_loop(robot) -> None:
         robot,
         mode="feedback+kriging",
         error_model=ConstantError(error),
-        feedback_joints=(0, 1),
-        correction_joints=(0, 1, 2),
+        feedback_joints=(1, 2),
+        correction_joints=(1, 2, 3),
     )
     plan = planner.plan(Q)
     assert plan.open_loop_offset_deg[2] == pytest.approx(-plan.joint_error_deg[2])
@@ -136,7 +136,9 @@ def test_configuration_errors_are_named(robot) -> None:
     with pytest.raises(ValueError, match="mode must be one of"):
         CompensationPlanner(robot, mode="magic")
     with pytest.raises(ValueError, match="feedback_joints must be distinct"):
-        CompensationPlanner(robot, mode="feedback", feedback_joints=(0, 6))
+        CompensationPlanner(robot, mode="feedback", feedback_joints=(1, 7))
+    with pytest.raises(ValueError, match=r"feedback_joints must be distinct joint numbers 1..6 \(1 = A1\), got \[0, 1\]"):
+        CompensationPlanner(robot, mode="feedback", feedback_joints=(0, 1))
     comp = Compensator(CompensationPlanner(robot, mode="feedback"))
     assert comp.step([0.0] * 6) == [0.0] * 6 and not comp.settled  # nothing started
     comp.start(Q)
@@ -187,7 +189,7 @@ def test_approach_directions_follow_the_commanded_poses_as_the_fit_computes_them
     from control.kinematics import kr210_r2700_extra
 
     model = _RecordingModel()
-    planner = CompensationPlanner(kr210_r2700_extra(), mode="similarity", error_model=model, approach_joints=(3, 4, 5))
+    planner = CompensationPlanner(kr210_r2700_extra(), mode="similarity", error_model=model, approach_joints=(4, 5, 6))
     comp = Compensator(planner)
     start = np.array([0.0, -90.0, 90.0, 0.0, 30.0, 0.0])
     poses = np.array(
@@ -201,6 +203,6 @@ def test_approach_directions_follow_the_commanded_poses_as_the_fit_computes_them
     for q in poses:
         comp.start(q)
         comp.reset()  # the loop resets on every move away from a pose: the history must stay
-    expected = kriging_inputs(poses, approach_directions(poses, start), (3, 4, 5))
+    expected = kriging_inputs(poses, approach_directions(poses, start), (4, 5, 6))
     np.testing.assert_array_equal(np.array(model.inputs), expected)
     assert expected[1, 6] == -1 and expected[2, 7] == -1

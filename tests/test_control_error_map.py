@@ -49,12 +49,12 @@ def test_two_joint_subset_is_weighted_least_squares(robot) -> None:
     dp = np.array([0.3, -0.2, 0.45])
     sub = jac[:, [1, 2]]
     np.testing.assert_allclose(
-        paper_joint_error(jac, dp, joints=(1, 2))[[1, 2]], np.linalg.lstsq(sub, dp, rcond=None)[0], rtol=1e-10
+        paper_joint_error(jac, dp, joints=(2, 3))[[1, 2]], np.linalg.lstsq(sub, dp, rcond=None)[0], rtol=1e-10
     )
     w = np.diag([1.0, 4.0, 9.0])
     expected = np.linalg.solve(sub.T @ w @ sub, sub.T @ w @ dp)
     np.testing.assert_allclose(
-        damped_joint_error(jac, dp, joints=(1, 2), weights=[1, 4, 9])[[1, 2]], expected, rtol=1e-10
+        damped_joint_error(jac, dp, joints=(2, 3), weights=[1, 4, 9])[[1, 2]], expected, rtol=1e-10
     )
 
 
@@ -70,11 +70,11 @@ def test_damped_form(robot) -> None:
         rtol=1e-12,
     )
     # all six joints: minimum-norm exact solution
-    dq6 = damped_joint_error(jac, dp, joints=range(6))
+    dq6 = damped_joint_error(jac, dp, joints=range(1, 7))
     np.testing.assert_allclose(jac @ dq6, dp, atol=1e-10)
     np.testing.assert_allclose(dq6, np.linalg.pinv(jac) @ dp, rtol=1e-9, atol=1e-14)
     with pytest.raises(ValueError, match="use damped_joint_error"):
-        paper_joint_error(jac, dp, joints=range(6))
+        paper_joint_error(jac, dp, joints=range(1, 7))
 
 
 def test_workspace_condition_numbers_match_reference(robot) -> None:
@@ -102,8 +102,12 @@ def test_refuses_near_singular_pose_with_condition_number() -> None:
 
 def test_input_errors_name_the_problem(robot) -> None:
     jac = robot.position_jacobian(Q_WORK)
-    with pytest.raises(ValueError, match="distinct 0-based"):
-        paper_joint_error(jac, [0, 0, 0], joints=(0, 0, 1))
+    with pytest.raises(ValueError, match="distinct joint numbers 1..6"):
+        paper_joint_error(jac, [0, 0, 0], joints=(1, 1, 2))
+    with pytest.raises(ValueError, match="joint 0 is not a joint number"):
+        paper_joint_error(jac, [0, 0, 0], joints=(0, 1, 2))
+    with pytest.raises(ValueError, match="joint 0 is not a joint number"):
+        ErrorMap(kr210_r2700_extra(), joints=(0, 1, 2))
     with pytest.raises(ValueError, match="finite"):
         paper_joint_error(jac, [np.nan, 0, 0])
     with pytest.raises(ValueError, match="3 x n_joints"):

@@ -97,23 +97,66 @@ def test_refuses_bad_readings() -> None:
 
 
 def test_calibration_file_round_trip(tmp_path) -> None:
-    cals = [GratingCalibration(joint=j, counts_per_deg=1000.0 + j, zero_counts=5.0 * j, n_steps=60) for j in (2, 0, 1)]
+    cals = [GratingCalibration(joint=j, counts_per_deg=1000.0 + j, zero_counts=5.0 * j, n_steps=60) for j in (3, 1, 2)]
     path = tmp_path / "gratings.json"
     save_calibrations(path, cals)
+    doc = json.loads(path.read_text())
+    assert doc["format_version"] == 2 and [entry["joint"] for entry in doc["joints"]] == [1, 2, 3]
     loaded = load_calibrations(path)
-    assert sorted(loaded) == [0, 1, 2] and loaded[1] == cals[2]
-    angles = joint_angles_deg(loaded, {0: 2000.0, 2: 3010.0})
-    np.testing.assert_allclose(angles[[0, 2]], [2.0, 3000.0 / 1002.0])
+    assert sorted(loaded) == [1, 2, 3] and loaded[2] == cals[2]
+    angles = joint_angles_deg(loaded, {1: 2007.0, 3: 3018.0})
+    np.testing.assert_allclose(angles[[0, 2]], [2.0, 3003.0 / 1003.0])
     assert np.isnan(angles[1]) and np.all(np.isnan(angles[3:]))
-    with pytest.raises(KeyError, match="joint 4"):
-        joint_angles_deg(loaded, {4: 1.0})
+    with pytest.raises(KeyError, match="joint 5"):
+        joint_angles_deg(loaded, {5: 1.0})
     doc = json.loads(calibrations_to_json(cals))
     doc["format_version"] = 9
-    with pytest.raises(ValueError, match="format_version 9"):
-        calibrations_from_json(json.dumps(doc))
-    doc["format_version"] = 1
+    with pytest.raises(ValueError, match=r"cal\.json: .*format_version 9 .*reads format_version 1 .*2 \(joint numbers"):
+        calibrations_from_json(json.dumps(doc), source="cal.json")
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=f"{path}: .*format_version 9"):
+        load_calibrations(path)
+    doc["format_version"] = 2
     doc["joints"][0]["gain"] = 1
     with pytest.raises(ValueError, match=r"joints\[0\]: unknown keys \['gain'\]"):
         calibrations_from_json(json.dumps(doc))
     with pytest.raises(ValueError, match="duplicate joint"):
         calibrations_to_json([cals[0], cals[0]])
+    with pytest.raises(ValueError, match="joint 0 is not a joint number"):
+        calibrations_to_json([GratingCalibration(joint=0, counts_per_deg=1.0, zero_counts=0.0)])
+
+
+#: A format_version 1 file as the gateway wrote it before joints were numbered from 1: "joint" 0 is A1.
+VERSION_1_FILE = """{
+  "format": "hilgw-grating-calibration",
+  "format_version": 1,
+  "joints": [
+    {"joint": 0, "counts_per_deg": 122173.0, "zero_counts": 12.5, "method": "least_squares",
+     "n_steps": 60, "step_deg": 1.0, "residual_rms_deg": 0.0001, "cte_ppm_K": 0.0},
+    {"joint": 2, "counts_per_deg": -98000.0, "zero_counts": -3.0, "method": "mean_difference",
+     "n_steps": 60, "step_deg": 1.0, "residual_rms_deg": 0.0002, "cte_ppm_K": 10.1}
+  ]
+}
+"""
+
+
+def test_a_version_1_file_is_read_with_its_zero_based_joints_as_joint_numbers(tmp_path) -> None:
+    path = tmp_path / "old.json"
+    path.write_text(VERSION_1_FILE)
+    loaded = load_calibrations(path)
+    assert sorted(loaded) == [1, 3]  # A1 and A3
+    assert loaded[1].joint == 1 and loaded[1].counts_per_deg == 122173.0
+    assert loaded[3].joint == 3 and loaded[3].method == "mean_difference" and loaded[3].cte_ppm_K == 10.1
+    # written back, it is a version 2 file with the same joints
+    save_calibrations(tmp_path / "new.json", loaded.values())
+    assert load_calibrations(tmp_path / "new.json") == loaded
+    assert json.loads((tmp_path / "new.json").read_text())["format_version"] == 2
+    bad = json.loads(VERSION_1_FILE)
+    bad["joints"][1]["joint"] = 6  # 0-based 6 would be a seventh joint
+    with pytest.raises(ValueError, match=r"joints\[1\]: joint 6 is not one of format_version 1's 0-based"):
+        calibrations_from_json(json.dumps(bad))
+
+
+def test_calibrating_a_zero_based_joint_is_refused() -> None:
+    with pytest.raises(ValueError, match="joints count from 1"):
+        calibrate_grating([0.0, 100.0, 200.0], start_deg=0.0, joint=0)

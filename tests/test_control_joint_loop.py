@@ -43,11 +43,13 @@ def test_pd_output_is_bounded_by_the_coarse_step() -> None:
 
 def test_inactive_joints_get_nothing_and_may_be_nan() -> None:
     loop = JointLoop(6)
-    loop.set_target([0.1, 0.2, 0.3, 0, 0, 0], active=[0, 2])
+    loop.set_target([0.1, 0.2, 0.3, 0, 0, 0], active=[1, 3])  # A1 and A3
     u = loop.step([0.0, math.nan, 0.0, math.nan, math.nan, math.nan])
     assert u == [0.003, 0.0, 0.003, 0.0, 0.0, 0.0]
     with pytest.raises(ValueError, match=r"measured_deg\[2\]"):
         loop.step([0.0, 0.0, math.nan, 0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="active joints must be joint numbers 1..6"):
+        loop.set_target([0.0] * 6, active=[0, 2])
 
 
 def test_settled_needs_n_consecutive_cycles_and_state_resets() -> None:
@@ -122,7 +124,7 @@ def run_closed_loop(cycle_s: float, config: JointLoopConfig, max_cycles: int = 3
     )
     loop = JointLoop(6, config)
     target = start + [0.12, -0.05, 0.2, 0.0, 0.0, 0.0]
-    loop.set_target(target, active=[0, 1, 2])
+    loop.set_target(target, active=[1, 2, 3])
     largest_increment = 0.0
     settle_cycle = None
     for n in range(1, max_cycles + 1):

@@ -109,7 +109,7 @@ def test_grating_loop_on_the_plant_reaches_the_quasi_static_pose() -> None:
     calibrations = {j: twin.nominal_calibration(j) for j in joints}
     _hold(plant, POSE, 300)  # the PTP move, corrections held
     loop = JointLoop(6)
-    loop.set_target(POSE, active=[j - 1 for j in joints])
+    loop.set_target(POSE, active=joints)
     correction = np.zeros(6)
     for _ in range(1500):
         measured = np.full(6, np.nan)
