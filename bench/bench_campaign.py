@@ -108,7 +108,7 @@ def run_seed(nominal: Robot, seed: int, non_geometric: bool, settings: KrigingSe
         kriging_edges = fit_error_model(q_e, e_e, settings)
     errors["kriging_edges"] = validate(kriging_edges, q_v, e_v).residual_norm_mm
 
-    approach_settings = KrigingSettings(**{**settings.__dict__, "approach_joints": (0, 1, 2, 3, 4, 5)})
+    approach_settings = KrigingSettings(**{**settings.__dict__, "approach_joints": (1, 2, 3, 4, 5, 6)})
     with clock("kriging_approach"):
         kriging_approach = fit_error_model(q_s, e_s, approach_settings, approach=a_s)
     errors["kriging_approach"] = validate(

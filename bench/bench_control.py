@@ -208,7 +208,7 @@ def bench_kinematics(robot: Robot, q: np.ndarray) -> dict:
 
 def bench_joint_loop() -> dict:
     loop = JointLoop(6)
-    loop.set_target([0.1, -70.0, 100.0, 0.0, 60.0, 0.0], active=[0, 1, 2])
+    loop.set_target([0.1, -70.0, 100.0, 0.0, 60.0, 0.0], active=[1, 2, 3])
     measured = [0.0, -70.001, 100.002, 0.0, 60.0, 0.0]
     out = {"step_us_3_active_joints": per_call_us(lambda: loop.step(measured), number=20000)}
     for cycle_s in (0.012, 0.004):
@@ -225,7 +225,7 @@ def bench_joint_loop() -> dict:
         )
         loop = JointLoop(6, JointLoopConfig.paper_for_cycle(cycle_s))
         target = start + [0.12, -0.05, 0.2, 0, 0, 0]
-        loop.set_target(target, active=[0, 1, 2])
+        loop.set_target(target, active=[1, 2, 3])
         settled_at = None
         for n in range(1, 5001):
             plant.apply(loop.step(plant.measure()))

@@ -44,6 +44,7 @@ import numpy as np
 
 from bench.cell_run import OFFSETS_DEG, CellRun, LoopingProgram, POINTS_DEG
 from bench.common import write_result
+from control.joints import JOINT_NUMBERS, joint_index
 from control.kinematics import KR210_HOME_DEG
 from drivers.sample import SampleFlags
 from rsi.codec import RobBuilder, RobLayout
@@ -105,7 +106,8 @@ class Truth:
         """
         lo = bisect.bisect_left(self.times, sample_ns - STALE_NS) - 1
         hi = bisect.bisect_right(self.times, max(sample_ns + 1_000_000, used_ns))
-        window = [a[joint - 1] for a in self.angles[max(lo, 0) : max(hi, 1)]]
+        index = joint_index(joint)
+        window = [a[index] for a in self.angles[max(lo, 0) : max(hi, 1)]]
         low, high = min(window), max(window)
         if low <= angle_deg <= high:
             return 0.0
@@ -596,7 +598,7 @@ def analyse_trace(trace_dir: Path, truth: Truth, fault_ns: int) -> dict[str, Any
     info = trace_info(trace_dir)
     trace = read_trace(trace_dir)
     joints = sorted(PATHS)
-    corr = np.stack([trace[f"corr.a{a}_deg"] for a in range(1, 7)], axis=1)
+    corr = np.stack([trace[f"corr.a{joint}_deg"] for joint in JOINT_NUMBERS], axis=1)
     steps = np.abs(np.diff(corr, axis=0)).max(axis=1) if len(corr) > 1 else np.zeros(0)
     # Records missing from the trace (write errors, a killed writer) join cycles that were not
     # consecutive: a change across such a gap happened in cycles the trace does not show.

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from control.atomic_file import write_text_atomic  # light: os only
+from control.joints import JOINT_NUMBERS, axis_name  # light: no imports
 
 # Heavy modules (numpy, scipy, Pinocchio, matplotlib) are imported by the actions, not here:
 # `hilgw` builds every subcommand's parser at start-up and must stay quick.
@@ -148,8 +149,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--tolerance-deg", type=float, default=0.0005, help="settle tolerance drawn in the convergence figure"
     )
     rep.add_argument(
-        "--fine-threshold-deg", type=float, default=0.01, help="coarse/fine threshold drawn in the convergence figure"
+        "--coarse-threshold-deg",
+        type=float,
+        default=0.01,
+        help="error (deg) above which the loop takes coarse steps, drawn in the convergence figure",
     )
+    rep.add_argument("--fine-threshold-deg", type=_renamed("--coarse-threshold-deg"), help=argparse.SUPPRESS)
     rep.add_argument("--out", default="report", help="output directory (default ./report)")
     rep.set_defaults(campaign_handler=_report)
 
@@ -266,7 +271,7 @@ def _fit(args: argparse.Namespace) -> int:
     errors = measurement_errors(robot, samples.q_deg, base_mm)
     settings_file = load_campaign_settings(args.budget)
     overrides: dict[str, Any] = {
-        "approach_joints": tuple(j - 1 for j in args.approach_joints),
+        "approach_joints": args.approach_joints,
         "shared_theta": not args.theta_per_axis,
     }
     if args.n_starts is not None:
@@ -289,12 +294,12 @@ def _fit(args: argparse.Namespace) -> int:
         "tool_xyz_mm": list(plan.tool_xyz_mm),
         "kriging": {
             "file": "kriging.npz",
-            "settings": {**settings.__dict__, "approach_joints": [j + 1 for j in settings.approach_joints]},
+            "settings": {**settings.__dict__, "approach_joints": list(settings.approach_joints)},
             "theta": np.asarray(model.theta).tolist(),
             "n_samples": len(samples.names),
             "inputs": "joint angles A1..A6 (deg)"
             + (
-                f" + approach direction of A{[j + 1 for j in settings.approach_joints]}"
+                " + approach direction of " + ", ".join(axis_name(j) for j in settings.approach_joints)
                 if settings.approach_joints
                 else ""
             ),
@@ -383,7 +388,7 @@ def _validate(args: argparse.Namespace) -> int:
     base_mm = registration.apply(points.measured_mm) if registration is not None else points.measured_mm
     errors = measurement_errors(robot, points.q_deg, base_mm)
     settings = fit["kriging"]["settings"]
-    approach_joints = tuple(j - 1 for j in settings.get("approach_joints", []))
+    approach_joints = tuple(settings.get("approach_joints", []))  # joint numbers (1 = A1)
     approach = _approach(plan, args.set, points.plan_rows)
     inputs = kriging_inputs(points.q_deg, approach, approach_joints)
     model = _model(args.predict, fit, fit_path.parent, robot)
@@ -460,7 +465,7 @@ def _report(args: argparse.Namespace) -> int:
         trace=trace,
         trace_pose=args.pose,
         tolerance_deg=args.tolerance_deg,
-        fine_threshold_deg=args.fine_threshold_deg,
+        coarse_threshold_deg=args.coarse_threshold_deg,
     )
     print(Path(paths["table"]).read_text(encoding="utf-8"), end="")
     for label, path in paths.items():
@@ -572,6 +577,15 @@ def _joint_list(text: str) -> tuple[int, ...]:
         joints = tuple(int(v) for v in text.split(",") if v.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r}: expected joint numbers like 4,5,6") from None
-    if any(not 1 <= j <= 6 for j in joints) or len(set(joints)) != len(joints):
+    if any(j not in JOINT_NUMBERS for j in joints) or len(set(joints)) != len(joints):
         raise argparse.ArgumentTypeError(f"{text!r}: joints must be distinct numbers 1..6")
     return joints
+
+
+def _renamed(new_option: str):
+    """argparse type of an option that was renamed: refuses it, naming the new one."""
+
+    def refuse(text: str) -> None:
+        raise argparse.ArgumentTypeError(f"renamed to {new_option} (same meaning)")
+
+    return refuse

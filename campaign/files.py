@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 
 from control.atomic_file import write_text_atomic
 from control.campaign import CampaignInputError, KrigingSettings, PosePlan
+from control.joints import JOINT_NUMBERS, axis_name
 from control.kinematics import KR210_HOME_DEG
 
 PLAN_FORMAT = "hilgw-campaign-plan"
@@ -287,7 +288,7 @@ def write_krl_points(path: str | Path, names: Sequence[str], q_deg: NDArray[np.f
         f"DECL AXIS HGW_PT[{n}]",
     ]
     for i, (name, q) in enumerate(zip(names, q_deg), start=1):
-        axes = ",".join(f"A{j + 1} {v:.5f}" for j, v in enumerate(q))
+        axes = ",".join(f"{axis_name(joint)} {v:.5f}" for joint, v in zip(JOINT_NUMBERS, q, strict=True))
         lines.append(f"HGW_PT[{i}]={{{axes}}} ; {name}")
     write_text_atomic(path, "\r\n".join(lines) + "\r\n", encoding="ascii")  # KRL files are CRLF
 
@@ -298,7 +299,7 @@ def read_krl_points(path: str | Path) -> NDArray[np.float64]:
     points = {}
     for match in re.finditer(r"HGW_PT\[(\d+)\]=\{([^}]*)\}", text):
         axes = dict(item.strip().split() for item in match.group(2).split(","))
-        points[int(match.group(1))] = [float(axes[f"A{j}"]) for j in range(1, 7)]
+        points[int(match.group(1))] = [float(axes[axis_name(joint)]) for joint in JOINT_NUMBERS]
     if not points:
         raise CampaignFileError(f"{path}: no HGW_PT[] points")
     return np.array([points[i] for i in sorted(points)])

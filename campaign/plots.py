@@ -132,7 +132,7 @@ def plot_joint_convergence(
     pose: int = 0,
     joints: Sequence[int] | None = None,
     tolerance_deg: float = 0.0005,
-    fine_threshold_deg: float = 0.01,
+    coarse_threshold_deg: float = 0.01,
     window: tuple[int, int] | None = None,
     title: str | None = None,
     dpi: int = 120,
@@ -141,7 +141,7 @@ def plot_joint_convergence(
     """Fig. 4 equivalent for one pose: joint error (target - grating, deg) vs time.
 
     Top: signed error (linear) with the fine-phase band; bottom: |error| on a log scale with
-    the fine threshold and the tolerance. Coarse phase (some joint outside the fine
+    the coarse threshold and the tolerance. Coarse phase (some joint at or above the coarse
     threshold) and fine phase are shaded; the first settled cycle is marked. pose indexes
     pose_windows(trace); window overrides it with explicit [start, stop) rows. cycle_s: time
     axis in robot time (one row per RSI cycle), e.g. for a lockstep trace whose receive
@@ -170,7 +170,7 @@ def plot_joint_convergence(
     errors = {j: np.asarray(trace[f"j{j}.error_deg"][start:stop], dtype=float) for j in joints}
     flags = np.asarray(trace.get("flags", np.zeros(stop - start, dtype=np.int64))[start:stop], dtype=np.int64)
     stacked = np.abs(np.vstack(list(errors.values())))
-    coarse = np.any(stacked >= fine_threshold_deg, axis=0)
+    coarse = np.any(stacked >= coarse_threshold_deg, axis=0)
     coarse_end = int(np.flatnonzero(coarse)[-1]) + 1 if coarse.any() else 0
     settled_rows = np.flatnonzero(flags & TraceFlags.SETTLED)
 
@@ -203,24 +203,24 @@ def plot_joint_convergence(
         ax.plot(t_s, e, linewidth=1.2, label=f"A{j}")
         ax_log.semilogy(t_s, np.maximum(np.abs(e), 1e-7), linewidth=1.2, label=f"A{j}")
     ax.axhspan(
-        -fine_threshold_deg,
-        fine_threshold_deg,
+        -coarse_threshold_deg,
+        coarse_threshold_deg,
         color="tab:blue",
         alpha=0.08,
-        label=f"fine threshold +/-{fine_threshold_deg:g} deg",
+        label=f"coarse threshold +/-{coarse_threshold_deg:g} deg",
     )
     ax.axhline(0.0, color="grey", linewidth=0.6)
     ax.set_ylabel("joint error (deg)")
     ax.legend(fontsize=8, loc="upper right", ncol=2)
     ax_log.axhline(
-        fine_threshold_deg,
+        coarse_threshold_deg,
         color="tab:blue",
         linestyle=":",
         linewidth=1.0,
-        label=f"fine threshold {fine_threshold_deg:g} deg",
+        label=f"coarse threshold {coarse_threshold_deg:g} deg",
     )
     ax_log.axhspan(1e-7, tolerance_deg, color="tab:red", alpha=0.10, label=f"tolerance {tolerance_deg:g} deg")
-    ax_log.set_ylim(1e-5, max(float(stacked.max()) * 2.0, fine_threshold_deg * 3.0))
+    ax_log.set_ylim(1e-5, max(float(stacked.max()) * 2.0, coarse_threshold_deg * 3.0))
     ax_log.set_xlabel(
         "time since arrival (s)"
         if cycle_s is None

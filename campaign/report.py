@@ -70,7 +70,7 @@ def write_report(
     trace: Mapping[str, np.ndarray] | None = None,
     trace_pose: int = 0,
     tolerance_deg: float = 0.0005,
-    fine_threshold_deg: float = 0.01,
+    coarse_threshold_deg: float = 0.01,
     trace_cycle_s: float | None = None,
 ) -> dict[str, Path]:
     """Write results.json, table.md and the figures to out_dir; returns their paths."""
@@ -100,7 +100,7 @@ def write_report(
             out / "joint_convergence.png",
             pose=trace_pose,
             tolerance_deg=tolerance_deg,
-            fine_threshold_deg=fine_threshold_deg,
+            coarse_threshold_deg=coarse_threshold_deg,
             cycle_s=trace_cycle_s,
         )
     return paths

@@ -25,8 +25,9 @@ Modes (the planner, on arrival at a pose q with the nominal robot and an error m
 - "feedback+kriging":  the paper's method: grating loop on the feedback joints to q - dq;
                        correction joints without a grating get -dq open loop.
 Open-loop increments are bounded by the loop's coarse step per cycle, like the loop itself.
-Joints are given by their numbers (1 = A1); arrays are A1 first. The error model is anything with predict(q (6,)) -> (3,)
-in mm (control.kriging.Kriging): the error it predicts is measured minus nominal position.
+Joints are given by their numbers (1 = A1); arrays are A1 first. The error model is anything
+with predict(q (6,)) -> (3,) in mm (control.kriging.Kriging): the error it predicts is
+measured minus nominal position.
 
 Approach inputs (`approach_joints`): lost motion puts a joint on one side of its backlash or
 the other depending on the direction it arrived from, which joint angles alone cannot tell.

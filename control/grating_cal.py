@@ -177,8 +177,7 @@ def calibrations_from_json(text: str, source: str = "calibration document") -> d
     doc = json.loads(text)
     if not isinstance(doc, dict) or doc.get("format") != FORMAT_NAME:
         raise ValueError(
-            f"{source}: not a {FORMAT_NAME} document "
-            f"(format={doc.get('format') if isinstance(doc, dict) else None!r})"
+            f"{source}: not a {FORMAT_NAME} document (format={doc.get('format') if isinstance(doc, dict) else None!r})"
         )
     version = doc.get("format_version")
     if isinstance(version, bool) or version not in _READ_VERSIONS:

@@ -137,7 +137,9 @@ class JointLoop:
         try:
             mask[list(joint_indexes(arr.reshape(-1).tolist(), self.n_joints))] = True
         except ValueError as exc:
-            raise ValueError(f"active joints must be joint numbers 1..{self.n_joints}, got {arr.tolist()}: {exc}") from None
+            raise ValueError(
+                f"active joints must be joint numbers 1..{self.n_joints}, got {arr.tolist()}: {exc}"
+            ) from None
         return mask
 
     def step(self, measured_deg: Sequence[float]) -> list[float]:

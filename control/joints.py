@@ -8,7 +8,7 @@ hand-written `joint - 1` can silently shift a correction to the neighbouring axi
 
 from __future__ import annotations
 
-from typing import Iterable
+from typing import Iterable, Mapping
 
 N_JOINTS = 6
 #: The joint numbers, A1 first.
@@ -47,3 +47,16 @@ def joint_numbers(indexes: Iterable[int], n_joints: int = N_JOINTS) -> tuple[int
 def axis_name(joint: int) -> str:
     """KUKA's name of joint number `joint`: A1..A6."""
     return f"A{checked_joint_number(joint)}"
+
+
+class _JointIndexTable(dict[int, int]):
+    """{joint number: array index}; a lookup outside it raises joint_index's ValueError."""
+
+    def __missing__(self, joint: int) -> int:
+        return joint_index(joint)  # raises: every joint number is in the table
+
+
+#: joint number -> array index, precomputed for per-cycle code: `JOINT_INDEX[joint]` costs a
+#: dict lookup, and a joint that is not a joint number raises the same ValueError as joint_index.
+#: (Like any dict it takes True for 1 and 1.0 for 1: check foreign input with joint_index.)
+JOINT_INDEX: Mapping[int, int] = _JointIndexTable((joint, joint_index(joint)) for joint in JOINT_NUMBERS)

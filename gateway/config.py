@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from control.joints import JOINT_NUMBERS
 from drivers.options import ConfigError, Option, in_range, parse_options
 from drivers.registry import validate_encoder
 from rsi.codec import JOINT_CORRECTION_ELEMENTS, RSI_LONG_MAX
@@ -168,7 +169,10 @@ CONTROL_OPTIONS: dict[str, Option] = {
         float, 0.003, "coarse-phase step per gains cycle", check=finite_in(0.0, MAX_STEP_DEG, unit="deg", low_open=True)
     ),
     "coarse_threshold_deg": Option(
-        float, 0.01, "switch to PD below this error", check=finite_in(0.0, 1.0, unit="deg", low_open=True)
+        float,
+        0.01,
+        "coarse steps until the error is below this, then PD",
+        check=finite_in(0.0, 1.0, unit="deg", low_open=True),
     ),
     "kp": Option((float, list), 0.05, "PD proportional gain per gains cycle: one number, or six (A1..A6)", check=_gain),
     "kd": Option((float, list), 0.05, "PD derivative gain: one number, or six (A1..A6)", check=_gain),
@@ -434,18 +438,12 @@ def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256
             "control.tool_xyz_mm", tool, f"three finite numbers [x, y, z] in mm, each within +-{MAX_TOOL_OFFSET_MM:g}"
         )
     control_values["tool_xyz_mm"] = tuple(float(v) for v in tool)
-    joints = control_values["correction_joints"]
-    if not all(isinstance(j, int) and not isinstance(j, bool) and 1 <= j <= 6 for j in joints) or len(
-        set(joints)
-    ) != len(joints):
-        raise ConfigError("control.correction_joints", joints, "distinct joint numbers 1..6")
-    control_values["correction_joints"] = tuple(joints)
-    approach = control_values["approach_joints"]
-    if not all(isinstance(j, int) and not isinstance(j, bool) and 1 <= j <= 6 for j in approach) or len(
-        set(approach)
-    ) != len(approach):
-        raise ConfigError("control.approach_joints", approach, "distinct joint numbers 1..6")
-    control_values["approach_joints"] = tuple(approach)
+    for key in ("correction_joints", "approach_joints"):
+        joints = control_values[key]
+        numbers = all(type(j) is int and j in JOINT_NUMBERS for j in joints)  # type: bool True is not A1
+        if not (numbers and len(set(joints)) == len(joints)):
+            raise ConfigError(f"control.{key}", joints, "distinct joint numbers 1..6 (1 = A1)")
+        control_values[key] = tuple(joints)
     for gain in ("kp", "kd"):
         if isinstance(control_values[gain], list):
             control_values[gain] = tuple(float(v) for v in control_values[gain])

@@ -56,6 +56,7 @@ from control.campaign import (
     validate,
 )
 from control.grating_cal import calibrate_grating, save_calibrations
+from control.joints import JOINT_NUMBERS, joint_index
 from control.kinematics import KR210_HOME_DEG
 from campaign.files import SHIPPED_BUDGET, load_campaign_settings, plan_table, write_plan_csv
 from campaign.report import PAPER_TABLE, write_report
@@ -65,8 +66,8 @@ from gateway.trace.read import read_trace
 #: Device path of each grating joint: "e201" puts every grating on an E201 over a pty (one
 #: USB-serial adapter per readhead); "mixed" spreads them over every path the product reads.
 PATH_SETS = {
-    "e201": {j: "e201-pty" for j in range(1, 7)},
-    "e201-tcp": {j: "e201-tcp" for j in range(1, 7)},  # E201 behind a serial device server
+    "e201": {j: "e201-pty" for j in JOINT_NUMBERS},
+    "e201-tcp": {j: "e201-tcp" for j in JOINT_NUMBERS},  # E201 behind a serial device server
     "mixed": {1: "e201-pty", 2: "cia406", 3: "modbus", 4: "biss-can", 5: "e201-tcp", 6: "e201-tcp"},
 }
 ALL_JOINTS = (1, 2, 3, 4, 5, 6)
@@ -224,7 +225,7 @@ def calibration_points(
     for joint in joints:
         for k in range(steps + 1):
             q = list(start_deg)
-            q[joint - 1] += k * step_deg
+            q[joint_index(joint)] += k * step_deg
             points.append(tuple(q))
             names.append(f"C{joint}_{k:03d}")
             owners.append(joint)
@@ -585,7 +586,7 @@ class Experiment:
 
     def _fit(self, key: str, errors: np.ndarray, progress: _Progress, approach_joints: tuple[int, ...] = ()) -> Path:
         t0 = time.perf_counter()
-        settings = replace(self.kriging, approach_joints=tuple(j - 1 for j in approach_joints))
+        settings = replace(self.kriging, approach_joints=approach_joints)
         model = fit_error_model(
             self.plans["samples"].q_deg, errors, settings, approach=self._sample_approach() if approach_joints else None
         )
@@ -673,9 +674,9 @@ class Experiment:
             try:
                 report = calibrate_grating(
                     counts[joint][rows],
-                    float(start[joint - 1]),
+                    float(start[joint_index(joint)]),
                     g.calib_step_deg,
-                    joint=joint - 1,
+                    joint=joint,
                     cte_ppm_K=g.cte_ppm_K,
                 )
             except ValueError as exc:

@@ -20,6 +20,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from control.joints import JOINT_INDEX, joint_indexes
 from control.kinematics import KR210_HOME_DEG
 from rsi.ethernet_config import EthernetConfig, load_ethernet_config
 from gateway.loop.cycle import CycleLoop, LoopSettings, SampleSource
@@ -43,7 +44,8 @@ class PlantGratings:
         self.seq = 0
 
     def read_fields(self, joint: int) -> tuple:
-        actual = float(self.controller.plant.actual_deg[joint - 1]) + self.joint_error_deg[joint - 1]
+        index = JOINT_INDEX[joint]
+        actual = float(self.controller.plant.actual_deg[index]) + self.joint_error_deg[index]
         self.seq += 1
         return (round(actual * COUNTS_PER_DEG), 0.0, 0, joint, time.monotonic_ns(), self.seq)
 
@@ -54,7 +56,8 @@ class GratingPd:
     """Drives each grating joint to the program pose: increment = kp x error."""
 
     def __init__(self, joints: Sequence[int] = (1, 2, 3), kp: float = 0.2, tolerance_deg: float = 0.0005) -> None:
-        self.joints = tuple(joints)
+        self.joints = tuple(joints)  # joint numbers
+        self._indexes = joint_indexes(self.joints)
         self.kp = kp
         self.tolerance_deg = tolerance_deg
         self.target: list[float] | None = None
@@ -74,10 +77,10 @@ class GratingPd:
         if self.target is None:
             return out
         worst = 0.0
-        for joint in self.joints:
-            error = self.target[joint - 1] - grating_joint_deg[joint - 1]
+        for index in self._indexes:
+            error = self.target[index] - grating_joint_deg[index]
             worst = max(worst, abs(error))
-            out[joint - 1] = self.kp * error
+            out[index] = self.kp * error
         self.settled = worst <= self.tolerance_deg
         return out
 

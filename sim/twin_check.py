@@ -27,6 +27,7 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from control.joints import joint_index
 from control.kinematics import KR210_HOME_DEG
 from sim_devices.budget import ErrorBudget, load_budget
 from sim_devices.tracker import EmulatedTracker
@@ -146,7 +147,7 @@ def run_compensated(
         q: NDArray[np.float64], target: NDArray[np.float64] | None = None, joints: Sequence[int] = feedback_joints
     ) -> NDArray[np.float64]:
         goal = q if target is None else target
-        targets = {j: float(goal[j - 1]) for j in joints}
+        targets = {j: float(goal[joint_index(j)]) for j in joints}
         pose = session.move_to(goal, joints, grating_target_deg=targets, calibrations=calibrations)
         return np.asarray(tracker.measure(pose.smr_base_mm).xyz_mm)
 

@@ -20,6 +20,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from control.joints import JOINT_INDEX, joint_index
 from control.kinematics import KR210_HOME_DEG
 from rsi.ethernet_config import load_ethernet_config
 from rsi.codec import CorrectionMode
@@ -143,7 +144,7 @@ class EmulatedCell:
                 else self._output_angle(joint)
             )
             params = ReadheadParams(
-                radius_mm=RADIUS_MM[joint - 1],
+                radius_mm=RADIUS_MM[JOINT_INDEX[joint]],
                 position_bits=_BITS[path],
                 zero_counts=ZERO_COUNTS,
                 noise_counts=spec.noise_counts,
@@ -220,8 +221,8 @@ class EmulatedCell:
 
     def _output_angle(self, joint: int) -> Callable[[], float]:
         controller = self.controller
-        offset = float(self.spec.output_offset_deg[joint - 1])
-        index = joint - 1
+        index = joint_index(joint)
+        offset = float(self.spec.output_offset_deg[index])
         return lambda: float(controller.plant.actual_deg[index]) + offset  # type: ignore[union-attr]
 
     def _hub_address(self) -> str:
@@ -233,7 +234,7 @@ class EmulatedCell:
         p = readhead.params
         entry: dict[str, Any] = {
             "joint": joint,
-            "radius_mm": RADIUS_MM[joint - 1],
+            "radius_mm": RADIUS_MM[JOINT_INDEX[joint]],
             "resolution_nm": p.resolution_nm,
             "zero_counts": p.zero_counts,
             "name": f"J{joint} {path}",

@@ -37,6 +37,7 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from control.grating_cal import GratingCalibration, calibrate_grating
+from control.joints import joint_index, joint_indexes
 from control.kinematics import (
     KR210_HOME_DEG,
     GeometryErrors,
@@ -165,7 +166,7 @@ def _massive_model(
     """A Robot whose Pinocchio model carries point masses (kinematics has none)."""
     robot = Robot(description)
     model = robot.model
-    for joint_id, link in enumerate(links, start=1):
+    for joint_id, link in enumerate(links, start=1):  # Pinocchio's joint ids: 0 is the universe, A1 is 1
         if link.mass_kg > 0:
             model.appendBodyToJoint(joint_id, _point_mass(link.mass_kg, link.com_mm), pin.SE3.Identity())
     if wrist_mass_kg > 0:  # at the wrist centre: the A5 origin, carried by link 4
@@ -317,7 +318,7 @@ class SettledPose:
     q_out_deg: NDArray[np.float64]  # output side: what the readheads see
     smr_base_mm: NDArray[np.float64]  # true SMR position, robot base frame (cart noise in)
     approach: NDArray[np.float64]  # direction state s used per joint (-1..+1)
-    feedback_joints: tuple[int, ...]  # 1-based
+    feedback_joints: tuple[int, ...]  # joint numbers (1 = A1)
 
 
 class KR210Twin:
@@ -504,8 +505,7 @@ class KR210Twin:
         The twin keeps a reference: set_scale_temperature() changes delta_T_K of every
         ReadheadParams it handed out (a Readhead reads its params on every sample).
         """
-        _check_joint(joint)
-        truth = self.draw.gratings[joint - 1]
+        truth = self.draw.gratings[joint_index(joint)]
         g = self.budget.gratings
         params = replace(
             base or ReadheadParams(),
@@ -540,11 +540,10 @@ class KR210Twin:
     def nominal_calibration(self, joint: int, zero_counts: int = ReadheadParams().zero_counts) -> GratingCalibration:
         """Counts <-> angle from the nominal radius and a zero set at installation (reading
         `zero_counts` at the true joint zero): what an ideal, uncalibrated set-up assumes."""
-        _check_joint(joint)
         g = self.budget.gratings
-        counts_per_deg = g.radius_mm[joint - 1] * 1e6 / g.resolution_nm * math.pi / 180.0
+        counts_per_deg = g.radius_mm[joint_index(joint)] * 1e6 / g.resolution_nm * math.pi / 180.0
         return GratingCalibration(
-            joint=joint - 1, counts_per_deg=counts_per_deg, zero_counts=float(zero_counts), method="nominal"
+            joint=joint, counts_per_deg=counts_per_deg, zero_counts=float(zero_counts), method="nominal"
         )
 
     def _quasi_readhead(self, joint: int) -> Readhead:
@@ -566,7 +565,7 @@ class KR210Twin:
     ) -> dict[int, GratingCalibration]:
         """The paper's rough calibration, quasi-statically: each joint alone steps calib_steps
         x calib_step_deg (open loop) from start_deg (default: the mastering pose), the readings
-        are fitted against the commanded angles. Keys are 0-based joints (as grating_cal)."""
+        are fitted against the commanded angles. Keys are the joint numbers (as grating_cal)."""
         g = self.budget.gratings
         start = _q6(self.budget.compliance.mastering_pose_deg if start_deg is None else start_deg)
         saved = self.delta_T_K
@@ -574,20 +573,20 @@ class KR210Twin:
         out: dict[int, GratingCalibration] = {}
         try:
             for joint in joints:
-                _check_joint(joint)
+                i = joint_index(joint)
                 readhead = self._quasi_readhead(joint)
                 readhead.params.zero_counts = zero_counts
                 counts = []
                 for k in range(g.calib_steps + 1):
                     q = start.copy()
-                    q[joint - 1] += k * g.calib_step_deg
+                    q[i] += k * g.calib_step_deg
                     approach = np.zeros(N_JOINTS)
-                    approach[joint - 1] = math.copysign(1.0, g.calib_step_deg)
-                    counts.append(readhead.counts_at(float(self.output_deg(q, approach)[joint - 1])))
+                    approach[i] = math.copysign(1.0, g.calib_step_deg)
+                    counts.append(readhead.counts_at(float(self.output_deg(q, approach)[i])))
                 report = calibrate_grating(
-                    counts, float(start[joint - 1]), g.calib_step_deg, joint=joint - 1, cte_ppm_K=g.cte_ppm_K
+                    counts, float(start[i]), g.calib_step_deg, joint=joint, cte_ppm_K=g.cte_ppm_K
                 )
-                out[joint - 1] = report.calibration
+                out[joint] = report.calibration
         finally:
             self.delta_T_K = saved
         return out
@@ -630,10 +629,10 @@ class KR210Twin:
         """Steady state at a commanded pose (no per-cycle dynamics).
 
         approach: per joint direction s of the last approach (+1/-1). Joints in
-        feedback_joints (1-based) are held by their grating loop: the calibrated reading sits
-        at grating_target_deg[joint] (default: the commanded angle) within
+        feedback_joints (joint numbers) are held by their grating loop: the calibrated reading
+        sits at grating_target_deg[joint] (default: the commanded angle) within
         +/-control_residual_deg (uniform) and one count; their motor side is whatever that
-        takes. calibrations: 0-based joint -> GratingCalibration (default: nominal_calibration).
+        takes. calibrations: joint number -> GratingCalibration (default: nominal_calibration).
         noise: draw this arrival's repeatability (joint and Cartesian).
         """
         q_cmd = _q6(q_command_deg)
@@ -644,16 +643,13 @@ class KR210Twin:
         q_motor = q_cmd.copy()
         residual = self.budget.gratings.control_residual_deg
         for joint in feedback_joints:
-            _check_joint(joint)
-            i = joint - 1
+            i = joint_index(joint)
             if calibrations is None:
                 cal = self.nominal_calibration(joint)
-            elif i in calibrations:
-                cal = calibrations[i]
+            elif joint in calibrations:
+                cal = calibrations[joint]
             else:
-                raise ValueError(
-                    f"calibrations has no entry for joint {joint} (0-based key {i}; have {sorted(calibrations)})"
-                )
+                raise ValueError(f"calibrations has no entry for joint {joint} (have {sorted(calibrations)})")
             target = float(
                 q_cmd[i] if grating_target_deg is None or joint not in grating_target_deg else grating_target_deg[joint]
             )
@@ -662,7 +658,7 @@ class KR210Twin:
         if feedback_joints:
             # The motor side that gives these outputs (fixed point: the terms depend on q_m),
             # and the open-loop joints at the torques of that motor side.
-            idx = np.asarray([j - 1 for j in feedback_joints])
+            idx = np.asarray(joint_indexes(feedback_joints))
             open_idx = np.setdiff1d(np.arange(N_JOINTS), idx)
             for _ in range(5):
                 offsets = self.error_terms(q_motor, s).total_deg + joint_noise
@@ -696,7 +692,7 @@ class QuasiStaticSession:
         pose = self.twin.settle(q, self.approach, feedback_joints, grating_target_deg, calibrations, noise)
         if feedback_joints:
             # The loop's last corrections set the direction of the grating joints.
-            idx = np.asarray([j - 1 for j in feedback_joints])
+            idx = np.asarray(joint_indexes(feedback_joints))
             corr = pose.q_motor_deg[idx] - q[idx]
             self.approach[idx] = np.where(corr > 0, 1.0, np.where(corr < 0, -1.0, self.approach[idx]))
         self.q_command_deg = q
@@ -735,11 +731,6 @@ def _q6(q_deg: ArrayLike) -> NDArray[np.float64]:
     if q.shape != (N_JOINTS,):
         raise ValueError(f"expected {N_JOINTS} joint angles in deg, got shape {np.shape(q_deg)}")
     return q
-
-
-def _check_joint(joint: int) -> None:
-    if not isinstance(joint, (int, np.integer)) or not 1 <= joint <= N_JOINTS:
-        raise ValueError(f"joint must be 1..{N_JOINTS} (A1..A6), got {joint!r}")
 
 
 __all__ = [

@@ -28,6 +28,7 @@ from typing import Callable, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from control.joints import JOINT_INDEX, joint_index
 from control.kinematics import KR210_HOME_DEG
 from sim_devices.budget import N_JOINTS
 from sim_devices.program import KR210_MAX_SPEED_DEG_S
@@ -153,9 +154,7 @@ class TwinAxisPlant:
 
     def output_angle_deg(self, joint: int) -> float:
         """Output-side angle of joint 1..6 now, deg."""
-        if not 1 <= joint <= N_JOINTS:
-            raise ValueError(f"joint must be 1..{N_JOINTS}, got {joint!r}")
-        return float(self._snapshot.out_deg[joint - 1])
+        return float(self._snapshot.out_deg[JOINT_INDEX[joint]])
 
     @property
     def approach(self) -> NDArray[np.float64]:
@@ -170,9 +169,7 @@ class TwinAxisPlant:
 
     def angle_source(self, joint: int) -> Callable[[], float]:
         """A readhead AngleSource: the output-side angle of joint 1..6."""
-        if not 1 <= joint <= N_JOINTS:
-            raise ValueError(f"joint must be 1..{N_JOINTS}, got {joint!r}")
-        index = joint - 1
+        index = joint_index(joint)
         return lambda: float(self._snapshot.out_deg[index])
 
     def angle_source_factory(self, joint: int, controller: object) -> Callable[[], float]:

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 from typing import Callable
 
+from control.joints import JOINT_INDEX, joint_indexes
 from control.kinematics import KR210_HOME_DEG
 from rsi.ethernet_config import EthernetConfig
 from rsi.codec import RobBuilder, RsiRejected, parse_sen
@@ -57,7 +58,8 @@ class VirtualKrc:
         self.ethernet = ethernet
         self.builder = RobBuilder(ethernet.rob_layout())
         self.attributes = ethernet.correction_attributes()
-        self.joints = [int(name[1:]) for name in self.attributes]
+        self.joints = [int(name[1:]) for name in self.attributes]  # joint numbers of the correction, A1 -> 1
+        self._correction_indexes = joint_indexes(self.joints)
         self.timeout_cycles = timeout_cycles
         self.joint_error_deg = list(joint_error_deg) + [0.0] * (6 - len(joint_error_deg))
         self.program_deg = list(KR210_HOME_DEG)
@@ -76,7 +78,7 @@ class VirtualKrc:
     # --- what the gratings see -----------------------------------------------------------
     def output_deg(self, joint: int) -> float:
         """The joint's true angle: commanded pose plus the error the motor encoder misses."""
-        index = joint - 1
+        index = JOINT_INDEX[joint]
         return self.program_deg[index] + self.carried_deg[index] + self.total_deg[index] + self.joint_error_deg[index]
 
     # --- the cycle -----------------------------------------------------------------------
@@ -129,8 +131,8 @@ class VirtualKrc:
 
     def _take(self, values: list[float]) -> None:
         new = list(self.total_deg)
-        for value, joint in zip(values, self.joints):
-            new[joint - 1] = value
+        for value, index in zip(values, self._correction_indexes):
+            new[index] = value
         for axis in range(6):
             step = abs(new[axis] - self.total_deg[axis])
             if step > self.side.max_step_deg[axis]:

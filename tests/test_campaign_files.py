@@ -205,7 +205,7 @@ def _cycle_trace(n_poses: int = 2) -> dict[str, np.ndarray]:
     t_ns = 0
     for pose in range(n_poses):
         target = plant.measure() + np.array([0.06, -0.04, 0.08, 0, 0, 0]) * (1 + pose)
-        loop.set_target(target, active=[0, 1, 2])
+        loop.set_target(target, active=[1, 2, 3])
         for _ in range(40):  # moving: not arrived
             t_ns += 12_000_000
             rows["recv_ns"].append(t_ns)
@@ -397,10 +397,16 @@ def test_cli_base_frame_measurements(tmp_path: Path) -> None:
             "base",
             "--n-starts",
             "3",
+            "--approach-joints",
+            "5",
         )
         == 0
     )
-    assert json.loads((out / "fit.json").read_text())["registration"]["method"] == "none (base frame)"
+    fit = json.loads((out / "fit.json").read_text())
+    assert fit["registration"]["method"] == "none (base frame)"
+    # joint numbers in and out: A5's approach direction is the one extra input
+    assert fit["kriging"]["settings"]["approach_joints"] == [5] and fit["kriging"]["inputs"].endswith("of A5")
+    assert len(fit["kriging"]["theta"]) == 7
     assert (
         _cli(
             "validate",
@@ -419,6 +425,16 @@ def test_cli_base_frame_measurements(tmp_path: Path) -> None:
         doc["uncompensated"]["stats"]["mean_mm"] > 0.3
         and doc["stats"]["mean_mm"] < 0.2 * doc["uncompensated"]["stats"]["mean_mm"]
     )
+
+
+def test_report_threshold_option_has_the_loop_name(capsys) -> None:
+    parser = argparse.ArgumentParser(prog="hilgw campaign")
+    campaign_cli.add_arguments(parser)
+    args = parser.parse_args(["report", "--result", "v.json", "--coarse-threshold-deg", "0.02"])
+    assert args.coarse_threshold_deg == 0.02
+    with pytest.raises(SystemExit):
+        parser.parse_args(["report", "--result", "v.json", "--fine-threshold-deg", "0.02"])
+    assert "renamed to --coarse-threshold-deg" in capsys.readouterr().err
 
 
 def test_cli_fit_refuses_too_few_points(tmp_path: Path, capsys) -> None:

@@ -157,7 +157,24 @@ def test_a_model_with_approach_columns_needs_them_configured(tmp_path):
     config = parse_config(
         minimal(control={"mode": "similarity", "model": str(tmp_path / "model.npz"), "approach_joints": [4, 5, 6]})
     )
-    assert build_compensator(config).planner.approach_joints == (3, 4, 5)
+    assert build_compensator(config).planner.approach_joints == (4, 5, 6)
+
+
+def test_the_calibration_file_converts_the_grating_of_its_joint_number(tmp_path):
+    from control.grating_cal import GratingCalibration, save_calibrations
+    from gateway.loop.control_setup import angle_converters, build_compensator
+
+    save_calibrations(tmp_path / "cal.json", [GratingCalibration(joint=2, counts_per_deg=1000.0, zero_counts=500.0)])
+    config = parse_config(
+        minimal(
+            encoders=[encoder(joint=1), encoder(joint=2, url="socket://127.0.0.1:2")],
+            control={"mode": "feedback", "calibration": str(tmp_path / "cal.json")},
+        )
+    )
+    converters = angle_converters(config)
+    assert converters[2](2500) == 2.0  # A2 by the file
+    assert converters[1](2500) == config.encoders[0].angle_converter()(2500)  # A1 by its nominal scale
+    assert build_compensator(config).planner.feedback_joints == (1, 2)
 
 
 # ---- physical bounds: every number of the cell file, each refusal naming its key ----------

@@ -137,7 +137,9 @@ def test_configuration_errors_are_named(robot) -> None:
         CompensationPlanner(robot, mode="magic")
     with pytest.raises(ValueError, match="feedback_joints must be distinct"):
         CompensationPlanner(robot, mode="feedback", feedback_joints=(1, 7))
-    with pytest.raises(ValueError, match=r"feedback_joints must be distinct joint numbers 1..6 \(1 = A1\), got \[0, 1\]"):
+    with pytest.raises(
+        ValueError, match=r"feedback_joints must be distinct joint numbers 1..6 \(1 = A1\), got \[0, 1\]"
+    ):
         CompensationPlanner(robot, mode="feedback", feedback_joints=(0, 1))
     comp = Compensator(CompensationPlanner(robot, mode="feedback"))
     assert comp.step([0.0] * 6) == [0.0] * 6 and not comp.settled  # nothing started

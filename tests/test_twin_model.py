@@ -193,7 +193,8 @@ def test_rough_calibration_finds_the_true_scale() -> None:
     for joint in (1, 2, 3):
         true_counts_per_deg = twin.draw.gratings[joint - 1].radius_mm * 1e6 / 50.0 * math.pi / 180
         # Rough by design: twist, transmission error and eccentricity along the 60 deg sweep.
-        assert calibrations[joint - 1].counts_per_deg == pytest.approx(true_counts_per_deg, rel=1e-3)
+        assert calibrations[joint].counts_per_deg == pytest.approx(true_counts_per_deg, rel=1e-3)
+        assert calibrations[joint].joint == joint  # keyed and labelled by joint number
     # Held through the rough calibration, the joint sits near its commanded angle.
     pose = twin.settle(POSE, 1.0, feedback_joints=(1, 2, 3), calibrations=calibrations)
     assert np.max(np.abs(pose.q_out_deg[:3] - POSE[:3])) < 0.05

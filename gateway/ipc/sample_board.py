@@ -13,12 +13,17 @@ import struct
 
 from gateway.ipc.shm import SharedBlock
 
+from control.joints import JOINT_NUMBERS, joint_index
 from drivers.sample import SAMPLE_RECORD, EncoderSample, SampleFlags
 
-N_SLOTS = 6
+N_SLOTS = len(JOINT_NUMBERS)
 _SEQ = struct.Struct("<Q")
 _SLOT_SIZE = 8 + EncoderSample.RECORD_SIZE  # sequence word + record (48 bytes, 8-aligned)
 _MAX_RETRIES = 50
+# Byte offset of each joint number's slots, computed once: the loop reads them every cycle, and
+# a joint outside 1..6 is a KeyError instead of another joint's slot.
+_NEWEST_OFFSET = {joint: joint_index(joint) * _SLOT_SIZE for joint in JOINT_NUMBERS}
+_GOOD_OFFSET = {joint: (N_SLOTS + joint_index(joint)) * _SLOT_SIZE for joint in JOINT_NUMBERS}
 
 
 class SampleBoard(SharedBlock):
@@ -31,9 +36,9 @@ class SampleBoard(SharedBlock):
 
         One writer per joint.
         """
-        self._write((sample.joint - 1) * _SLOT_SIZE, sample)
+        self._write(_NEWEST_OFFSET[sample.joint], sample)
         if sample.ok:
-            self._write((N_SLOTS + sample.joint - 1) * _SLOT_SIZE, sample)
+            self._write(_GOOD_OFFSET[sample.joint], sample)
 
     def _write(self, offset: int, sample: EncoderSample) -> None:
         seq = _SEQ.unpack_from(self._buf, offset)[0]
@@ -44,19 +49,19 @@ class SampleBoard(SharedBlock):
     def read(self, joint: int) -> EncoderSample | None:
         """The joint's newest sample, or None if nothing was ever published (or it is being
         rewritten faster than it can be copied, which a healthy driver never does)."""
-        return self._read((joint - 1) * _SLOT_SIZE)
+        return self._read(_NEWEST_OFFSET[joint])
 
     def read_good(self, joint: int) -> EncoderSample | None:
         """The joint's newest sample that was ok when published (None: never one)."""
-        return self._read((N_SLOTS + joint - 1) * _SLOT_SIZE)
+        return self._read(_GOOD_OFFSET[joint])
 
     def read_fields(self, joint: int) -> tuple | None:
         """The newest sample as its raw record fields (raw_counts, position_mm, flags, joint,
         time_ns, seq): what the loop reads every cycle, without building objects."""
-        return self._read_fields((joint - 1) * _SLOT_SIZE)
+        return self._read_fields(_NEWEST_OFFSET[joint])
 
     def read_good_fields(self, joint: int) -> tuple | None:
-        return self._read_fields((N_SLOTS + joint - 1) * _SLOT_SIZE)
+        return self._read_fields(_GOOD_OFFSET[joint])
 
     def _read_fields(self, offset: int) -> tuple | None:
         buf = self._buf
@@ -93,6 +98,9 @@ _COUNTER_FIELDS = (
 _COUNTERS = struct.Struct(f"<{len(_COUNTER_FIELDS)}Q")
 
 
+_COUNTER_OFFSET = {joint: joint_index(joint) * _COUNTERS.size for joint in JOINT_NUMBERS}
+
+
 class CounterBoard(SharedBlock):
     """Each joint's DriverCounters, published by its driver host for status and traces.
 
@@ -103,8 +111,8 @@ class CounterBoard(SharedBlock):
     SIZE = _COUNTERS.size * N_SLOTS
 
     def publish(self, joint: int, counters: dict[str, int]) -> None:
-        _COUNTERS.pack_into(self._buf, (joint - 1) * _COUNTERS.size, *(counters[f] for f in _COUNTER_FIELDS))
+        _COUNTERS.pack_into(self._buf, _COUNTER_OFFSET[joint], *(counters[f] for f in _COUNTER_FIELDS))
 
     def read(self, joint: int) -> dict[str, int]:
-        values = _COUNTERS.unpack_from(self._buf, (joint - 1) * _COUNTERS.size)
+        values = _COUNTERS.unpack_from(self._buf, _COUNTER_OFFSET[joint])
         return dict(zip(_COUNTER_FIELDS, values))

@@ -39,7 +39,7 @@ def angle_converters(config: CellConfig) -> dict[int, Callable[[int], float]]:
         except (OSError, ValueError, KeyError) as exc:
             raise ConfigError("control.calibration", str(path), f"a readable grating calibration file ({exc})") from exc
     for encoder in config.encoders:
-        calibration = calibrations.get(encoder.joint - 1)
+        calibration = calibrations.get(encoder.joint)
         if calibration is not None:
             converters[encoder.joint] = calibration.scalar_converter()
         else:
@@ -54,7 +54,7 @@ def loop_config(config: CellConfig) -> JointLoopConfig:
     kp = tuple(v * ratio for v in c.kp) if isinstance(c.kp, tuple) else c.kp * ratio
     return JointLoopConfig(
         coarse_step_deg=c.coarse_step_deg * ratio,
-        fine_threshold_deg=c.coarse_threshold_deg,
+        coarse_threshold_deg=c.coarse_threshold_deg,
         kp=kp,
         kd=c.kd,
         tolerance_deg=c.tolerance_deg,
@@ -82,7 +82,7 @@ def build_compensator(config: CellConfig) -> Compensator:
                 f"as many approach columns as the model {c.model} takes: it has {n_inputs} inputs "
                 f"(6 joint angles + {n_inputs - 6} approach directions)",
             )
-    grating_joints = tuple(e.joint - 1 for e in config.encoders)
+    grating_joints = tuple(e.joint for e in config.encoders)
     if c.mode in _NEEDS_GRATINGS and not grating_joints:
         raise ConfigError("control.mode", c.mode, "gratings in [[encoders]] for a feedback mode")
     robot = Robot(robot_description(config))
@@ -91,7 +91,7 @@ def build_compensator(config: CellConfig) -> Compensator:
         mode=c.mode,
         error_model=model,
         feedback_joints=grating_joints if c.mode in _NEEDS_GRATINGS else (),
-        correction_joints=tuple(j - 1 for j in c.correction_joints) or None,
-        approach_joints=tuple(j - 1 for j in c.approach_joints),
+        correction_joints=c.correction_joints or None,
+        approach_joints=c.approach_joints,
     )
     return Compensator(planner, loop_config(config))

@@ -31,6 +31,7 @@ from prometheus_client.core import (
 )
 from prometheus_client.registry import Collector
 
+from control.joints import JOINT_NUMBERS, joint_index
 from gateway.config import MetricsConfig
 from gateway.loop.states import GatewayState
 from gateway.ipc.status_block import SERVICE_BUCKETS_US, LoopStatus, StatusBlock
@@ -73,10 +74,15 @@ class StatusCollector(Collector):
     """Yields the metric families of the block's current status at each scrape."""
 
     def __init__(
-        self, block: StatusBlock, joints: Iterable[int] = range(1, 7), stale_after_s: float = 1.0, clock=time.monotonic
+        self,
+        block: StatusBlock,
+        joints: Iterable[int] = JOINT_NUMBERS,
+        stale_after_s: float = 1.0,
+        clock=time.monotonic,
     ) -> None:
         self.block = block
-        self.joints = tuple(joints)
+        self.joints = tuple(joints)  # joint numbers, the "joint" label of the metrics
+        self._status_slots = [(joint, joint_index(joint)) for joint in self.joints]
         self.stale_after_s = stale_after_s
         self._clock = clock
         self._lock = threading.Lock()  # scrapes may overlap (threaded HTTP server)
@@ -159,8 +165,8 @@ class StatusCollector(Collector):
         )
         age = GaugeMetricFamily("hilgw_sample_age_seconds", "age of the grating sample the loop used", labels=["joint"])
         flags = GaugeMetricFamily("hilgw_sample_flags", "SampleFlags bits of that sample", labels=["joint"])
-        for joint in self.joints:
-            values = status.joints[joint - 1]
+        for joint, slot in self._status_slots:
+            values = status.joints[slot]
             label = [str(joint)]
             error.add_metric(label, values.error_deg)
             correction.add_metric(label, values.correction_deg)
@@ -169,7 +175,7 @@ class StatusCollector(Collector):
         yield from (error, correction, age, flags)
 
 
-def make_registry(block: StatusBlock, joints: Iterable[int] = range(1, 7)) -> CollectorRegistry:
+def make_registry(block: StatusBlock, joints: Iterable[int] = JOINT_NUMBERS) -> CollectorRegistry:
     """A registry holding only the status collector (no exporter-process metrics)."""
     registry = CollectorRegistry(auto_describe=False)
     registry.register(StatusCollector(block, joints))
@@ -177,7 +183,7 @@ def make_registry(block: StatusBlock, joints: Iterable[int] = range(1, 7)) -> Co
 
 
 def serve(
-    block_name: str, config: MetricsConfig, joints: Iterable[int] = range(1, 7), stop: threading.Event | None = None
+    block_name: str, config: MetricsConfig, joints: Iterable[int] = JOINT_NUMBERS, stop: threading.Event | None = None
 ) -> None:
     """Serve /metrics on config.listen:config.port until `stop` is set (or SIGTERM/SIGINT)."""
     block = attach_status_block(block_name)
@@ -195,7 +201,7 @@ def serve(
         block.close()
 
 
-def run_process(block_name: str, config: MetricsConfig, joints: Sequence[int] = tuple(range(1, 7))) -> None:
+def run_process(block_name: str, config: MetricsConfig, joints: Sequence[int] = JOINT_NUMBERS) -> None:
     """Entry point for the supervisor's multiprocessing.Process(target=run_process, ...)."""
     serve(block_name, config, joints)
 
@@ -225,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
         config = dataclasses.replace(config, listen=args.listen)
     if args.port is not None:
         config = dataclasses.replace(config, port=args.port)
-    joints = sorted(e.joint for e in cell.encoders) or list(range(1, 7))
+    joints = sorted(e.joint for e in cell.encoders) or list(JOINT_NUMBERS)
     try:
         run_process(args.status_block, config, joints)
     except FileNotFoundError:

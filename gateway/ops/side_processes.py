@@ -15,6 +15,7 @@ import multiprocessing
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from control.joints import JOINT_NUMBERS
 from gateway.config import CellConfig
 from gateway.ops.procutil import CAP_NET_BIND_SERVICE, children_without_capabilities, run_with_capabilities
 
@@ -74,7 +75,7 @@ def side_processes(cell: CellConfig, block_name: str) -> list[SideProcess]:
             )
         )
     if cell.metrics.enabled:
-        joints = tuple(sorted(e.joint for e in cell.encoders)) or tuple(range(1, 7))
+        joints = tuple(sorted(e.joint for e in cell.encoders)) or JOINT_NUMBERS
         helpers.append(
             SideProcess(
                 "metrics",

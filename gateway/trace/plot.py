@@ -28,6 +28,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
+from control.joints import JOINT_NUMBERS
 from gateway.loop.safety import Clamp
 from gateway.loop.states import GatewayState
 from gateway.trace.read import TraceReadError, read_sidecar, read_trace, segment_files
@@ -35,7 +36,8 @@ from gateway.trace.schema import TraceFlags
 
 SLOW_SERVICE_MS = 2.0  # the loop's `late` counter counts service times above this (gateway.loop.cycle)
 DPI = 90  # with these figure sizes: readable text, PNGs well under 200 KB
-JOINT_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
+#: Colour of each joint number (A1 first), the same in every figure.
+JOINT_COLOURS = dict(zip(JOINT_NUMBERS, ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")))
 STATE_COLOURS = {
     GatewayState.PASSIVE: "#d9d9d9",
     GatewayState.ARMED: "#b7e4b0",
@@ -153,7 +155,7 @@ def plot_pose_convergence(
     """Joint error convergence at one pose: the `pose_index`-th arrival (0-based) of the trace.
 
     Top: error in mdeg on a linear scale with the tolerance band; bottom: |error| on a log
-    scale with the tolerance and the coarse/fine threshold, where the coarse phase shows as a
+    scale with the tolerance and the coarse threshold, where the coarse phase shows as a
     straight descent and the PD phase as the bend into the band. A dotted line marks the
     first settled cycle. Returns the PNG's path. Raises ValueError for a pose the trace lacks.
     """
@@ -180,7 +182,7 @@ def plot_pose_convergence(
     coarse = np.zeros(end - start, dtype=bool)  # some joint still in the coarse phase
     for joint in joints:
         error_mdeg = trace[f"j{joint}.error_deg"][start:end] * 1000.0
-        colour = JOINT_COLOURS[joint - 1]
+        colour = JOINT_COLOURS[joint]
         linear.plot(t, error_mdeg, color=colour, lw=1.4, label=f"A{joint}")
         magnitude = np.abs(error_mdeg)
         logarithmic.plot(t, np.maximum(magnitude, floor_mdeg), color=colour, lw=1.4, label=f"A{joint}")
@@ -289,12 +291,12 @@ def plot_overview(
     )
     threshold_mdeg = limits.coarse_threshold_deg * 1000.0
     error_axis.axhline(
-        threshold_mdeg, color="0.35", lw=0.9, ls="-.", label=f"coarse/fine threshold {threshold_mdeg:.3g} mdeg"
+        threshold_mdeg, color="0.35", lw=0.9, ls="-.", label=f"coarse threshold {threshold_mdeg:.3g} mdeg"
     )
     for joint in joints:
         magnitude = np.abs(trace[f"j{joint}.error_deg"]) * 1000.0
         error_axis.plot(
-            time_s, np.maximum(magnitude, floor_mdeg), color=JOINT_COLOURS[joint - 1], lw=0.9, label=f"A{joint}"
+            time_s, np.maximum(magnitude, floor_mdeg), color=JOINT_COLOURS[joint], lw=0.9, label=f"A{joint}"
         )
     settled = (trace["flags"].astype(np.int64) & TraceFlags.SETTLED) != 0
     for a, b in _runs(settled):
@@ -324,7 +326,7 @@ def plot_overview(
     for joint in joints:
         corr_mdeg = trace[f"corr.a{joint}_deg"] * 1000.0
         peak_mdeg = max(peak_mdeg, float(np.nanmax(np.abs(corr_mdeg))) if len(corr_mdeg) else 0.0)
-        corr_axis.plot(time_s, corr_mdeg, color=JOINT_COLOURS[joint - 1], lw=1.2, label=f"A{joint} correction")
+        corr_axis.plot(time_s, corr_mdeg, color=JOINT_COLOURS[joint], lw=1.2, label=f"A{joint} correction")
     clamped_any = False
     for joint in joints:
         clamp = trace[f"j{joint}.clamp_flags"].astype(np.int64) if f"j{joint}.clamp_flags" in trace else None
@@ -340,7 +342,7 @@ def plot_overview(
                     marker,
                     ls="none",
                     ms=5,
-                    color=JOINT_COLOURS[joint - 1],
+                    color=JOINT_COLOURS[joint],
                     mec="black",
                     mew=0.6,
                     label=f"A{joint} clamp {bit.name}",
