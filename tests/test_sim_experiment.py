@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from control.grating_cal import load_calibrations
+from control.joints import joint_number
 from control.kriging import Kriging
 from cli.main import main as hilgw
 from sim.experiment import (
@@ -111,7 +112,7 @@ def test_each_calibration_session_steps_and_reads_its_own_gratings(tmp_path):
     for name, joints in (("calibration", (1, 2, 3)), ("calibration_w", (4, 5, 6))):
         spec = jobs[name].spec
         assert tuple(sorted(spec.grating_paths)) == joints and len(spec.points_deg) == 5 * len(joints)
-        moved = {j + 1 for p in spec.points_deg for j in range(6) if p[j] != spec.points_deg[0][j]}
+        moved = {joint_number(i) for p in spec.points_deg for i in range(6) if p[i] != spec.points_deg[0][i]}
         assert moved == set(joints), name
     assert jobs["feedback_3"].after == ("calibration",)
     assert set(jobs["feedback_6"].after) == {"calibration", "calibration_w"}
@@ -252,8 +253,8 @@ def test_a_reduced_experiment_runs_every_stage_through_the_real_stack(tmp_path, 
     # radius / 50 nm (scale factor and arc errors: a few hundred ppm; over only 2 steps the
     # transmission error and lost motion move the slope by up to about 1 %).
     three, six = load_calibrations(out / "gratings.json"), load_calibrations(out / "gratings_6.json")
-    assert sorted(three) == [0, 1, 2] and sorted(six) == [0, 1, 2, 3, 4, 5]
-    for joint, radius_mm in zip(range(6), (450.0, 400.0, 350.0, 150.0, 120.0, 100.0)):
+    assert sorted(three) == [1, 2, 3] and sorted(six) == [1, 2, 3, 4, 5, 6]  # joint numbers
+    for joint, radius_mm in zip(range(1, 7), (450.0, 400.0, 350.0, 150.0, 120.0, 100.0)):
         nominal = radius_mm * 1e6 / 50.0 * math.pi / 180.0
         assert six[joint].counts_per_deg == pytest.approx(nominal, rel=2e-2)  # 2 steps: cyclic errors show
     for model, n_inputs in (
