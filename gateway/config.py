@@ -440,7 +440,7 @@ def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256
     control_values["tool_xyz_mm"] = tuple(float(v) for v in tool)
     for key in ("correction_joints", "approach_joints"):
         joints = control_values[key]
-        numbers = all(type(j) is int and j in JOINT_NUMBERS for j in joints)  # type: bool True is not A1
+        numbers = all(type(j) is int and j in JOINT_NUMBERS for j in joints)  # True (a bool) is not A1
         if not (numbers and len(set(joints)) == len(joints)):
             raise ConfigError(f"control.{key}", joints, "distinct joint numbers 1..6 (1 = A1)")
         control_values[key] = tuple(joints)

@@ -2,6 +2,9 @@
 
 import multiprocessing as mp
 
+import pytest
+
+from control.joints import JOINT_NUMBERS
 from drivers.sample import EncoderSample, SampleFlags
 from gateway.ipc.sample_board import SampleBoard
 
@@ -63,5 +66,17 @@ def test_newest_good_sample_is_kept_beside_the_newest():
         board.publish(warned)
         assert board.read_good(1) == warned  # nW: degraded signal, position valid
         assert board.read_good(2) is None
+    finally:
+        board.close()
+
+
+def test_a_sample_of_joint_0_is_refused_not_written_into_another_slot():
+    board = SampleBoard.create()
+    try:
+        with pytest.raises(KeyError):
+            board.publish(EncoderSample(1, 0.0, SampleFlags(0), 1, 1, 0))  # 0-based A1
+        assert [board.read(joint) for joint in JOINT_NUMBERS] == [None] * 6
+        with pytest.raises(KeyError):
+            board.read(7)
     finally:
         board.close()
