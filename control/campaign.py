@@ -416,6 +416,14 @@ class KrigingSettings:
     seed: int = 0
     approach_joints: tuple[int, ...] = ()
 
+    def __post_init__(self) -> None:
+        # The gateway's planner builds the approach columns in ascending joint order; a model
+        # fitted in another order would read each column as the wrong joint's direction.
+        joints = [int(j) for j in self.approach_joints]
+        if len(set(joints)) != len(joints):
+            raise CampaignInputError(f"approach_joints {joints}: each joint once")
+        object.__setattr__(self, "approach_joints", tuple(sorted(joints)))
+
     @staticmethod
     def from_section(section: dict, **overrides) -> "KrigingSettings":
         """From a budget file's [kriging] table (keys trend, theta_bounds, n_starts)."""

@@ -300,3 +300,11 @@ def test_lm_reduces_error_on_noisy_data(nominal: Robot, campaign) -> None:
         geometric_calibration(nominal, samples.q_deg, m_s, parameters=["A7.zero_deg"])
     with pytest.raises(CampaignInputError, match="too few points"):
         geometric_calibration(nominal, samples.q_deg[:5], m_s[:5], parameters=result.parameter_names)
+
+
+def test_approach_joints_are_kept_in_the_order_the_gateway_builds_them() -> None:
+    # The planner (control.compensation) builds approach columns A4 before A6 whatever the
+    # cell file's order; a fit given "6,4" must produce the same column order.
+    assert KrigingSettings(approach_joints=(6, 4)).approach_joints == (4, 6)
+    with pytest.raises(CampaignInputError, match="each joint once"):
+        KrigingSettings(approach_joints=(4, 4))
