@@ -56,7 +56,8 @@ from control.campaign import (  # noqa: E402
     validate,
 )
 from control.campaign_synthetic import SyntheticCell  # noqa: E402
-from control.kinematics import KR210_HOME_DEG, Robot, kr210_r2700_extra_description, x_normal_tool  # noqa: E402
+from control.kinematics import Robot  # noqa: E402
+from control.robot_description import KR210_HOME_DEG, kr210_r2700_extra_description, x_normal_tool  # noqa: E402
 from control.rotations import rpy_to_matrix  # noqa: E402
 
 BOX = dict(

@@ -36,8 +36,8 @@ import numpy as np  # noqa: E402
 
 from control.joint_loop import JointLoop, JointLoopConfig
 from control.joint_plant import JointServoPlant, ServoPlantConfig
-from control.kinematics import (
-    Robot,
+from control.kinematics import Robot
+from control.robot_description import (
     draw_geometry_errors,
     kr210_r2700_extra_description,
     perturbed_description,

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import percentiles_us, write_result
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 
 CYCLE_S = 0.004
 

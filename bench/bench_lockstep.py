@@ -53,7 +53,7 @@ def _busy_ticks() -> int:
 
 
 def _points(n: int) -> tuple[tuple[float, ...], ...]:
-    from control.kinematics import KR210_HOME_DEG
+    from control.robot_description import KR210_HOME_DEG
 
     points = []
     for k in range(n):

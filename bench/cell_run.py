@@ -20,7 +20,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from bench.udp_proxy import UdpProxy
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from gateway.ops.supervisor import Gateway
 from sim_devices.cell import CellSpec, EmulatedCell
 from sim_devices.program import PointProgram

@@ -44,7 +44,7 @@ import numpy as np
 
 from bench.cell_run import OFFSETS_DEG, CellRun, LoopingProgram, POINTS_DEG
 from bench.common import write_result
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from drivers.sample import SampleFlags
 from rsi.codec import RobBuilder, RobLayout
 from gateway.loop.states import GatewayState, HoldReason

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.cell_run import CellRun, LoopingProgram, POINTS_DEG, rss_kib
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from bench.common import RESULTS_DIR, write_result
 from gateway.loop.states import GatewayState
 from gateway.trace.read import trace_info

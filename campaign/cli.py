@@ -175,7 +175,7 @@ def _plan(args: argparse.Namespace) -> int:
     import numpy as np
 
     from control.campaign import CampaignInputError, plan_poses
-    from control.kinematics import KR210_HOME_DEG
+    from control.robot_description import KR210_HOME_DEG
     from campaign.files import load_campaign_settings, plan_table, write_krl_points, write_plan_csv
 
     settings = load_campaign_settings(args.budget)
@@ -476,7 +476,8 @@ def _report(args: argparse.Namespace) -> int:
 def nominal_robot(tool_xyz_mm):
     """The nominal KR210 R2700 extra (control.kinematics.Robot) with the measurement frame
     (x = flange normal) at tool_xyz_mm."""
-    from control.kinematics import Robot, kr210_r2700_extra_description, x_normal_tool
+    from control.kinematics import Robot
+    from control.robot_description import kr210_r2700_extra_description, x_normal_tool
 
     return Robot(kr210_r2700_extra_description(x_normal_tool(tuple(float(v) for v in tool_xyz_mm))))
 

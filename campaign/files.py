@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 
 from control.atomic_file import write_text_atomic
 from control.campaign import CampaignInputError, KrigingSettings, PosePlan
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 
 PLAN_FORMAT = "hilgw-campaign-plan"
 PLAN_VERSION = 1

@@ -34,7 +34,8 @@ import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 
 from control.error_map import condition_number
-from control.kinematics import GeometryErrors, Robot, RobotDescription, perturbed_description
+from control.kinematics import Robot
+from control.robot_description import GeometryErrors, perturbed_description, RobotDescription
 from control.kriging import Kriging
 from control.rotations import matrix_to_abc, rpy_to_matrix
 

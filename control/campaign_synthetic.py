@@ -25,13 +25,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from control.campaign import RigidTransform
-from control.kinematics import (
-    KR210_HOME_DEG,
-    GeometryErrors,
-    Robot,
-    RobotDescription,
+from control.kinematics import Robot
+from control.robot_description import (
     draw_geometry_errors,
+    GeometryErrors,
+    KR210_HOME_DEG,
     perturbed_description,
+    RobotDescription,
 )
 from control.rotations import rpy_to_matrix
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from drivers import biss
 from drivers.e201_protocol import FormattedReading, format_formatted_reply, format_position_reply
 from rsi.codec import (

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import TextIO
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from gateway.trace.schema import TraceFlags
 from gateway.loop.states import GatewayState
 from gateway.ops.supervisor import Gateway

@@ -56,7 +56,7 @@ from control.campaign import (
     validate,
 )
 from control.grating_cal import calibrate_grating, save_calibrations
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from campaign.files import SHIPPED_BUDGET, load_campaign_settings, plan_table, write_plan_csv
 from campaign.report import PAPER_TABLE, write_report
 from sim.experiment_session import SessionResult, SessionSpec, grating_counts_at, start_session_process

@@ -26,7 +26,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from gateway.ops.procutil import pin_process_tree
 from gateway.loop.states import GatewayState
 from gateway.ops.supervisor import Gateway

@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from rsi.ethernet_config import EthernetConfig, load_ethernet_config
 from gateway.loop.cycle import CycleLoop, LoopSettings, SampleSource
 from rsi.codec import CorrectionMode

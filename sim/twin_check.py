@@ -27,7 +27,7 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from sim_devices.budget import ErrorBudget, load_budget
 from sim_devices.tracker import EmulatedTracker
 from sim_devices.twin import ErrorSources, KR210Twin, QuasiStaticSession

@@ -20,7 +20,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from rsi.ethernet_config import load_ethernet_config
 from rsi.codec import CorrectionMode
 from sim_devices.biss_can import BissCanEmulator

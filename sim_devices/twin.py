@@ -37,15 +37,15 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from control.grating_cal import GratingCalibration, calibrate_grating
-from control.kinematics import (
-    KR210_HOME_DEG,
-    GeometryErrors,
-    Placement,
-    Robot,
-    RobotDescription,
+from control.kinematics import Robot
+from control.robot_description import (
     draw_geometry_errors,
+    GeometryErrors,
+    KR210_HOME_DEG,
     kr210_r2700_extra_description,
     perturbed_description,
+    Placement,
+    RobotDescription,
     x_normal_tool,
 )
 from control.rotations import rpy_to_matrix

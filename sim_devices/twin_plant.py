@@ -28,7 +28,7 @@ from typing import Callable, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from sim_devices.budget import N_JOINTS
 from sim_devices.program import KR210_MAX_SPEED_DEG_S
 from sim_devices.twin import KR210Twin

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 from typing import Callable
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from rsi.ethernet_config import EthernetConfig
 from rsi.codec import RobBuilder, RsiRejected, parse_sen
 

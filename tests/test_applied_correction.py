@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from fuzz.rsi_cases import checked_parse, same_outcome
 from rsi.ethernet_config import EthernetConfigError, load_ethernet_config, parse_ethernet_config
 from rsi.codec import RejectReason, RobBuilder, RobParser, RsiRejected

@@ -26,7 +26,8 @@ from control.campaign import (
     JointTableModel,
 )
 from control.campaign_synthetic import SyntheticCell
-from control.kinematics import KR210_HOME_DEG, Robot, kr210_r2700_extra_description, x_normal_tool
+from control.kinematics import Robot
+from control.robot_description import KR210_HOME_DEG, kr210_r2700_extra_description, x_normal_tool
 from control.rotations import rpy_to_matrix
 
 BOX = dict(

@@ -9,8 +9,8 @@ from control.compensation import CompensationPlanner, Compensator
 from control.error_map import paper_joint_error
 from control.joint_loop import JointLoopConfig
 from control.joint_plant import JointServoPlant, ServoPlantConfig
-from control.kinematics import (
-    Robot,
+from control.kinematics import Robot
+from control.robot_description import (
     draw_geometry_errors,
     kr210_r2700_extra_description,
     perturbed_description,

@@ -12,7 +12,8 @@ from control.error_map import (
     damped_joint_error,
     paper_joint_error,
 )
-from control.kinematics import kr210_r2700_extra, x_normal_tool
+from control.kinematics import kr210_r2700_extra
+from control.robot_description import x_normal_tool
 
 Q_WORK = np.array([8.0, -72.0, 98.0, 6.0, 62.0, -12.0])
 

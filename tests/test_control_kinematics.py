@@ -6,20 +6,19 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from control.kinematics import (
-    KR210_HOME_DEG,
-    DhRow,
-    GeometryErrors,
-    Placement,
-    Robot,
+from control.kinematics import kr210_r2700_extra, Robot
+from control.robot_description import (
     description_from_dh,
     description_from_urdf,
     description_to_urdf,
     dh_row_matrix,
+    DhRow,
     draw_geometry_errors,
-    kr210_r2700_extra,
+    GeometryErrors,
+    KR210_HOME_DEG,
     kr210_r2700_extra_description,
     perturbed_description,
+    Placement,
     x_normal_tool,
 )
 from control.rotations import abc_to_matrix, matrix_to_abc, rot_x, rot_y, rot_z, rotation_angle_deg

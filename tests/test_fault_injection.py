@@ -14,7 +14,7 @@ import numpy as np
 
 from bench.cell_run import CellRun, LoopingProgram, POINTS_DEG
 from bench.fault_campaign import STALE_NS, _pace
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from drivers.sample import SampleFlags
 from gateway.loop.states import GatewayState, HoldReason
 from gateway.trace.read import read_trace, trace_info

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from rsi.codec import RobBuilder, RobLayout, RsiDataType, parse_sen
 from gateway.loop.states import GatewayState
 from gateway.ipc.status_block import Command

@@ -5,7 +5,7 @@ datagrams go unanswered until RSI timed out)."""
 import socket
 import threading
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from drivers.sample import EncoderSample, SampleFlags
 from gateway.loop.cycle import CycleLoop, LoopSettings
 from rsi.codec import CorrectionMode, RobBuilder, RobLayout, SenLayout, parse_sen

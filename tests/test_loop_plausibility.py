@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from drivers.sample import SampleFlags
 from gateway.loop.cycle import CycleLoop, LoopSettings
 from rsi.codec import CorrectionMode, RobBuilder, RobLayout, SenLayout

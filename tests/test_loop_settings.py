@@ -9,7 +9,7 @@ import pytest
 
 from drivers.options import ConfigError
 from gateway.config import parse_config
-from control.kinematics import kr210_r2700_extra_description
+from control.robot_description import kr210_r2700_extra_description
 from gateway.loop.settings import loop_settings, safety_limits
 from rsi.codec import SenBuilder
 

@@ -16,13 +16,9 @@ from typing import Callable
 import numpy as np
 import pytest
 
-from control.kinematics import (
-    KR210_HOME_DEG,
-    abc_to_matrix,
-    kr210_joint_limits_deg,
-    kr210_r2700_extra,
-    matrix_to_abc,
-)
+from control.kinematics import kr210_r2700_extra
+from control.robot_description import KR210_HOME_DEG, kr210_joint_limits_deg
+from control.rotations import abc_to_matrix, matrix_to_abc
 from rsi.ethernet_config import (
     EthernetConfig,
     EthernetConfigError,

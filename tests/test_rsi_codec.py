@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from rsi.codec import (
     AXIS_VALUE_LIMIT_DEG_OR_MM,
     UINT64_MAX,

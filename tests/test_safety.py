@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from gateway.loop.safety import Clamp, SafetyLimits, SafetyStage, pack_clamps
 
 HOME = list(KR210_HOME_DEG)

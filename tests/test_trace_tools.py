@@ -13,7 +13,7 @@ import pytest
 from matplotlib.image import imread
 
 from cli.main import main as hilgw
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from sim.trace_replay import load_session, replay_session
 from gateway.ops.supervisor import Gateway
 from gateway.trace.export import MissingExtra, export_trace

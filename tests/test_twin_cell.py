@@ -6,7 +6,7 @@ import socket
 
 import numpy as np
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from gateway.ops.supervisor import Gateway
 from sim_devices.budget import load_budget
 from sim_devices.cell import CellSpec, EmulatedCell

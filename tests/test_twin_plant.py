@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from control.joint_loop import JointLoop
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from sim_devices.budget import load_budget
 from sim_devices.readhead import Readhead
 from sim_devices.twin import ErrorSources, KR210Twin

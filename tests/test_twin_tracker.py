@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from control.kinematics import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG
 from sim_devices.budget import load_budget
 from sim_devices.program import PointProgram
 from sim_devices.robot_rsi import SensorInputs

@@ -13,7 +13,8 @@ import numpy as np
 from control.compensation import CompensationPlanner, Compensator
 from control.grating_cal import load_calibrations
 from control.joint_loop import JointLoopConfig
-from control.kinematics import Placement, Robot, RobotDescription, kr210_r2700_extra_description
+from control.kinematics import Robot
+from control.robot_description import kr210_r2700_extra_description, Placement, RobotDescription
 from control.kriging import Kriging
 from drivers.options import ConfigError
 from gateway.config import CellConfig

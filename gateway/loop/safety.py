@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass
 from typing import Sequence
 
-from control.kinematics import kr210_joint_limits_deg
+from control.robot_description import kr210_joint_limits_deg
 
 #: Joint limits (deg) when none are given: the KR210 R2700 extra's, from its robot description.
 KR210_JOINT_MIN_DEG, KR210_JOINT_MAX_DEG = kr210_joint_limits_deg()

@@ -14,7 +14,7 @@ from gateway.loop.cycle import LoopSettings
 from rsi.codec import DEFAULT_APPLIED_CORRECTION_ELEMENT, CorrectionMode, SenLayout
 from gateway.loop.safety import SafetyLimits
 from gateway.loop.control_setup import robot_description
-from control.kinematics import joint_limits_deg
+from control.robot_description import joint_limits_deg
 
 #: Control modes that send corrections (the others only read and trace).
 CORRECTING_CONTROL_MODES = ("similarity", "feedback", "feedback+kriging")
