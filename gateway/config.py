@@ -17,7 +17,7 @@ from drivers.options import ConfigError, Option, in_range, parse_options
 from drivers.registry import validate_encoder
 from rsi.codec import JOINT_CORRECTION_ELEMENTS, RSI_LONG_MAX
 
-SECTIONS = ("rsi", "limits", "encoders", "control", "trace", "rt", "status", "metrics")
+SECTIONS = ("rsi", "robot", "limits", "encoders", "control", "trace", "rt", "status", "metrics")
 
 # Physical bounds of the cell file's numbers (each refusal names its key).
 MAX_STEP_DEG = 0.05  # per cycle: 12.5 deg/s of correction at 4 ms
@@ -142,6 +142,33 @@ LIMITS_OPTIONS: dict[str, Option] = {
 }
 
 
+#: [robot] model when the cell file names none (a key of control.robot_description.ROBOT_MODELS).
+DEFAULT_ROBOT_MODEL = "kr210_r2700_extra"
+
+
+def _builtin_robot_model(value: str) -> str | None:
+    # Imported only when a cell names a model: the table needs numpy, the default cell needs nothing.
+    from control.robot_description import ROBOT_MODELS
+
+    return None if value in ROBOT_MODELS else "a built-in robot model: one of " + ", ".join(sorted(ROBOT_MODELS))
+
+
+def _urdf_link(value: str) -> str | None:
+    return None if value.strip() else "the URDF link of the flange (tool0 in ROS-Industrial URDFs)"
+
+
+ROBOT_OPTIONS: dict[str, Option] = {
+    "model": Option(
+        str,
+        DEFAULT_ROBOT_MODEL,
+        "built-in robot model; its joint limits bound every correction",
+        check=_builtin_robot_model,
+    ),
+    "urdf": Option(str, "", "URDF of the robot instead of a built-in model (relative to this file)"),
+    "tip_link": Option(str, "tool0", "URDF link of the flange (with robot.urdf)", check=_urdf_link),
+}
+
+
 def _gain(value: Any) -> str | None:
     """A gain in [0, MAX_GAIN], or six of them (one per joint).
 
@@ -261,6 +288,15 @@ class RsiConfig:
     aspos_includes_correction: bool
     stop_on_fault: bool
     applied_correction_element: str = ""
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """[robot]: the robot model the cell drives, a built-in one or a URDF (gateway.loop.robot_model)."""
+
+    model: str = DEFAULT_ROBOT_MODEL
+    urdf: str = ""  # relative to the cell file; when given, the model is read from it
+    tip_link: str = "tool0"
 
 
 @dataclass(frozen=True)
@@ -392,6 +428,7 @@ class CellConfig:
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False)
     status: StatusConfig = field(default_factory=StatusConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
 
     def resolve(self, relative: str) -> Path:
         """A path from the file, taken relative to the file's own directory."""
@@ -423,6 +460,7 @@ def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256
             "false, or a Stop channel: rsi.stop_tag names the text element "
             "the robot's RECEIVE list wires to its Stop object",
         )
+    robot = _robot(document)
     limits = LimitsConfig(**_section(document, "limits", LIMITS_OPTIONS))
     control_values = _section(document, "control", CONTROL_OPTIONS)
     tool = control_values["tool_xyz_mm"]
@@ -482,8 +520,32 @@ def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256
     if status.enabled and metrics.enabled and status.port == metrics.port and status.listen == metrics.listen:
         raise ConfigError("metrics.port", metrics.port, f"a port other than status.port ({status.port})")
     return CellConfig(
-        rsi, limits, tuple(encoders), control, trace, rt, source, sha256, dict(document), status=status, metrics=metrics
+        rsi,
+        limits,
+        tuple(encoders),
+        control,
+        trace,
+        rt,
+        source,
+        sha256,
+        dict(document),
+        status=status,
+        metrics=metrics,
+        robot=robot,
     )
+
+
+def _robot(document: Mapping[str, Any]) -> RobotConfig:
+    """[robot]: one robot model, a built-in one (model) or a URDF file (urdf, tip_link)."""
+    values = _section(document, "robot", ROBOT_OPTIONS)
+    given = document.get("robot", {})
+    if values["urdf"] and "model" in given:
+        raise ConfigError(
+            "robot.model", values["model"], f"no model next to robot.urdf ({values['urdf']!r}): one of them"
+        )
+    if not values["urdf"] and "tip_link" in given:
+        raise ConfigError("robot.tip_link", values["tip_link"], "no tip_link without robot.urdf (it names a URDF link)")
+    return RobotConfig(**values)
 
 
 def encoder_link(options: Mapping[str, Any]) -> str:

@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from control.robot_description import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG, kr210_joint_limits_deg
 from rsi.ethernet_config import EthernetConfig, load_ethernet_config
 from gateway.loop.cycle import CycleLoop, LoopSettings, SampleSource
 from rsi.codec import CorrectionMode
@@ -136,12 +136,15 @@ def _feedback_loop(
         stale_after_ns=stale_after_ns,
         **settings_overrides,
     )
+    joint_min_deg, joint_max_deg = kr210_joint_limits_deg()  # the robot VirtualKrc plays
     loop = CycleLoop(
         settings,
         samples,
         {j: (lambda c: c / COUNTS_PER_DEG) for j in (1, 2, 3)},
         compensator,
-        SafetyStage(SafetyLimits(step_deg=STEP_DEG, total_deg=0.5)),
+        SafetyStage(
+            SafetyLimits(step_deg=STEP_DEG, total_deg=0.5, joint_min_deg=joint_min_deg, joint_max_deg=joint_max_deg)
+        ),
         log=log,
         clock_ns=clock_ns,
     )

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from control.robot_description import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG, kr210_joint_limits_deg
 from drivers.sample import EncoderSample, SampleFlags
 from gateway.loop.cycle import CycleLoop, LoopSettings
 from rsi.codec import CorrectionMode, RobBuilder, RobLayout, RsiDataType, SenLayout, parse_sen
@@ -72,7 +72,7 @@ def make_loop(mode=CorrectionMode.ABSOLUTE, compensator=None, board=None, loop_o
         board,
         {j: (lambda c: c / 1000.0) for j in (1, 2, 3)},
         compensator if compensator is not None else FakeCompensator(),
-        SafetyStage(SafetyLimits(step_deg=0.005, total_deg=0.5)),
+        SafetyStage(SafetyLimits(0.005, 0.5, *kr210_joint_limits_deg())),
         **{"log": lambda m: None, "clock_ns": lambda: 0, **(loop_options or {})},
     )
     return loop, board

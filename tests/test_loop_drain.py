@@ -5,7 +5,7 @@ datagrams go unanswered until RSI timed out)."""
 import socket
 import threading
 
-from control.robot_description import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG, kr210_joint_limits_deg
 from drivers.sample import EncoderSample, SampleFlags
 from gateway.loop.cycle import CycleLoop, LoopSettings
 from rsi.codec import CorrectionMode, RobBuilder, RobLayout, SenLayout, parse_sen
@@ -33,7 +33,12 @@ def _loop():
         grating_joints=(),
     )
     return CycleLoop(
-        settings, Board(), {}, None, SafetyStage(SafetyLimits(step_deg=0.005, total_deg=0.5)), log=lambda m: None
+        settings,
+        Board(),
+        {},
+        None,
+        SafetyStage(SafetyLimits(0.005, 0.5, *kr210_joint_limits_deg())),
+        log=lambda m: None,
     )
 
 

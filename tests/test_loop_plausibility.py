@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from control.robot_description import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG, kr210_joint_limits_deg
 from drivers.sample import SampleFlags
 from gateway.loop.cycle import CycleLoop, LoopSettings
 from rsi.codec import CorrectionMode, RobBuilder, RobLayout, SenLayout
@@ -76,7 +76,7 @@ def make(**overrides):
         cell,
         {j: (lambda c: c / COUNTS_PER_DEG) for j in (1, 2, 3)},
         Servo(),
-        SafetyStage(SafetyLimits(step_deg=0.005, total_deg=0.5)),
+        SafetyStage(SafetyLimits(0.005, 0.5, *kr210_joint_limits_deg())),
         log=lambda m: None,
         clock_ns=lambda: 0,
     )

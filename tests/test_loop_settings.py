@@ -3,13 +3,16 @@ DEF_Delay for ABSOLUTE, the Stop channel, the applied-correction echo and the ro
 
 from __future__ import annotations
 
+import math
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from drivers.options import ConfigError
 from gateway.config import parse_config
-from control.robot_description import kr210_r2700_extra_description
+from control.robot_description import description_to_urdf, joint_limits_deg, kr210_r2700_extra_description
+from gateway.loop.robot_model import robot_description
 from gateway.loop.settings import loop_settings, safety_limits
 from rsi.codec import SenBuilder
 
@@ -112,6 +115,51 @@ def test_safety_joint_limits_come_from_the_cells_robot_model(tmp_path: Path) -> 
     robot = kr210_r2700_extra_description()
     assert limits.joint_min_deg == tuple(j.lower_deg for j in robot.joints)
     assert limits.joint_max_deg == tuple(j.upper_deg for j in robot.joints)
-    # the KR210 R2700 extra's joint table (kr210.md)
-    assert limits.joint_min_deg == (-185.0, -140.0, -120.0, -350.0, -125.0, -350.0)
-    assert limits.joint_max_deg == (185.0, -5.0, 155.0, 350.0, 125.0, 350.0)
+    assert cell(tmp_path, None).robot.model == "kr210_r2700_extra"  # the default [robot]
+
+
+def robot_cell(tmp_path: Path, robot: dict, urdf_text: str | None = None):
+    if urdf_text is not None:
+        (tmp_path / "robot.urdf").write_text(urdf_text)
+    document = {"rsi": {"robot_ip": "10.0.0.2", "settled_tag": ""}, "control": {"mode": "feedback"}, "robot": robot}
+    return parse_config(document, source=tmp_path / "cell.toml")
+
+
+def test_a_cell_with_a_urdf_takes_its_joint_limits_and_geometry(tmp_path: Path) -> None:
+    kr210 = kr210_r2700_extra_description()
+    narrower = (replace(kr210.joints[0], lower_deg=-170.0, upper_deg=160.0),) + kr210.joints[1:]
+    urdf = description_to_urdf(replace(kr210, joints=narrower, name="narrow KR210"))
+    config = robot_cell(tmp_path, {"urdf": "robot.urdf"}, urdf)
+    limits = safety_limits(config)
+    assert limits.joint_min_deg[0] == pytest.approx(-170.0) and limits.joint_max_deg[0] == pytest.approx(160.0)
+    assert limits.joint_min_deg[1:] == pytest.approx(joint_limits_deg(kr210)[0][1:])
+    description = robot_description(config)
+    assert description.name == "narrow KR210"
+    assert description.joints[0].origin_xyz_mm == pytest.approx(kr210.joints[0].origin_xyz_mm)
+
+
+@pytest.mark.parametrize(
+    "robot, urdf_joints, key, fragment",
+    [
+        ({"model": "kr1000"}, None, "robot.model", "one of kr210_r2700_extra"),
+        ({"model": "kr210_r2700_extra", "urdf": "robot.urdf"}, 6, "robot.model", "no model next to robot.urdf"),
+        ({"tip_link": "flange"}, None, "robot.tip_link", "no tip_link without robot.urdf"),
+        ({"urdf": "robot.urdf", "tip_link": " "}, 6, "robot.tip_link", "URDF link of the flange"),
+        ({"urdf": "missing.urdf"}, None, "robot.urdf", "a readable URDF"),
+        ({"urdf": "robot.urdf", "tip_link": "wrist"}, 6, "robot.urdf", "'wrist' is not the child of any URDF joint"),
+        ({"urdf": "robot.urdf"}, 5, "robot.urdf", "6 revolute joints (A1..A6) up to 'tool0'; the chain has 5"),
+        ({"urdf": "robot.urdf"}, "unbounded", "robot.urdf", "finite <limit>"),
+        ({"robot": "kr210"}, None, "robot.robot", "no such key"),
+    ],
+)
+def test_robot_errors_name_the_key(tmp_path: Path, robot: dict, urdf_joints, key: str, fragment: str) -> None:
+    kr210 = kr210_r2700_extra_description()
+    urdf_text = None
+    if urdf_joints == "unbounded":
+        joints = kr210.joints[:5] + (replace(kr210.joints[5], lower_deg=-math.inf, upper_deg=math.inf),)
+        urdf_text = description_to_urdf(replace(kr210, joints=joints))
+    elif urdf_joints is not None:
+        urdf_text = description_to_urdf(replace(kr210, joints=kr210.joints[:urdf_joints]))
+    with pytest.raises(ConfigError) as caught:
+        safety_limits(robot_cell(tmp_path, robot, urdf_text))
+    assert caught.value.key == key and fragment in str(caught.value)

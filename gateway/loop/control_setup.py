@@ -14,19 +14,13 @@ from control.compensation import CompensationPlanner, Compensator
 from control.grating_cal import load_calibrations
 from control.joint_loop import JointLoopConfig
 from control.kinematics import Robot
-from control.robot_description import kr210_r2700_extra_description, Placement, RobotDescription
 from control.kriging import Kriging
 from drivers.options import ConfigError
 from gateway.config import CellConfig
+from gateway.loop.robot_model import robot_description
 
 _NEEDS_MODEL = ("similarity", "feedback+kriging")
 _NEEDS_GRATINGS = ("feedback", "feedback+kriging")
-
-
-def robot_description(config: CellConfig) -> RobotDescription:
-    """The robot the cell drives: the KR210 R2700 extra with the cell's measurement point as tool."""
-    x, y, z = config.control.tool_xyz_mm
-    return kr210_r2700_extra_description(Placement((float(x), float(y), float(z))))
 
 
 def angle_converters(config: CellConfig) -> dict[int, Callable[[int], float]]:

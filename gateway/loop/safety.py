@@ -14,10 +14,7 @@ import math
 from dataclasses import dataclass
 from typing import Sequence
 
-from control.robot_description import kr210_joint_limits_deg
-
-#: Joint limits (deg) when none are given: the KR210 R2700 extra's, from its robot description.
-KR210_JOINT_MIN_DEG, KR210_JOINT_MAX_DEG = kr210_joint_limits_deg()
+from control.joints import axis_name, joint_number
 
 
 class Clamp(enum.IntFlag):
@@ -41,15 +38,32 @@ def pack_clamps(flags: Sequence[int]) -> int:
 
 @dataclass(frozen=True)
 class SafetyLimits:
+    """The correction limits of the cell file and the joint limits of the robot model it selects.
+
+    No joint limit is assumed: they come from the robot description (gateway.loop.settings.safety_limits
+    takes them from the cell's [robot] model, tests and simulations from the description they drive).
+    """
+
     step_deg: float
     total_deg: float
+    joint_min_deg: tuple[float, ...]  # A1..A6
+    joint_max_deg: tuple[float, ...]
     joint_margin_deg: float = 1.0
-    joint_min_deg: tuple[float, ...] = KR210_JOINT_MIN_DEG
-    joint_max_deg: tuple[float, ...] = KR210_JOINT_MAX_DEG
 
     def __post_init__(self) -> None:
         if not (self.step_deg > 0 and self.total_deg > 0 and self.joint_margin_deg >= 0):
             raise ValueError(f"safety limits must be positive: {self}")
+        if len(self.joint_min_deg) != 6 or len(self.joint_max_deg) != 6:
+            raise ValueError(
+                f"joint_min_deg and joint_max_deg need six values (A1..A6), got "
+                f"{len(self.joint_min_deg)} and {len(self.joint_max_deg)}: a six-axis robot description"
+            )
+        for index, (low, high) in enumerate(zip(self.joint_min_deg, self.joint_max_deg)):
+            if not (math.isfinite(low) and math.isfinite(high) and low < high):
+                raise ValueError(
+                    f"joint limits of {axis_name(joint_number(index))} must be finite with min < max, "
+                    f"got [{low}, {high}] deg"
+                )
 
 
 class SafetyStage:

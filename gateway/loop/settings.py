@@ -13,7 +13,7 @@ from rsi.ethernet_config import EthernetConfig, EthernetConfigError, EthernetCon
 from gateway.loop.cycle import LoopSettings
 from rsi.codec import DEFAULT_APPLIED_CORRECTION_ELEMENT, CorrectionMode, SenLayout
 from gateway.loop.safety import SafetyLimits
-from gateway.loop.control_setup import robot_description
+from gateway.loop.robot_model import robot_description
 from control.robot_description import joint_limits_deg
 
 #: Control modes that send corrections (the others only read and trace).
