@@ -35,7 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from control.error_map import condition_number
 from control.kinematics import Robot
-from control.robot_description import GeometryErrors, perturbed_description, RobotDescription
+from control.robot_description import GeometryErrors, RobotDescription, perturbed_description
 from control.kriging import Kriging
 from control.rotations import matrix_to_abc, rpy_to_matrix
 

@@ -27,11 +27,11 @@ from numpy.typing import ArrayLike, NDArray
 from control.campaign import RigidTransform
 from control.kinematics import Robot
 from control.robot_description import (
-    draw_geometry_errors,
-    GeometryErrors,
     KR210_HOME_DEG,
-    perturbed_description,
+    GeometryErrors,
     RobotDescription,
+    draw_geometry_errors,
+    perturbed_description,
 )
 from control.rotations import rpy_to_matrix
 

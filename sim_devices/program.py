@@ -14,10 +14,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from control.robot_description import kr210_r2700_extra_description, max_speeds_deg_s
 from sim_devices.robot_rsi import SensorInputs
-
-#: KR210 R2700 extra axis speeds (deg/s), kr210.md.
-KR210_MAX_SPEED_DEG_S = (123.0, 115.0, 112.0, 179.0, 172.0, 219.0)
 
 
 class Phase(enum.Enum):
@@ -60,6 +58,8 @@ class PointProgram:
         for k, p in enumerate(self._points):
             if p.shape != (6,) or not np.all(np.isfinite(p)):
                 raise ValueError(f"point {k}: expected 6 finite joint angles in deg, got {p.tolist()}")
+        # The axis speeds of the robot the emulated controller plays (its description's joint table).
+        self._max_speed_deg_s = np.asarray(max_speeds_deg_s(kr210_r2700_extra_description()))
         self._from = np.asarray(self.start_deg, float)
         self._index = 0
         self.phase = Phase.MOVING if self._points else Phase.DONE
@@ -78,7 +78,7 @@ class PointProgram:
 
     def _profile(self, start: np.ndarray, end: np.ndarray) -> tuple[float, float]:
         """Duration and acceleration time of a trapezoid on the axis that needs the longest."""
-        speeds = np.asarray(KR210_MAX_SPEED_DEG_S) * self.speed_fraction
+        speeds = self._max_speed_deg_s * self.speed_fraction
         # Normalise every axis to the fraction of its own speed; the slowest sets the pace.
         distance = float(np.max(np.abs(end - start) / speeds))  # seconds at full (scaled) speed
         if distance == 0.0:

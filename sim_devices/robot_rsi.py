@@ -38,7 +38,7 @@ from typing import Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from control.robot_description import KR210_HOME_DEG, kr210_r2700_extra_description, Placement, RobotDescription
+from control.robot_description import KR210_HOME_DEG, Placement, RobotDescription, kr210_r2700_extra_description
 from rsi.ethernet_config import EthernetConfig, EthernetConfigError, load_ethernet_config
 from rsi.codec import (
     AXIS_ATTRIBUTES,

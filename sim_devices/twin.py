@@ -39,13 +39,13 @@ from numpy.typing import ArrayLike, NDArray
 from control.grating_cal import GratingCalibration, calibrate_grating
 from control.kinematics import Robot
 from control.robot_description import (
-    draw_geometry_errors,
-    GeometryErrors,
     KR210_HOME_DEG,
-    kr210_r2700_extra_description,
-    perturbed_description,
+    GeometryErrors,
     Placement,
     RobotDescription,
+    draw_geometry_errors,
+    kr210_r2700_extra_description,
+    perturbed_description,
     x_normal_tool,
 )
 from control.rotations import rpy_to_matrix

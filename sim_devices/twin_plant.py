@@ -22,15 +22,14 @@ from __future__ import annotations
 import math
 import threading
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from control.robot_description import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG, kr210_r2700_extra_description, max_speeds_deg_s
 from sim_devices.budget import N_JOINTS
-from sim_devices.program import KR210_MAX_SPEED_DEG_S
 from sim_devices.twin import KR210Twin
 
 
@@ -40,7 +39,8 @@ class ServoDynamics:
 
     dead_time_s: float = 0.024  # setpoint to motion (about 2 IPO cycles of 12 ms)
     lag_time_constant_s: float = 0.03  # first-order position lag
-    max_speed_deg_s: Sequence[float] = KR210_MAX_SPEED_DEG_S  # rate limit per axis (kr210.md)
+    # rate limit per axis: the KR210 description's axis speeds
+    max_speed_deg_s: Sequence[float] = field(default_factory=lambda: max_speeds_deg_s(kr210_r2700_extra_description()))
     move_start_deg_s: float = 1.0  # faster than this after rest: a new move (new noise draw)
 
     def __post_init__(self) -> None:

@@ -22,12 +22,15 @@ from typing import Callable
 from control.robot_description import KR210_HOME_DEG
 from rsi.ethernet_config import EthernetConfig
 from rsi.codec import RobBuilder, RsiRejected, parse_sen
+from sim_devices.robot_rsi import kr210_flange_pose_mm_deg
 
 #: The gateway side: (datagram, arrival time ns) -> reply bytes or None (e.g. CycleLoop.handle
 #: plus its after_reply, see sim/plant_cell.py).
 Gateway = Callable[[bytes, int], "bytes | None"]
 
 CYCLE_NS = 4_000_000
+#: RIst/RSol sent every cycle: the flange at HOME (the gateway corrects joints; it does not read them).
+HOME_FLANGE_POSE_MM_DEG = list(kr210_flange_pose_mm_deg(KR210_HOME_DEG))
 
 
 @dataclass
@@ -84,8 +87,8 @@ class VirtualKrc:
         command = [self.program_deg[a] + self.carried_deg[a] + self.total_deg[a] for a in range(6)]
         return self.builder.build(
             self.ipoc,
-            rist_mm_deg=[1765.0, 0.0, 1784.0, 0.0, 90.0, 0.0],
-            rsol_mm_deg=[1765.0, 0.0, 1784.0, 0.0, 90.0, 0.0],
+            rist_mm_deg=HOME_FLANGE_POSE_MM_DEG,
+            rsol_mm_deg=HOME_FLANGE_POSE_MM_DEG,
             aipos_deg=command,
             aspos_deg=command,
             delay_count=self.delay,

@@ -6,19 +6,20 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from control.kinematics import kr210_r2700_extra, Robot
+from control.kinematics import Robot, kr210_r2700_extra
 from control.robot_description import (
+    KR210_HOME_DEG,
+    DhRow,
+    GeometryErrors,
+    Placement,
     description_from_dh,
     description_from_urdf,
     description_to_urdf,
     dh_row_matrix,
-    DhRow,
     draw_geometry_errors,
-    GeometryErrors,
-    KR210_HOME_DEG,
+    kr210_joint_limits_deg,
     kr210_r2700_extra_description,
     perturbed_description,
-    Placement,
     x_normal_tool,
 )
 from control.rotations import abc_to_matrix, matrix_to_abc, rot_x, rot_y, rot_z, rotation_angle_deg
@@ -37,9 +38,8 @@ WORKSPACE_SEED_DEG = (0.0, -70.0, 100.0, 0.0, 60.0, 0.0)
 
 
 def random_q(rng: np.random.Generator, n: int) -> np.ndarray:
-    lo = np.array([-185, -140, -120, -350, -125, -350.0])
-    hi = np.array([185, -5, 155, 350, 125, 350.0])
-    return rng.uniform(lo, hi, size=(n, 6))
+    lower, upper = kr210_joint_limits_deg()
+    return rng.uniform(lower, upper, size=(n, 6))
 
 
 def workspace_targets(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:

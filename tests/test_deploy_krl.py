@@ -5,6 +5,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from control.joints import JOINT_NUMBERS, axis_name
+from control.robot_description import KR210_HOME_DEG, kr210_joint_limits_deg
 from gateway.config import load_config
 from rsi.ethernet_config import load_ethernet_config
 
@@ -53,8 +55,9 @@ def test_point_list_is_complete_and_numeric():
     for index, body in points.items():
         axes = dict(item.split() for item in body.split(","))
         assert sorted(axes) == ["A1", "A2", "A3", "A4", "A5", "A6"], index
-        assert all(abs(float(v)) <= 185.0 for v in axes.values()), index
-    assert points[1] == "A1 0.0,A2 -90.0,A3 90.0,A4 0.0,A5 0.0,A6 0.0"
+        lower, upper = kr210_joint_limits_deg()
+        assert all(low <= float(axes[axis_name(j)]) <= high for j, low, high in zip(JOINT_NUMBERS, lower, upper)), index
+    assert points[1] == ",".join(f"{axis_name(j)} {home}" for j, home in zip(JOINT_NUMBERS, KR210_HOME_DEG))
 
 
 def test_program_mode_matches_the_xml_and_the_example_cell():

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from control.joint_loop import JointLoop
-from control.robot_description import KR210_HOME_DEG
+from control.robot_description import KR210_HOME_DEG, kr210_r2700_extra_description, max_speeds_deg_s
 from sim_devices.budget import load_budget
 from sim_devices.readhead import Readhead
 from sim_devices.twin import ErrorSources, KR210Twin
@@ -61,7 +61,7 @@ def test_dead_time_lag_and_rate_limit() -> None:
         plant.step(far, CYCLE_S)
         speed = np.abs(plant.actual_deg - previous) / CYCLE_S
         previous = plant.actual_deg
-        assert speed[5] <= 219.0 + 1e-9  # A6 at its max speed at most
+        assert speed[5] <= max_speeds_deg_s(kr210_r2700_extra_description())[5] + 1e-9  # A6 at its max speed at most
 
 
 def test_a_reversal_crosses_the_play_gradually() -> None:
