@@ -67,7 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     plan.add_argument(
         "--q-start-deg",
         type=_floats6,
-        help="pose the program starts from (default HOME, control.kinematics.KR210_HOME_DEG)",
+        help="pose the program starts from (default HOME, control.robot_description.KR210_HOME_DEG)",
     )
     plan.add_argument("--out", default="campaign", help="output directory (default ./campaign)")
     plan.set_defaults(campaign_handler=_plan)

@@ -608,7 +608,7 @@ def parameters_from_errors(errors: GeometryErrors) -> NDArray[np.float64]:
 
 class JointTableModel:
     """Vectorised FK of the measurement point of a RobotDescription with GeometryErrors
-    applied exactly as control.kinematics.perturbed_description does (numpy, all poses at
+    applied exactly as control.robot_description.perturbed_description does (numpy, all poses at
     once: the LM needs hundreds of evaluations; Pinocchio one pose at a time is slower)."""
 
     def __init__(self, description: RobotDescription) -> None:

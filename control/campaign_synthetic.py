@@ -1,6 +1,6 @@
 """A synthetic measurement cell for campaign tests and benchmarks (no twin, no I/O).
 
-A "true" KR210 (control.kinematics.perturbed_description with sigmas from the budget's
+A "true" KR210 (control.robot_description.perturbed_description with sigmas from the budget's
 [geometry] and [tool] sections) seen by a tracker in its own frame (a rigid transform away
 from the robot base), with per-measurement noise. Optional non-geometric errors, simplified
 on purpose (the digital twin in sim_devices/ is the faithful model):
