@@ -147,7 +147,10 @@ DEFAULT_ROBOT_MODEL = "kr210_r2700_extra"
 
 
 def _builtin_robot_model(value: str) -> str | None:
-    # Imported only when a cell names a model: the table needs numpy, the default cell needs nothing.
+    # Loading a cell file needs no numpy: the table (control.robot_description) is imported only for
+    # a model other than the default (tests/test_loop_settings.py checks the default is in it).
+    if value == DEFAULT_ROBOT_MODEL:
+        return None
     from control.robot_description import ROBOT_MODELS
 
     return None if value in ROBOT_MODELS else "a built-in robot model: one of " + ", ".join(sorted(ROBOT_MODELS))

@@ -4,14 +4,21 @@ DEF_Delay for ABSOLUTE, the Stop channel, the applied-correction echo and the ro
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from drivers.options import ConfigError
-from gateway.config import parse_config
-from control.robot_description import description_to_urdf, joint_limits_deg, kr210_r2700_extra_description
+from gateway.config import DEFAULT_ROBOT_MODEL, parse_config
+from control.robot_description import (
+    ROBOT_MODELS,
+    description_to_urdf,
+    joint_limits_deg,
+    kr210_r2700_extra_description,
+)
 from gateway.loop.robot_model import robot_description
 from gateway.loop.settings import loop_settings, safety_limits
 from rsi.codec import SenBuilder
@@ -115,7 +122,8 @@ def test_safety_joint_limits_come_from_the_cells_robot_model(tmp_path: Path) -> 
     robot = kr210_r2700_extra_description()
     assert limits.joint_min_deg == tuple(j.lower_deg for j in robot.joints)
     assert limits.joint_max_deg == tuple(j.upper_deg for j in robot.joints)
-    assert cell(tmp_path, None).robot.model == "kr210_r2700_extra"  # the default [robot]
+    assert cell(tmp_path, None).robot.model == DEFAULT_ROBOT_MODEL == "kr210_r2700_extra"  # the default [robot]
+    assert ROBOT_MODELS[DEFAULT_ROBOT_MODEL] is kr210_r2700_extra_description
 
 
 def robot_cell(tmp_path: Path, robot: dict, urdf_text: str | None = None):
@@ -163,3 +171,15 @@ def test_robot_errors_name_the_key(tmp_path: Path, robot: dict, urdf_joints, key
     with pytest.raises(ConfigError) as caught:
         safety_limits(robot_cell(tmp_path, robot, urdf_text))
     assert caught.value.key == key and fragment in str(caught.value)
+
+
+def test_safety_limits_and_the_cell_file_need_no_pinocchio() -> None:
+    """The safety stage and the robot's limits are light: only the compensator's kinematics loads Pinocchio."""
+    example = Path(__file__).resolve().parents[1] / "deploy" / "examples" / "cell.toml"
+    code = (
+        "import sys\nimport gateway.loop.safety\nfrom gateway.config import load_config\n"
+        f"load_config({str(example)!r})\nprint('numpy' in sys.modules, 'pinocchio' in sys.modules)\n"
+        "import gateway.loop.settings\nprint('pinocchio' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "False", "False"]
