@@ -35,7 +35,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from control.error_map import condition_number
 from control.joints import axis_name, joint_indexes, joint_number
-from control.kinematics import GeometryErrors, Robot, RobotDescription, perturbed_description
+from control.kinematics import Robot
+from control.robot_description import GeometryErrors, RobotDescription, perturbed_description
 from control.kriging import Kriging
 from control.rotations import matrix_to_abc, rpy_to_matrix
 
@@ -618,7 +619,7 @@ def parameters_from_errors(errors: GeometryErrors) -> NDArray[np.float64]:
 
 class JointTableModel:
     """Vectorised FK of the measurement point of a RobotDescription with GeometryErrors
-    applied exactly as control.kinematics.perturbed_description does (numpy, all poses at
+    applied exactly as control.robot_description.perturbed_description does (numpy, all poses at
     once: the LM needs hundreds of evaluations; Pinocchio one pose at a time is slower)."""
 
     def __init__(self, description: RobotDescription) -> None:

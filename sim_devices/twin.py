@@ -41,11 +41,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from control.grating_cal import GratingCalibration, calibrate_grating
 from control.joints import joint_index, joint_indexes
-from control.kinematics import (
+from control.kinematics import Robot
+from control.robot_description import (
     KR210_HOME_DEG,
     GeometryErrors,
     Placement,
-    Robot,
     RobotDescription,
     draw_geometry_errors,
     kr210_r2700_extra_description,
