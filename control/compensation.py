@@ -43,15 +43,17 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
-from typing import Protocol, Sequence
+from typing import TYPE_CHECKING, Protocol, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from control.error_map import ErrorMap
 from control.joint_loop import JointLoop, JointLoopConfig
-from control.joints import checked_joint_number, joint_indexes
-from control.kinematics import Robot
+from control.joints import N_JOINTS, checked_joint_number, joint_indexes
+
+if TYPE_CHECKING:  # only the modes with an error model use kinematics (Pinocchio, ~0.3 s to import)
+    from control.kinematics import Robot
 
 
 class CompensationMode(str, Enum):
@@ -87,7 +89,7 @@ class CompensationPlanner:
 
     def __init__(
         self,
-        robot: Robot,
+        robot: Robot | None,
         mode: CompensationMode | str = CompensationMode.FEEDBACK_KRIGING,
         error_model: ErrorModel | None = None,
         feedback_joints: Sequence[int] = (1, 2, 3),
@@ -96,7 +98,7 @@ class CompensationPlanner:
         approach_joints: Sequence[int] = (),
     ) -> None:
         self.robot = robot
-        self.n_joints = robot.n_joints
+        self.n_joints = robot.n_joints if robot is not None else N_JOINTS
         try:
             self.mode = CompensationMode(mode)
         except ValueError:
@@ -106,6 +108,8 @@ class CompensationPlanner:
         uses_gratings = self.mode in (CompensationMode.FEEDBACK, CompensationMode.FEEDBACK_KRIGING)
         if uses_model and error_model is None:
             raise ValueError(f"mode {self.mode.value!r} needs an error_model (a fitted Kriging model)")
+        if uses_model and robot is None:
+            raise ValueError(f"mode {self.mode.value!r} maps the predicted error onto joints: it needs the Robot")
         if uses_gratings and not self.feedback_joints:
             raise ValueError(f"mode {self.mode.value!r} needs at least one joint in feedback_joints")
         if not uses_gratings:
@@ -129,7 +133,7 @@ class CompensationPlanner:
                 max_condition=max_condition,
                 damping_mm_per_deg=None if len(self.correction_joints) <= 3 else 0.0,
             )
-            if uses_model
+            if uses_model and robot is not None
             else None
         )
 

@@ -15,13 +15,14 @@ singularities. `ErrorMap` binds a nominal Robot and a joint subset.
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from control.joints import joint_indexes
-from control.kinematics import Robot
+if TYPE_CHECKING:  # a type only: mapping with a given Robot needs no Pinocchio import here
+    from control.kinematics import Robot
 
 DEFAULT_JOINTS = (1, 2, 3)  # A1..A3, the paper's
 DEFAULT_MAX_CONDITION = 50.0

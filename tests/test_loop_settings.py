@@ -183,3 +183,20 @@ def test_safety_limits_and_the_cell_file_need_no_pinocchio() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == ["False", "False", "False"]
+
+
+def test_a_feedback_cell_starts_without_pinocchio(tmp_path: Path) -> None:
+    """`hilgw run` in mode feedback imports no kinematics: only the error map (Kriging modes) needs it."""
+    example = Path(__file__).resolve().parents[1] / "deploy" / "examples" / "cell.toml"
+    text = example.read_text()
+    cell = tmp_path / "cell.toml"
+    assert 'mode = "feedback+kriging"' in text
+    cell.write_text(text.replace('mode = "feedback+kriging"', 'mode = "feedback"'))
+    code = (
+        "import sys\nimport gateway.ops.supervisor\nfrom gateway.config import load_config\n"
+        "from gateway.loop.control_setup import build_compensator\n"
+        f"build_compensator(load_config({str(cell)!r}))\nprint('pinocchio' in sys.modules)"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["False"]

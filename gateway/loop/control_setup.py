@@ -13,7 +13,6 @@ import numpy as np
 from control.compensation import CompensationPlanner, Compensator
 from control.grating_cal import load_calibrations
 from control.joint_loop import JointLoopConfig
-from control.kinematics import Robot
 from control.kriging import Kriging
 from drivers.options import ConfigError
 from gateway.config import CellConfig
@@ -80,7 +79,12 @@ def build_compensator(config: CellConfig) -> Compensator:
     grating_joints = tuple(e.joint for e in config.encoders)
     if c.mode in _NEEDS_GRATINGS and not grating_joints:
         raise ConfigError("control.mode", c.mode, "gratings in [[encoders]] for a feedback mode")
-    robot = Robot(robot_description(config))
+    robot = None
+    if c.mode in _NEEDS_MODEL:
+        # Imported here: Pinocchio costs ~0.3 s of start-up, and only the error map needs it.
+        from control.kinematics import Robot
+
+        robot = Robot(robot_description(config))
     planner = CompensationPlanner(
         robot,
         mode=c.mode,
