@@ -36,11 +36,11 @@ def _config_check(args: argparse.Namespace) -> int:
     from drivers.options import ConfigError
     from gateway.config import load_config
 
-    from gateway.loop.settings import loop_settings
+    from gateway.loop.startup import check_cell_for_run
 
     try:
         config = load_config(args.file)
-        loop_settings(config)  # the checks against the robot's own files, as `hilgw run` makes them
+        check_cell_for_run(config)  # the same checks `hilgw run` makes before it starts
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2

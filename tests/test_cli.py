@@ -147,3 +147,15 @@ def test_a_command_imports_only_its_own_module():
         subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
         == "False"
     )
+
+
+def test_config_check_refuses_what_run_refuses(tmp_path):
+    # A Kriging mode with no model loaded fine and passed `config check`; `run` then refused it.
+    text = (Path(__file__).resolve().parent.parent / "deploy" / "examples" / "cell.toml").read_text()
+    robot_file = Path(__file__).resolve().parent.parent / "deploy" / "krl" / "RSI_EthernetConfig.xml"
+    text = text.replace('ethernet_config = "../krl/RSI_EthernetConfig.xml"', f'ethernet_config = "{robot_file}"', 1)
+    cell = tmp_path / "cell.toml"
+    cell.write_text(text.replace('mode = "feedback" ', 'mode = "feedback+kriging" ', 1))
+    result = run("config", "check", str(cell))
+    assert result.returncode == 2
+    assert "control.model" in result.stderr and "feedback+kriging" in result.stderr

@@ -190,8 +190,8 @@ def test_a_feedback_cell_starts_without_pinocchio(tmp_path: Path) -> None:
     example = Path(__file__).resolve().parents[1] / "deploy" / "examples" / "cell.toml"
     text = example.read_text()
     cell = tmp_path / "cell.toml"
-    assert 'mode = "feedback+kriging"' in text
-    cell.write_text(text.replace('mode = "feedback+kriging"', 'mode = "feedback"'))
+    assert 'mode = "feedback" ' in text  # the shipped example runs feedback until a model is fitted
+    cell.write_text(text)
     code = (
         "import sys\nimport gateway.ops.supervisor\nfrom gateway.config import load_config\n"
         "from gateway.loop.control_setup import build_compensator\n"

@@ -28,11 +28,10 @@ from typing import Any, Callable
 from drivers.options import ConfigError
 from gateway import __version__
 from gateway.config import CellConfig, load_config
-from gateway.loop.control_setup import build_compensator
+from gateway.loop.startup import check_cell_for_run
 from gateway.ops.driver_host import DriverHost, group_by_link, start_host, start_hosts, stop_hosts
 from gateway.ops.fault_state import FaultStateFile, fault_state_path
 from gateway.loop.process import EXIT_STARTUP_ERROR, loop_main
-from gateway.loop.settings import loop_settings
 from gateway.ops.procutil import children_without_capabilities, without_main_import
 from gateway.ipc.sample_board import CounterBoard, SampleBoard
 from gateway.ops.sdnotify import Notifier, WatchdogFeeder, watchdog_poll_interval_s, watchdog_usec
@@ -92,8 +91,7 @@ class Gateway:
         if ready_timeout_s is not None:
             self.ready_timeout_s = ready_timeout_s
         config = load_config(self.config_path)
-        loop_settings(config)  # validates the Ethernet config and the reply layout
-        build_compensator(config)  # validates model, calibration and mode
+        check_cell_for_run(config)  # the robot's files, limits, calibration, model and mode
         self.config = config
         self.board, self.counters, self.status = SampleBoard.create(), CounterBoard.create(), StatusBlock.create()
         # Every host runs before the loop starts: a robot already sending would otherwise meet
