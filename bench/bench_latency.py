@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import percentiles_us, write_result
+from control.joints import joint_index
 from control.robot_description import KR210_HOME_DEG
 
 CYCLE_S = 0.004
@@ -94,7 +95,7 @@ def encoder_farm(ready_queue, stop) -> None:
         CellSpec(
             gateway_port=1,
             paths={1: "e201-pty", 2: "cia406", 3: "modbus"},
-            angle_source_factory=lambda joint, _c: lambda a=KR210_HOME_DEG[joint - 1]: a,
+            angle_source_factory=lambda joint, _c: lambda a=KR210_HOME_DEG[joint_index(joint)]: a,
         )
     ) as cell:
         ready_queue.put(cell.encoders)

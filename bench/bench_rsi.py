@@ -23,6 +23,7 @@ from typing import Callable
 
 import numpy as np
 
+from control.joints import JOINT_NUMBERS, axis_name
 from rsi.codec import (
     DEFAULT_MAX_ELEMENTS,
     RobBuilder,
@@ -131,7 +132,7 @@ def make_expat_parse() -> Callable[[bytes], tuple]:
 def etree_build(correction, ipoc_text: str) -> bytes:
     """Baseline: building the reply as an element tree."""
     root = ElementTree.Element("Sen", Type="ImFree")
-    ElementTree.SubElement(root, "AKorr", {f"A{i + 1}": f"{v:.6f}" for i, v in enumerate(correction)})
+    ElementTree.SubElement(root, "AKorr", {axis_name(joint): f"{v:.6f}" for joint, v in zip(JOINT_NUMBERS, correction)})
     ElementTree.SubElement(root, "Stop").text = "0"
     ElementTree.SubElement(root, "Settled").text = "1"
     ElementTree.SubElement(root, "IPOC").text = ipoc_text

@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from control.joints import joint_indexes
+
 if TYPE_CHECKING:  # a type only: mapping with a given Robot needs no Pinocchio import here
     from control.kinematics import Robot
 

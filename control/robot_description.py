@@ -27,6 +27,7 @@ from typing import Callable, Literal, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from control.joints import joint_number
 from control.rotations import matrix_to_rpy, rot_x, rot_y, rot_z, rpy_to_matrix
 
 _MM_PER_M = 1000.0
@@ -237,7 +238,7 @@ def description_from_dh(
         origin = Placement.from_matrix(pending @ before)
         joints.append(
             JointSpec(
-                row.name or f"J{i + 1}",
+                row.name or f"J{joint_number(i, len(rows))}",
                 origin.xyz_mm,
                 (0.0, 0.0, row.sign),
                 row.lower_deg,
@@ -323,8 +324,8 @@ def description_to_urdf(description: RobotDescription, tip_link: str = "tool0") 
     """URDF text of a description (kinematics only; zero offsets and the tool are not kept)."""
     lines = [f'<robot name="{description.name}">', '  <link name="base_link"/>']
     parent = "base_link"
-    for i, joint in enumerate(description.joints, start=1):
-        child = f"link_{i}"
+    for index, joint in enumerate(description.joints):
+        child = f"link_{joint_number(index, len(description.joints))}"
         lines.append(f'  <link name="{child}"/>')
         lines.append(f'  <joint name="{joint.name}" type="revolute">')
         lines.append(f'    <origin xyz="{_m(joint.origin_xyz_mm)}" rpy="{_rad(joint.origin_rpy_deg)}"/>')
