@@ -198,6 +198,9 @@ CONTROL_OPTIONS: dict[str, Option] = {
     ),
 }
 
+MAX_TRACE_KEEP_GB = 1_000_000.0  # a petabyte: beyond any disk, so a typo (1e30) is refused
+MAX_TRACE_KEEP_DAYS = 36_525.0  # a century
+
 TRACE_OPTIONS: dict[str, Option] = {
     "enabled": Option(bool, True),
     "dir": Option(str, "traces", "directory for CSV segments (relative to this file)"),
@@ -210,7 +213,34 @@ TRACE_OPTIONS: dict[str, Option] = {
     "flight_recorder_s": Option(
         float, 10.0, "cycles kept in memory and dumped on FAULT", check=finite_in(0.0, 600.0, unit="s")
     ),
+    # Retention (gateway.trace.retention): unset = keep everything. Whole segments go, oldest first.
+    "keep_gb": Option(
+        float,
+        None,
+        "total size of the trace directory's segments, sidecars and flight dumps to keep",
+        check=finite_in(0.0, MAX_TRACE_KEEP_GB, unit="GB", low_open=True),
+    ),
+    "keep_days": Option(
+        float,
+        None,
+        "age of the oldest segment to keep, by its end time",
+        check=finite_in(0.0, MAX_TRACE_KEEP_DAYS, unit="days", low_open=True),
+    ),
 }
+
+
+def _trace_config(document: Mapping[str, Any]) -> TraceConfig:
+    values = _section(document, "trace", TRACE_OPTIONS)
+    keep_gb, segment_mb = values["keep_gb"], values["segment_mb"]
+    if keep_gb is not None and keep_gb * 1000.0 < segment_mb:
+        raise ConfigError(
+            "trace.keep_gb",
+            keep_gb,
+            f"at least one segment (trace.segment_mb = {segment_mb:g} MB = {segment_mb / 1000.0:g} GB): "
+            "a smaller budget would delete every segment at its rotation",
+        )
+    return TraceConfig(**values)
+
 
 RT_OPTIONS: dict[str, Option] = {
     "sched_fifo_priority": Option(
@@ -347,6 +377,8 @@ class TraceConfig:
     segment_s: float
     segment_mb: float
     flight_recorder_s: float
+    keep_gb: float | None = None  # unset: keep every segment
+    keep_days: float | None = None
 
 
 @dataclass(frozen=True)
@@ -450,7 +482,7 @@ def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256
         if isinstance(control_values[gain], list):
             control_values[gain] = tuple(float(v) for v in control_values[gain])
     control = ControlConfig(**control_values)
-    trace = TraceConfig(**_section(document, "trace", TRACE_OPTIONS))
+    trace = _trace_config(document)
     rt_values = _section(document, "rt", RT_OPTIONS)
     cpus = rt_values["cpu_affinity"]
     if not all(isinstance(c, int) and not isinstance(c, bool) and 0 <= c <= MAX_CPU_INDEX for c in cpus):

@@ -44,9 +44,12 @@ _HEADER = struct.Struct("<QIIIIQI")  # magic, version, record size, stride, rese
 # u64 positions in the header (index into a memoryview cast to 'Q').
 _WRITE_A, _DROPPED_A, _WRITE_B, _DROPPED_B = 8, 9, 10, 11
 _READ_A, _READ_B = 16, 17
-CONSUMER_STATS = ("records_written", "records_lost", "write_errors", "flight_dumps", "heartbeat_ns")
+#: The trace retention's counters (gateway.trace.retention): published like the others, shown apart.
+RETENTION_STATS = ("segments_pruned", "bytes_pruned", "prune_errors")
+CONSUMER_STATS = ("records_written", "records_lost", "write_errors", "flight_dumps", "heartbeat_ns", *RETENTION_STATS)
 _STATS_BASE = 18  # each stat has two copies: _STATS_BASE + 2 * k (A) and + 1 (B)
 _MAX_CONSISTENT_TRIES = 4
+assert _STATS_BASE + 2 * len(CONSUMER_STATS) <= HEADER_BYTES // 8, "writer statistics overflow the header"
 
 
 class RingError(RuntimeError):
@@ -322,11 +325,13 @@ class TraceRing:
         return out
 
     def status(self) -> dict[str, Any]:
-        """Ring counters plus the writer's published statistics and the age of its heartbeat
-        (None before the first one): what the gateway's status shows about the trace."""
+        """Ring counters plus the writer's published statistics (`writer`: the write path,
+        `retention`: the pruning) and the age of its heartbeat (None before the first one):
+        what the gateway's status shows about the trace."""
         out: dict[str, Any] = self.counters()
         stats = self.consumer_stats()
         heartbeat = stats.pop("heartbeat_ns")
+        out["retention"] = {key: stats.pop(key) for key in RETENTION_STATS}
         out["writer"] = stats
         out["writer_heartbeat_age_s"] = (time.monotonic_ns() - heartbeat) / 1e9 if heartbeat else None
         return out

@@ -25,6 +25,9 @@ Guarantees and how they are kept:
   problem), and opening/writing is retried every `retry_s`. Nothing raises out of `poll`.
 - Flight recorder: the last `flight_recorder_s` of records stay in memory; on the first FAULT
   record after a non-FAULT one they are dumped to `flight-<UTC time>.csv` plus sidecar.
+- Retention (`[trace] keep_gb` / `keep_days`, gateway.trace.retention): whole segments with their
+  sidecars are deleted oldest first, never the active one, at start and after each rotation (never
+  per flush); counted (`segments_pruned`, `bytes_pruned`, `prune_errors`), one log line a pass.
 
 Why one module past 500 lines: every guarantee above is a property of one write path (buffer,
 segment, sidecar, repair, flight recorder); split, the invariants between them would cross
@@ -37,6 +40,7 @@ from gateway.ipc.stop_flag import StopFlag  # noqa: F401  (re-exported: part of 
 
 import collections
 import json
+import logging
 import math
 import os
 import signal
@@ -46,14 +50,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 from gateway import __version__
+from gateway.trace.catalog import FLIGHT_PREFIX, SEGMENT_PREFIX  # noqa: F401  (re-exported)
+from gateway.trace.retention import Retention
 from gateway.trace.ring import TraceRing
 from gateway.trace.schema import TraceSchema, as_schema
 
 if TYPE_CHECKING:  # the writer process needs only the values, not the config loader
     from gateway.config import TraceConfig
 
-SEGMENT_PREFIX = "trace-"
-FLIGHT_PREFIX = "flight-"
 FORMAT_NAME = "hil-gateway cycle trace"
 FORMAT_VERSION = 1
 BYTES_PER_MB = 1_000_000
@@ -170,13 +174,16 @@ class _Segment:
         self.write_errors = 0
         self.first_seq: int | None = None
         self.last_seq: int | None = None
+        self.first_time_s: float | None = None  # wall-clock UTC seconds of the first/last record
+        self.last_time_s: float | None = None
 
 
 class TraceWriter:
     """Drains a TraceRing to CSV segments; call `poll()` regularly and `close()` at the end.
 
     `cycle_ms` sizes the flight recorder; `fault_state_code` (the state field's FAULT value)
-    enables it. `clock_ns` is the monotonic clock for flush and rotation deadlines.
+    enables it. `clock_ns` is the monotonic clock for flush and rotation deadlines. `log` gets
+    the one line of each retention pass (default: the `hilgw.trace` logger at INFO).
     """
 
     def __init__(
@@ -194,6 +201,7 @@ class TraceWriter:
         retry_s: float = 1.0,
         max_batch: int = 8192,
         clock_ns: Callable[[], int] = time.monotonic_ns,
+        log: Callable[[str], None] | None = None,
     ) -> None:
         if cycle_ms <= 0:
             raise ValueError(f"cycle_ms = {cycle_ms!r}: expected a cycle time > 0 ms")
@@ -226,6 +234,7 @@ class TraceWriter:
         self._header = header.encode("ascii")
         self._anchor = clock_anchor()  # used for the rows of the next segment to open
         self._seq_index = names.index(seq_field) if seq_field in names else None
+        self._recv_index = names.index(TIME_SOURCE) if TIME_SOURCE in names else None
         self._state_index = names.index(state_field) if state_field in names else None
         if fault_state_code is not None and self._state_index is None:
             raise ValueError(f"fault_state_code given but the schema has no field {state_field!r}")
@@ -240,6 +249,8 @@ class TraceWriter:
         self._pending: list[str] = []
         self._pending_first_seq: int | None = None
         self._pending_last_seq: int | None = None
+        self._pending_first_time_s: float | None = None
+        self._pending_last_time_s: float | None = None
         self._last_flush_ns = clock_ns()
         self._segment: _Segment | None = None
         self._next_open_ns = 0
@@ -256,7 +267,16 @@ class TraceWriter:
         self.last_error: str | None = None
         self.segments: list[str] = []
         self.flight_dumps: list[str] = []
+        self.segments_pruned = 0
+        self.bytes_pruned = 0
+        self.prune_errors = 0
+        self.last_prune: dict[str, Any] | None = None
+        self._log = log if log is not None else logging.getLogger("hilgw.trace").info
+        self._retention = Retention(
+            self.directory, getattr(config, "keep_gb", None), getattr(config, "keep_days", None)
+        )
         repair_partial_rows(self.directory)
+        self.prune("start")
 
     # -- the regular work -----------------------------------------------------------------------
 
@@ -287,6 +307,11 @@ class TraceWriter:
             if self._pending_first_seq is None:
                 self._pending_first_seq = records[0][self._seq_index]
             self._pending_last_seq = records[-1][self._seq_index]
+        if self._recv_index is not None:  # the time_s values of the first and last row
+            offset_ns = self._anchor["wall_time_ns"] - self._anchor["monotonic_ns"]
+            if self._pending_first_time_s is None:
+                self._pending_first_time_s = (records[0][self._recv_index] + offset_ns) / 1e9
+            self._pending_last_time_s = (records[-1][self._recv_index] + offset_ns) / 1e9
         self._pending.extend(self._format_rows(records, self._anchor))
         if self._flight is None or self._state_index is None or self._fault_code is None:
             if self._flight is not None:
@@ -317,8 +342,10 @@ class TraceWriter:
             return
         rows = self._pending
         first_seq, last_seq = self._pending_first_seq, self._pending_last_seq
+        first_time_s, last_time_s = self._pending_first_time_s, self._pending_last_time_s
         self._pending = []
         self._pending_first_seq = self._pending_last_seq = None
+        self._pending_first_time_s = self._pending_last_time_s = None
         now = self._last_flush_ns
         if self._segment is None and not self._open_segment(now):
             self.records_lost += len(rows)
@@ -352,6 +379,10 @@ class TraceWriter:
             if segment.first_seq is None:
                 segment.first_seq = first_seq
             segment.last_seq = last_seq
+        if first_time_s is not None:
+            if segment.first_time_s is None:
+                segment.first_time_s = first_time_s
+            segment.last_time_s = last_time_s
 
     def _write_failed(self, segment: _Segment, exc: OSError, rows: int, now: int) -> None:
         self._error(f"writing {segment.path}", exc)
@@ -426,9 +457,38 @@ class TraceWriter:
             self._error(f"writing {segment.sidecar}", exc)
 
     def rotate(self) -> None:
-        """Flush, fsync and close the current segment; the next flush opens a new one."""
+        """Flush, fsync and close the current segment (the next flush opens a new one), then prune."""
         self.flush()
         self._close_segment()
+        self.prune("rotation")
+
+    def prune(self, reason: str = "request") -> None:
+        """One retention pass (nothing without keep_gb/keep_days); counts, logs one line, never raises."""
+        if not self._retention.enabled:
+            return
+        active = self._segment.path if self._segment is not None else None
+        try:
+            result = self._retention.prune(active)
+        except Exception as exc:  # noqa: BLE001  the writer must keep draining whatever retention hits
+            self.prune_errors += 1
+            self.last_error = f"trace retention: {exc!r}"
+            self._log(f"trace retention at {reason} failed: {exc!r}")
+            return
+        self.segments_pruned += result.segments_pruned
+        self.bytes_pruned += result.bytes_pruned
+        self.prune_errors += result.errors
+        if result.last_error:
+            self.last_error = f"trace retention: {result.last_error}"
+        self.last_prune = {
+            "reason": reason,
+            "segments_pruned": result.segments_pruned,
+            "bytes_pruned": result.bytes_pruned,
+            "errors": result.errors,
+            "kept_segments": result.kept_segments,
+            "kept_bytes": result.kept_bytes,
+            "elapsed_s": round(result.elapsed_s, 6),
+        }
+        self._log(result.summary(reason, self._retention.keep_gb, self._retention.keep_days))
 
     def close(self) -> None:
         """Drain everything left, flush, fsync, final sidecar."""
@@ -463,6 +523,9 @@ class TraceWriter:
             "records": segment.records,
             "first_seq": segment.first_seq,
             "last_seq": segment.last_seq,
+            "first_time_s": segment.first_time_s,
+            "last_time_s": segment.last_time_s,
+            "bytes": segment.bytes,
             "records_lost_to_write_errors": segment.records_lost,
             "write_errors": segment.write_errors,
             "ring": {
@@ -487,7 +550,12 @@ class TraceWriter:
         segment.records = len(records)
         if self._seq_index is not None:
             segment.first_seq, segment.last_seq = records[0][self._seq_index], records[-1][self._seq_index]
+        if self._recv_index is not None:
+            offset_ns = anchor["wall_time_ns"] - anchor["monotonic_ns"]
+            segment.first_time_s = (records[0][self._recv_index] + offset_ns) / 1e9
+            segment.last_time_s = (records[-1][self._recv_index] + offset_ns) / 1e9
         data = self._header + "".join(self._format_rows(records, anchor)).encode("ascii")
+        segment.bytes = len(data)
         tmp = path.with_name("." + path.name + ".tmp")
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
@@ -522,6 +590,9 @@ class TraceWriter:
             records_lost=self.records_lost,
             write_errors=self.write_errors,
             flight_dumps=len(self.flight_dumps),
+            segments_pruned=self.segments_pruned,
+            bytes_pruned=self.bytes_pruned,
+            prune_errors=self.prune_errors,
             heartbeat_ns=time.monotonic_ns(),
         )
 
@@ -540,6 +611,10 @@ class TraceWriter:
             "writing": self._segment is not None and self._clock() >= self._next_write_ns,
             "ring": self.ring.counters(),
             "flight_dumps": list(self.flight_dumps),
+            "segments_pruned": self.segments_pruned,
+            "bytes_pruned": self.bytes_pruned,
+            "prune_errors": self.prune_errors,
+            "last_prune": self.last_prune,
             "closed": self._closed,
         }
 
@@ -580,7 +655,13 @@ def run_writer(
         except ValueError:
             pass  # not the main thread (in-process use): the stop event is enough
         writer = TraceWriter(
-            ring, trace_config, sidecar_meta, directory=directory, cycle_ms=cycle_ms, fault_state_code=fault_state_code
+            ring,
+            trace_config,
+            sidecar_meta,
+            directory=directory,
+            cycle_ms=cycle_ms,
+            fault_state_code=fault_state_code,
+            log=lambda line: print(f"hilgw: {line}", flush=True),  # the supervisor's stdout (journal)
         )
         # Poll a few times per flush interval: records reach the disk within flush_ms + poll_s.
         interval = poll_s if poll_s is not None else min(trace_config.flush_ms / 5000.0, 0.02)
