@@ -163,7 +163,7 @@ EMULATORS: list[tuple[str, str, str]] = [
 
 #: (trace action, module with add_arguments/run, help)
 TRACE_COMMANDS: list[tuple[str, str, str]] = [
-    ("info", "gateway.trace.read", "segments, duration, records, drops and gaps of a trace directory"),
+    ("info", "gateway.trace.info", "segments: times, rows, sizes, seq ranges, drops (sidecars; --scan: every row)"),
     ("plot", "gateway.trace.plot", "PNG plots: joint error, corrections vs limits, state/Delay, service times"),
     ("export", "gateway.trace.export", "one Parquet or MF4 file from a trace (optional extras pyarrow/asammdf)"),
     ("replay", "sim.trace_replay", "feed a recorded session's robot program into a gateway (emulated controller)"),

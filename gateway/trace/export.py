@@ -25,7 +25,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from gateway.trace.read import TraceReadError, read_sidecar, read_trace, segment_files
+from gateway.trace import window
+from gateway.trace.read import TraceReadError, read_sidecar
 
 #: format -> (module to import, pip package with the tested pin)
 EXTRAS: dict[str, tuple[str, str]] = {
@@ -51,11 +52,6 @@ def _require(format_name: str) -> Any:
             f"installed ({exc}); install it with: pip install '{requirement}' "
             f"(or the gateway's extra: pip install 'hil-gateway[export]')"
         ) from exc
-
-
-def _first_sidecar(path: Path) -> dict[str, Any]:
-    files = [path] if path.is_file() else segment_files(path)
-    return (read_sidecar(files[0]) if files else None) or {}
 
 
 def _field_info(sidecar: Mapping[str, Any]) -> dict[str, dict[str, str]]:
@@ -134,16 +130,29 @@ def _wall_start(trace: Mapping[str, np.ndarray], sidecar: Mapping[str, Any]) -> 
 EXPORTERS = {"parquet": export_parquet, "mf4": export_mf4}
 
 
-def export_trace(path: str | Path, format_name: str, out_path: str | Path) -> Path:
-    """Read a trace directory (or one segment) and write it in `format_name` ('parquet' or 'mf4')."""
+def export_trace(
+    path: str | Path,
+    format_name: str,
+    out_path: str | Path,
+    time_from: str | None = None,
+    time_to: str | None = None,
+) -> Path:
+    """Read a trace directory (or one segment) and write it in `format_name` ('parquet' or 'mf4').
+
+    `time_from`/`time_to`: the --from/--to window (gateway.trace.window); the metadata sidecar
+    is that of the first segment exported.
+    """
     if format_name not in EXPORTERS:
         raise ValueError(f"format {format_name!r}: expected one of {', '.join(EXPORTERS)}")
-    _require(format_name)  # before reading a long trace
     path = Path(path)
-    trace = read_trace(path)
+    if time_from is not None or time_to is not None:
+        window.select(path, time_from, time_to)  # a bad window is told first (sidecars only: fast)
+    _require(format_name)  # before reading a long trace
+    trace, files = window.read_window(path, time_from, time_to)
     if not len(trace.get("recv_ns", ())):
         raise TraceReadError(f"{path}: no records to export")
-    return EXPORTERS[format_name](trace, _first_sidecar(path), out_path)
+    sidecar = (read_sidecar(files[0]) if files else None) or {}
+    return EXPORTERS[format_name](trace, sidecar, out_path)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -155,6 +164,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         + "."
     )
     parser.add_argument("directory", help="trace directory (or one trace-*.csv segment)")
+    window.add_arguments(parser)
     parser.add_argument("--format", required=True, choices=sorted(EXPORTERS), help="output format")
     parser.add_argument("--out", required=True, metavar="FILE", help="output file (.parquet / .mf4)")
 
@@ -162,7 +172,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Exit 0 written, 1 missing extra, 2 bad input."""
     try:
-        out = export_trace(args.directory, args.format, args.out)
+        out = export_trace(args.directory, args.format, args.out, args.time_from, args.time_to)
     except MissingExtra as exc:
         print(f"trace export: {exc}", file=sys.stderr)
         return 1

@@ -33,8 +33,9 @@ from matplotlib.patches import Patch
 
 from gateway.loop.safety import Clamp
 from gateway.loop.states import GatewayState
-from gateway.trace.read import TraceReadError, read_sidecar, read_trace, segment_files
+from gateway.trace.read import TraceReadError, read_sidecar, segment_files
 from gateway.trace.schema import TraceFlags
+from gateway.trace import window
 
 SLOW_SERVICE_MS = 2.0  # the loop's `late` counter counts service times above this (gateway.loop.cycle)
 DPI = 90  # with these figure sizes: readable text, PNGs well under 200 KB
@@ -433,6 +434,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "histogram with the deadline. --pose K adds the error convergence at the K-th pose."
     )
     parser.add_argument("directory", help="trace directory (or one trace-*.csv segment)")
+    window.add_arguments(parser)
     parser.add_argument(
         "--out",
         default="trace-overview.png",
@@ -486,9 +488,9 @@ def _trace_name(directory: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Write the PNGs; exit 2 for a bad directory, joint or pose."""
+    """Write the PNGs; exit 2 for a bad directory, window, joint or pose."""
     try:
-        trace = read_trace(args.directory)
+        trace, _files = window.read_window(args.directory, args.time_from, args.time_to)
         limits = limits_for_trace(args.directory)
     except TraceReadError as exc:
         print(f"trace plot: {exc}", file=sys.stderr)

@@ -2,7 +2,8 @@
 
 Pure stdlib csv + numpy, so it runs wherever the gateway does. A row with the wrong number of
 cells (a partial last line, see gateway.trace.writer) is skipped and counted, never guessed at.
-`add_arguments`/`run` implement `hilgw trace info DIR`.
+`add_arguments`/`run` implement `hilgw trace info DIR --scan` (every row read: partial rows and
+every gap in the sequence); the fast `hilgw trace info` reads only the sidecars (gateway.trace.info).
 """
 
 from __future__ import annotations
@@ -11,12 +12,12 @@ import argparse
 import csv
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
+from gateway.trace.catalog import FLIGHT_PREFIX, SEGMENT_PREFIX, TIME_COLUMN, read_sidecar, ring_drops
 from gateway.trace.schema import NUMPY_DTYPES
-from gateway.trace.writer import FLIGHT_PREFIX, SEGMENT_PREFIX
 
 
 class TraceReadError(ValueError):
@@ -29,14 +30,6 @@ def segment_files(directory: str | Path, prefix: str = SEGMENT_PREFIX) -> list[P
     if not directory.is_dir():
         raise TraceReadError(f"{directory}: not a directory")
     return sorted(p for p in directory.iterdir() if p.name.startswith(prefix) and p.suffix == ".csv")
-
-
-def read_sidecar(csv_path: str | Path) -> dict[str, Any] | None:
-    """The JSON sidecar of a segment, or None when missing or unreadable."""
-    try:
-        return json.loads(Path(csv_path).with_suffix(".json").read_text("utf-8"))
-    except (OSError, ValueError):
-        return None
 
 
 def _read_rows(path: Path) -> tuple[list[str], list[list[str]], int]:
@@ -78,14 +71,34 @@ def _column(values: tuple[str, ...] | list[str], dtype: str | None, name: str, p
         raise TraceReadError(f"{path}: column {name!r} is not numeric ({exc})") from exc
 
 
-def read_trace(path: str | Path, prefix: str = SEGMENT_PREFIX) -> dict[str, np.ndarray]:
+def _row_times_s(chunk: dict[str, np.ndarray], sidecar: dict[str, Any] | None, file: Path) -> np.ndarray:
+    """Wall-clock UTC seconds of each row: the time_s column, else recv_ns with the clock anchor."""
+    if TIME_COLUMN in chunk:
+        return chunk[TIME_COLUMN].astype(np.float64)
+    anchor = (sidecar or {}).get("clock_anchor") or {}
+    if "recv_ns" in chunk and "wall_time_ns" in anchor and "monotonic_ns" in anchor:
+        offset_ns = int(anchor["wall_time_ns"]) - int(anchor["monotonic_ns"])
+        return (chunk["recv_ns"].astype(np.int64) + offset_ns) / 1e9
+    raise TraceReadError(f"{file}: rows cannot be selected by time (no time_s column, no recv_ns with a clock anchor)")
+
+
+def read_trace(
+    path: str | Path,
+    prefix: str = SEGMENT_PREFIX,
+    *,
+    files: Sequence[Path] | None = None,
+    between_s: tuple[float, float] | None = None,
+) -> dict[str, np.ndarray]:
     """All rows of one CSV file, or of every segment in a directory in time order, as columns.
 
     Column types come from the sidecar when there is one (u64 stays uint64), else int64 where
-    every cell is an integer, float64 otherwise. All files must share one header.
+    every cell is an integer, float64 otherwise. All files must share one header. `files`: read
+    only these (e.g. chosen by gateway.trace.window); `between_s` = (from, to) UTC seconds keeps
+    the rows whose time lies inside, bounds included.
     """
     path = Path(path)
-    files = [path] if path.is_file() else segment_files(path, prefix)
+    if files is None:
+        files = [path] if path.is_file() else segment_files(path, prefix)
     if not files:
         raise TraceReadError(f"{path}: no {prefix}*.csv segments")
     header: list[str] | None = None
@@ -93,14 +106,20 @@ def read_trace(path: str | Path, prefix: str = SEGMENT_PREFIX) -> dict[str, np.n
     chunks: list[dict[str, np.ndarray]] = []
     for file in files:
         file_header, rows, _ = _read_rows(file)
+        sidecar = read_sidecar(file) if header is None or between_s is not None else None
         if header is None:
             header = file_header
-            dtypes = _dtypes(header, read_sidecar(file))
+            dtypes = _dtypes(header, sidecar)
         elif file_header != header:
             raise TraceReadError(f"{file}: header differs from {files[0].name}'s (a different schema)")
         if rows:
             columns = list(zip(*rows))
-            chunks.append({name: _column(columns[k], dtypes.get(name), name, file) for k, name in enumerate(header)})
+            chunk = {name: _column(columns[k], dtypes.get(name), name, file) for k, name in enumerate(header)}
+            if between_s is not None:
+                times = _row_times_s(chunk, sidecar, file)
+                keep = (times >= between_s[0]) & (times <= between_s[1])
+                chunk = {name: values[keep] for name, values in chunk.items()}
+            chunks.append(chunk)
     assert header is not None
     if not chunks:
         return {name: np.zeros(0, dtype=dtypes.get(name, "float64")) for name in header}
@@ -137,15 +156,6 @@ def _segment_summary(path: Path) -> tuple[dict[str, Any], np.ndarray | None]:
     return summary, seq
 
 
-def _ring_drops(segments: list[dict[str, Any]]) -> int:
-    # dropped_total counts over a ring's life, whichever writer (restarted or not) saw it last.
-    per_ring: dict[str, int] = {}
-    for s in segments:
-        if s["ring_name"] is not None and s["ring_dropped_total"] is not None:
-            per_ring[s["ring_name"]] = max(per_ring.get(s["ring_name"], 0), s["ring_dropped_total"])
-    return sum(per_ring.values())
-
-
 def trace_info(directory: str | Path) -> dict[str, Any]:
     """Segments, record counts, duration, drops and gaps in the record sequence of a trace dir.
 
@@ -175,7 +185,7 @@ def trace_info(directory: str | Path) -> dict[str, Any]:
         "segments": segments,
         "records": sum(s["records"] for s in segments),
         "duration_s": round((max(lasts) - min(firsts)) / 1e9, 6) if firsts else 0.0,
-        "dropped": _ring_drops(segments),
+        "dropped": ring_drops((s["ring_name"], s["ring_dropped_total"]) for s in segments),
         "lost_to_write_errors": sum(s["records_lost_to_write_errors"] or 0 for s in segments),
         "partial_rows": sum(s["partial_rows"] for s in segments),
         "gaps": gaps,
@@ -186,7 +196,7 @@ def trace_info(directory: str | Path) -> dict[str, Any]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """`hilgw trace info DIR [--json]`."""
+    """`hilgw trace info DIR --scan [--json]` (gateway.trace.info adds --scan and calls `run`)."""
     parser.add_argument("directory", help="trace directory (the [trace] dir of the cell file)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
