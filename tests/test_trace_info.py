@@ -14,7 +14,7 @@ import pytest
 
 from cli.main import main as hilgw
 from gateway.trace import export, info, plot, window
-from gateway.trace.catalog import format_utc
+from gateway.trace.catalog import format_utc, read_sidecar_summary
 from gateway.trace.read import TraceReadError, read_trace
 from gateway.trace.ring import TraceRing
 from gateway.trace.writer import TraceWriter
@@ -188,3 +188,14 @@ def test_plot_takes_the_window(trace_dir, tmp_path, monkeypatch):
     everything = read_trace(trace_dir)
     t = everything["time_s"]
     assert np.array_equal(plotted[0], everything["seq"][t >= t[-1] - 0.1]) and 20 <= len(plotted[0]) <= 26
+
+
+def test_sidecar_summary_is_the_sidecar_without_its_field_list(trace_dir):
+    for path in sorted(trace_dir.glob("trace-*.json")):
+        full = json.loads(path.read_text())
+        assert read_sidecar_summary(path) == {k: v for k, v in full.items() if k != "fields"}
+    odd = trace_dir / "odd.json"
+    odd.write_text(json.dumps({"records": 3, "fields": [], "last_time_s": 5.0}))  # not the writer's layout
+    assert read_sidecar_summary(odd) == {"records": 3, "fields": [], "last_time_s": 5.0}
+    odd.write_text('{\n  "records": 3,\n  "fields": [\n    1\n  ],\n  "last_time_s": 5.0\n}')
+    assert read_sidecar_summary(odd) == {"records": 3}  # keys after the field list are not read

@@ -143,23 +143,23 @@ def test_errors_are_counted_never_raised(ring, tmp_path, monkeypatch):
     setup = TraceWriter(ring, config(tmp_path), clock_ns=clock)
     vanishing, stuck, fine = write_segments(ring, setup, clock, 3)
     setup.close()
-    real_unlink = Path.unlink
+    real_unlink = os.unlink
 
-    def unlink(path: Path, missing_ok: bool = False) -> None:
-        if path == vanishing:
+    def unlink(path, *args, **kwargs) -> None:
+        if str(path) == str(vanishing):
             real_unlink(path)  # removed by someone else between the listing and our unlink
             raise FileNotFoundError(2, "No such file or directory", str(path))
-        if path == stuck:
+        if str(path) == str(stuck):
             raise PermissionError(13, "Permission denied", str(path))
-        real_unlink(path)
+        real_unlink(path, *args, **kwargs)
 
-    monkeypatch.setattr(Path, "unlink", unlink)
+    monkeypatch.setattr(os, "unlink", unlink)
     writer = TraceWriter(ring, config(tmp_path, keep_gb=1e-9), clock_ns=clock)  # prunes at start, does not raise
     status = writer.status()
     assert status["prune_errors"] == 2 and "Permission denied" in status["last_error"]
     assert on_disk(tmp_path) == [stuck.name], "a file that cannot be deleted stays; the others go"
     assert status["segments_pruned"] == 2  # the vanished one is gone all the same (its sidecar deleted)
-    monkeypatch.setattr(Path, "unlink", real_unlink)
+    monkeypatch.setattr(os, "unlink", real_unlink)
     writer.close()
     assert fine.name not in on_disk(tmp_path)
 

@@ -16,7 +16,7 @@ import calendar
 import json
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -52,6 +52,37 @@ def read_sidecar(csv_path: str | Path) -> dict[str, Any] | None:
     try:
         document = json.loads(Path(csv_path).with_suffix(".json").read_text("utf-8"))
     except (OSError, ValueError):
+        return None
+    return document if isinstance(document, dict) else None
+
+
+_FIELDS_KEY = ',\n  "fields": '  # the per-field list, the bulk of a sidecar: last but flight's trigger
+
+
+def read_sidecar_summary(sidecar_path: str | Path) -> dict[str, Any] | None:
+    """A sidecar's top-level keys up to its `fields` list (records, seq, times, ring, anchor...),
+    None when missing or unreadable.
+
+    The writer (json.dumps, indent=2) writes `fields` after every key the index needs; parsing the
+    text before it costs a tenth of the whole document. A top-level key sits at two spaces of
+    indentation, where no nested key or string content can (JSON escapes newlines in strings).
+    Anything else is parsed whole.
+    """
+    try:
+        with open(sidecar_path, encoding="utf-8") as handle:
+            text = handle.read()
+    except (OSError, UnicodeDecodeError):
+        return None
+    cut = text.find(_FIELDS_KEY)
+    try:
+        if cut > 0:
+            try:
+                document = json.loads(text[:cut] + "\n}")
+            except ValueError:
+                document = json.loads(text)
+        else:
+            document = json.loads(text)
+    except ValueError:
         return None
     return document if isinstance(document, dict) else None
 
@@ -92,11 +123,14 @@ class SegmentInfo:
         return self.csv_bytes + self.sidecar_bytes
 
     def to_dict(self) -> dict[str, Any]:
-        out = asdict(self)
+        out = {name: getattr(self, name) for name in _INFO_FIELDS}  # flat values: asdict's deep copy is 5x slower
         out["size_bytes"] = self.size_bytes
         out["first_utc"] = format_utc(self.first_time_s) if self.first_time_s is not None else None
         out["last_utc"] = format_utc(self.last_time_s) if self.last_time_s is not None else None
         return out
+
+
+_INFO_FIELDS = tuple(item.name for item in fields(SegmentInfo))
 
 
 def _row_time_s(cells: list[str], header: list[str], anchor: dict[str, Any] | None) -> float | None:
@@ -164,19 +198,21 @@ def _float_or_none(value: Any) -> float | None:
     return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
 
 
-def describe(csv_path: Path, csv_bytes: int | None = None) -> SegmentInfo:
-    """One segment from its sidecar; the first/last rows are read only when the sidecar lacks them."""
+def describe(csv_path: Path, csv_bytes: int | None = None, sidecar_bytes: int | None = None) -> SegmentInfo:
+    """One segment from its sidecar; the first/last rows are read only when the sidecar lacks them.
+    Sizes not given are taken with stat (0 for a missing file)."""
     sidecar_path = csv_path.with_suffix(".json")
     if csv_bytes is None:
         try:
             csv_bytes = csv_path.stat().st_size
         except OSError:
             csv_bytes = 0
-    try:
-        sidecar_bytes = sidecar_path.stat().st_size
-    except OSError:
-        sidecar_bytes = 0
-    sidecar = read_sidecar(csv_path) if sidecar_bytes else None
+    if sidecar_bytes is None:
+        try:
+            sidecar_bytes = sidecar_path.stat().st_size
+        except OSError:
+            sidecar_bytes = 0
+    sidecar = read_sidecar_summary(sidecar_path) if sidecar_bytes else None
     doc = sidecar or {}
     ring_value = doc.get("ring")
     ring: dict[str, Any] = ring_value if isinstance(ring_value, dict) else {}
@@ -217,25 +253,31 @@ def describe(csv_path: Path, csv_bytes: int | None = None) -> SegmentInfo:
     )
 
 
-def csv_files(directory: str | Path, prefix: str = SEGMENT_PREFIX) -> list[tuple[Path, int]]:
-    """(path, size) of the `prefix`*.csv files of a directory, oldest first (names sort by time)."""
-    found = []
+def _sizes(directory: Path, prefix: str) -> dict[str, int]:
+    """File name -> size of the `prefix`* files of a directory (one listing, no extra stat call)."""
+    sizes = {}
     with os.scandir(directory) as entries:
         for entry in entries:
-            if entry.name.startswith(prefix) and entry.name.endswith(".csv"):
+            if entry.name.startswith(prefix):
                 try:
-                    found.append((Path(entry.path), entry.stat().st_size))
+                    sizes[entry.name] = entry.stat().st_size
                 except OSError:
                     continue  # vanished since the listing (pruned, removed)
-    return sorted(found)
+    return sizes
 
 
 def catalog(directory: str | Path, prefix: str = SEGMENT_PREFIX) -> list[SegmentInfo]:
-    """Every `prefix`*.csv of a directory (or the one file given), oldest first, from its sidecar."""
+    """Every `prefix`*.csv of a directory (or the one file given), oldest first (names sort by
+    time), from its sidecar."""
     path = Path(directory)
     if path.is_file():
         return [describe(path)]
-    return [describe(file, size) for file, size in csv_files(path, prefix)]
+    sizes = _sizes(path, prefix)
+    return [
+        describe(path / name, size, sizes.get(name[:-4] + ".json", 0))
+        for name, size in sorted(sizes.items())
+        if name.endswith(".csv")
+    ]
 
 
 def ring_drops(ring_totals: Iterable[tuple[str | None, int | None]]) -> int:

@@ -23,7 +23,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from gateway.trace.catalog import FLIGHT_PREFIX, SEGMENT_PREFIX, read_sidecar, sidecar_end_s
+from gateway.trace.catalog import FLIGHT_PREFIX, SEGMENT_PREFIX, read_sidecar_summary, sidecar_end_s
 
 BYTES_PER_GB = 1_000_000_000
 SECONDS_PER_DAY = 86_400.0
@@ -65,7 +65,7 @@ class PruneResult:
 @dataclass
 class _Unit:
     stem: str
-    files: list[tuple[Path, int]]  # (path, bytes): the CSV first when there is one
+    files: list[tuple[str, int]]  # (path, bytes): the CSV first when there is one
     end_s: float
 
     @property
@@ -88,17 +88,17 @@ class Retention:
     def enabled(self) -> bool:
         return self._keep_bytes is not None or self._keep_s is not None
 
-    def _sidecar_end_s(self, path: Path, size: int, mtime_ns: int) -> float | None:
-        cached = self._end_cache.get(path.name)
+    def _sidecar_end_s(self, name: str, path: str, size: int, mtime_ns: int) -> float | None:
+        cached = self._end_cache.get(name)
         if cached is not None and cached[0] == size and cached[1] == mtime_ns:
             return cached[2]
-        sidecar = read_sidecar(path)
+        sidecar = read_sidecar_summary(path)
         end = sidecar_end_s(sidecar) if sidecar else None
-        self._end_cache[path.name] = (size, mtime_ns, end)
+        self._end_cache[name] = (size, mtime_ns, end)
         return end
 
     def _units(self, result: PruneResult) -> list[_Unit]:
-        grouped: dict[str, dict[str, tuple[Path, int, int]]] = {}
+        grouped: dict[str, dict[str, tuple[str, int, int]]] = {}
         try:
             with os.scandir(self.directory) as entries:
                 for entry in entries:
@@ -112,7 +112,7 @@ class Retention:
                         stat = entry.stat()
                     except OSError:
                         continue  # gone since the listing: nothing left to count
-                    grouped.setdefault(stem, {})[suffix] = (Path(entry.path), stat.st_size, stat.st_mtime_ns)
+                    grouped.setdefault(stem, {})[suffix] = (entry.path, stat.st_size, stat.st_mtime_ns)
         except FileNotFoundError:
             return []  # no directory yet: the writer creates it with its first segment
         except OSError as exc:
@@ -124,7 +124,7 @@ class Retention:
             end: float | None = None
             if "json" in files:
                 path, size, mtime_ns = files["json"]
-                end = self._sidecar_end_s(path, size, mtime_ns)
+                end = self._sidecar_end_s(stem + ".json", path, size, mtime_ns)
             if end is None:
                 end = (files.get("csv") or files["json"])[2] / 1e9
             ordered = [files[s][:2] for s in ("csv", "json") if s in files]
@@ -153,7 +153,7 @@ class Retention:
             removed_all = True
             for path, size in unit.files:  # the CSV (the bulk) first, then its sidecar
                 try:
-                    path.unlink()
+                    os.unlink(path)  # os, not pathlib: a pass over thousands of files builds no Path objects
                 except OSError as exc:
                     result.errors += 1
                     result.last_error = f"deleting {path}: {exc.strerror or exc}"
@@ -163,7 +163,7 @@ class Retention:
                 else:
                     result.bytes_pruned += size
                 total -= size
-                self._end_cache.pop(path.name, None)
+                self._end_cache.pop(os.path.basename(path), None)
             if removed_all:
                 result.segments_pruned += 1
                 result.flight_dumps_pruned += unit.stem.startswith(FLIGHT_PREFIX)
