@@ -136,9 +136,9 @@ def main() -> int:
             build(fresh, args.segments, data, sidecar)
             retention = Retention(fresh, total_bytes / 2 / 1e9, None)
             started = time.perf_counter()
-            result = retention.prune()
+            pass_result = retention.prune()
             half_samples.append(time.perf_counter() - started)
-            pruned = result.segments_pruned
+            pruned = pass_result.segments_pruned
             shutil.rmtree(fresh)
 
         in_process, summary = _timed(lambda: info.sidecar_info(directory), args.repeat)
