@@ -6,7 +6,8 @@ gateway's cycle record, three grating joints), cloned N times with consecutive n
 and times (each CSV holds --rows rows; a real one holds up to 150 000, which changes the unlink
 time but not what is read). Files are in the page cache (written just before), as at a rotation.
 
-Measured (median and max of --repeat runs):
+Measured (median and max wall time of --repeat runs, and the median CPU time, which a machine
+shared with other jobs inflates less):
 - prune_cold_nothing: Retention.prune() with a fresh instance (every sidecar read), nothing over;
 - prune_warm_nothing: the same instance again (sidecar end times cached): the pass at rotation;
 - prune_cold_half: a fresh instance on a fresh directory, keep_gb = half: N/2 units deleted;
@@ -22,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import statistics
 import subprocess
@@ -95,21 +97,32 @@ def build(directory: Path, segments: int, data: bytes, sidecar: dict) -> int:
     return total
 
 
-def _stats_ms(samples_s: list[float]) -> dict[str, float]:
-    return {
+def _stats_ms(samples_s: list[float], cpu_s: list[float] | None = None) -> dict[str, float]:
+    out = {
         "median_ms": round(statistics.median(samples_s) * 1000, 2),
         "max_ms": round(max(samples_s) * 1000, 2),
         "n": len(samples_s),
     }
+    if cpu_s:
+        out["cpu_median_ms"] = round(statistics.median(cpu_s) * 1000, 2)
+    return out
+
+
+def _cpu_s() -> float:
+    """CPU seconds of this process and its finished children: on a shared machine the wall time
+    includes waiting for a core, the CPU time does not."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def _timed(fn, repeat: int) -> tuple[dict[str, float], object]:
-    samples, value = [], None
+    samples, cpu, value = [], [], None
     for _ in range(repeat):
-        started = time.perf_counter()
+        cpu_started, started = _cpu_s(), time.perf_counter()
         value = fn()
         samples.append(time.perf_counter() - started)
-    return _stats_ms(samples), value
+        cpu.append(_cpu_s() - cpu_started)
+    return _stats_ms(samples, cpu), value
 
 
 def main() -> int:
@@ -130,14 +143,15 @@ def main() -> int:
         warm_retention.prune()
         warm, _ = _timed(warm_retention.prune, args.repeat)
 
-        half_samples, pruned = [], 0
+        half_samples, half_cpu, pruned = [], [], 0
         for k in range(args.repeat):
             fresh = root / f"half-{k}"
             build(fresh, args.segments, data, sidecar)
             retention = Retention(fresh, total_bytes / 2 / 1e9, None)
-            started = time.perf_counter()
+            cpu_started, started = _cpu_s(), time.perf_counter()
             pass_result = retention.prune()
             half_samples.append(time.perf_counter() - started)
+            half_cpu.append(_cpu_s() - cpu_started)
             pruned = pass_result.segments_pruned
             shutil.rmtree(fresh)
 
@@ -161,7 +175,7 @@ def main() -> int:
             "directory_bytes": total_bytes,
             "prune_cold_nothing": cold,
             "prune_warm_nothing": warm,
-            "prune_cold_half": {**_stats_ms(half_samples), "segments_pruned": pruned},
+            "prune_cold_half": {**_stats_ms(half_samples, half_cpu), "segments_pruned": pruned},
             "info_in_process": {**in_process, "segments_listed": len(summary["segments"])},  # type: ignore[index]
             "info_cli_text": cli_text,
             "info_cli_json": cli_json,

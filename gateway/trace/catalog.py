@@ -56,7 +56,7 @@ def read_sidecar(csv_path: str | Path) -> dict[str, Any] | None:
     return document if isinstance(document, dict) else None
 
 
-_FIELDS_KEY = ',\n  "fields": '  # the per-field list, the bulk of a sidecar: last but flight's trigger
+_FIELDS_KEY = b',\n  "fields": '  # the per-field list, the bulk of a sidecar: last but flight's trigger
 
 
 def read_sidecar_summary(sidecar_path: str | Path) -> dict[str, Any] | None:
@@ -69,20 +69,20 @@ def read_sidecar_summary(sidecar_path: str | Path) -> dict[str, Any] | None:
     Anything else is parsed whole.
     """
     try:
-        with open(sidecar_path, encoding="utf-8") as handle:
+        with open(sidecar_path, "rb") as handle:  # bytes: json reads UTF-8 itself, no text layer
             text = handle.read()
-    except (OSError, UnicodeDecodeError):
+    except OSError:
         return None
     cut = text.find(_FIELDS_KEY)
     try:
         if cut > 0:
             try:
-                document = json.loads(text[:cut] + "\n}")
+                document = json.loads(text[:cut] + b"\n}")
             except ValueError:
                 document = json.loads(text)
         else:
             document = json.loads(text)
-    except ValueError:
+    except ValueError:  # UnicodeDecodeError included
         return None
     return document if isinstance(document, dict) else None
 

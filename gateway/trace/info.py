@@ -102,7 +102,7 @@ def _table(items: list[dict[str, Any]]) -> list[str]:
     for s in items:
         state = _state_text(s)
         lines.append(
-            f"  {s['file']:<{width}}  {format_utc(s['first_time_s']):<23}  {format_utc(s['last_time_s']):<23}  "
+            f"  {s['file']:<{width}}  {s['first_utc'] or '-':<23}  {s['last_utc'] or '-':<23}  "
             f"{_rows_text(s):>9}  {format_bytes(s['size_bytes']):>10}  {_seq_text(s)}"
             + (f"  ({state})" if state else "")
         )
