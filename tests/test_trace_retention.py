@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from drivers.options import ConfigError
 from gateway.config import parse_config
 from gateway.trace.retention import Retention
 from gateway.trace.ring import TraceRing
-from gateway.trace.writer import TraceWriter
+from gateway.trace.writer import TraceWriter, run_writer
 from trace_helpers import SCHEMA, FakeClock, config, make_record
 
 
@@ -198,3 +199,25 @@ def test_cell_file_keys_are_optional_and_validated():
         with pytest.raises(ConfigError, match=None) as caught:
             parse_config(_document(**values))
         assert caught.value.key == key and text in str(caught.value), str(caught.value)
+
+
+def test_the_writer_process_main_prunes_at_start_and_logs_to_stdout(ring, tmp_path, capsys):
+    clock = FakeClock()
+    setup = TraceWriter(ring, config(tmp_path), clock_ns=clock)
+    old = write_segments(ring, setup, clock, 3)
+    setup.close()
+    stop = threading.Event()
+    results: list[dict] = []
+    thread = threading.Thread(
+        target=lambda: results.append(run_writer(ring.name, None, config(tmp_path, keep_gb=1e-9), {}, stop))
+    )
+    thread.start()  # not the main thread: run_writer skips its signal set-up, the rest is the process's main
+    try:
+        deadline = time.monotonic() + 10.0
+        while ring.consumer_stats()["segments_pruned"] < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        stop.set()
+        thread.join(10.0)
+    assert results and results[0]["segments_pruned"] == 3 and not any(p.exists() for p in old)
+    assert "hilgw: trace retention at start (keep_gb 1e-09): pruned 3 segment(s)" in capsys.readouterr().out
