@@ -23,18 +23,12 @@ from typing import Callable
 
 import numpy as np
 
-from rsi.codec import (
-    DEFAULT_MAX_ELEMENTS,
-    RobBuilder,
-    RobLayout,
-    RobParser,
-    RsiDataType,
-    SenBuilder,
-    SenLayout,
-    TextElementSpec,
-    UserElementSpec,
-    parse_rob,
-)
+from rsi.elements import RsiDataType, TextElementSpec
+from rsi.rob_layout import RobLayout, UserElementSpec
+from rsi.rob_parser import RobParser, parse_rob
+from rsi.robot_side import RobBuilder
+from rsi.sen_reply import SenBuilder, SenLayout
+from rsi.xml_scan import DEFAULT_MAX_ELEMENTS
 
 RESULTS = Path(__file__).resolve().parent / "results" / "rsi.json"
 

@@ -46,7 +46,8 @@ from bench.cell_run import OFFSETS_DEG, CellRun, LoopingProgram, POINTS_DEG
 from bench.common import write_result
 from control.kinematics import KR210_HOME_DEG
 from drivers.sample import SampleFlags
-from rsi.codec import RobBuilder, RobLayout
+from rsi.rob_layout import RobLayout
+from rsi.robot_side import RobBuilder
 from gateway.loop.states import GatewayState, HoldReason
 from gateway.ipc.status_block import Command
 from gateway.trace.read import read_trace, trace_info

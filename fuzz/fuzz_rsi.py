@@ -21,7 +21,10 @@ import atheris
 
 with atheris.instrument_imports():
     from fuzz.rsi_cases import checked_parse, nominal, render, same_outcome, structured_rob
-    from rsi.codec import RobotFrame, RobParser, RsiRejected, parse_rob, parse_sen
+    from rsi.errors import RsiRejected
+    from rsi.rob_parser import RobParser, parse_rob
+    from rsi.robot_frame import RobotFrame
+    from rsi.robot_side import parse_sen
 
 # Warm parsers that keep learning from raw inputs (bounded to 4 layouts each).
 _LEARNED = RobParser()

@@ -14,16 +14,10 @@ from pathlib import Path
 from control.kinematics import KR210_HOME_DEG
 from drivers import biss
 from drivers.e201_protocol import FormattedReading, format_formatted_reply, format_position_reply
-from rsi.codec import (
-    AXIS_ATTRIBUTES,
-    RobBuilder,
-    RobLayout,
-    RsiDataType,
-    SenBuilder,
-    SenLayout,
-    TextElementSpec,
-    UserElementSpec,
-)
+from rsi.elements import AXIS_ATTRIBUTES, RsiDataType, TextElementSpec
+from rsi.rob_layout import RobLayout, UserElementSpec
+from rsi.robot_side import RobBuilder
+from rsi.sen_reply import SenBuilder, SenLayout
 
 CORPUS = Path(__file__).resolve().parent / "corpus"
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 from math import isfinite, isnan
 from typing import Callable, Sequence
 
-from rsi.codec import (
+from rsi.elements import (
     AXIS_ATTRIBUTES,
     AXIS_VALUE_LIMIT_DEG_OR_MM,
     CARTESIAN_ATTRIBUTES,
@@ -25,10 +25,9 @@ from rsi.codec import (
     EXTERNAL_ATTRIBUTES,
     RSI_LONG_MAX,
     UINT64_MAX,
-    EmptyRobFrame,
-    RobotFrame,
-    RsiRejected,
 )
+from rsi.errors import RsiRejected
+from rsi.robot_frame import EmptyRobFrame, RobotFrame
 
 #: pick(n) returns an integer in 0..n-1.
 Pick = Callable[[int], int]

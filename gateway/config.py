@@ -15,7 +15,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 from drivers.options import ConfigError, Option, in_range, parse_options
 from drivers.registry import validate_encoder
-from rsi.codec import JOINT_CORRECTION_ELEMENTS, RSI_LONG_MAX
+from rsi.elements import JOINT_CORRECTION_ELEMENTS, RSI_LONG_MAX
 
 SECTIONS = ("rsi", "limits", "encoders", "control", "trace", "rt", "status", "metrics")
 

@@ -14,19 +14,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping, NoReturn
 
-from rsi.codec import (
+from rsi.elements import (
     AXIS_ATTRIBUTES,
     CORRECTION_ATTRIBUTES,
     DEFAULT_APPLIED_CORRECTION_ELEMENT,
     JOINT_CORRECTION_ELEMENTS,
     CorrectionMode,
-    RobLayout,
     RsiDataType,
-    SenLayout,
     TextElementSpec,
-    UserElementSpec,
     correction_joints,
 )
+from rsi.rob_layout import RobLayout, UserElementSpec
+from rsi.sen_reply import SenLayout
 
 __all__ = [
     "BUILTIN_SEND_ELEMENTS",

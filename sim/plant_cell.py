@@ -23,7 +23,7 @@ from typing import Any, Callable, Sequence
 from control.kinematics import KR210_HOME_DEG
 from rsi.ethernet_config import EthernetConfig, load_ethernet_config
 from gateway.loop.cycle import CycleLoop, LoopSettings, SampleSource
-from rsi.codec import CorrectionMode
+from rsi.elements import CorrectionMode
 from gateway.loop.safety import SafetyLimits, SafetyStage
 from sim_devices.robot_rsi import EmulatedRobotController, RobotRsiSettings
 from sim_devices.virtual_krc import CYCLE_NS, VirtualKrc

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from rsi.ethernet_config import EthernetConfigError, load_ethernet_config
-from rsi.codec import CorrectionMode
+from rsi.elements import CorrectionMode
 from gateway.trace.read import TraceReadError, read_sidecar, read_trace, segment_files
 from gateway.trace.schema import TraceFlags
 from sim_devices.recorded_program import RecordedProgram, program_setpoints_deg

@@ -22,7 +22,7 @@ import numpy as np
 
 from control.kinematics import KR210_HOME_DEG
 from rsi.ethernet_config import load_ethernet_config
-from rsi.codec import CorrectionMode
+from rsi.elements import CorrectionMode
 from sim_devices.biss_can import BissCanEmulator
 from sim_devices.canhub import CanHub
 from sim_devices.cia406 import Cia406Emulator

@@ -40,15 +40,9 @@ import numpy as np
 
 from control.kinematics import KR210_HOME_DEG, Placement, RobotDescription, kr210_r2700_extra_description
 from rsi.ethernet_config import EthernetConfig, EthernetConfigError, load_ethernet_config
-from rsi.codec import (
-    AXIS_ATTRIBUTES,
-    CorrectionMode,
-    RejectReason,
-    RobBuilder,
-    RsiDataType,
-    RsiRejected,
-    parse_sen,
-)
+from rsi.elements import AXIS_ATTRIBUTES, CorrectionMode, RsiDataType
+from rsi.errors import RejectReason, RsiRejected
+from rsi.robot_side import RobBuilder, parse_sen
 
 __all__ = [
     "AxisPlant",

@@ -21,7 +21,8 @@ from typing import Callable
 
 from control.kinematics import KR210_HOME_DEG
 from rsi.ethernet_config import EthernetConfig
-from rsi.codec import RobBuilder, RsiRejected, parse_sen
+from rsi.errors import RsiRejected
+from rsi.robot_side import RobBuilder, parse_sen
 
 #: The gateway side: (datagram, arrival time ns) -> reply bytes or None (e.g. CycleLoop.handle
 #: plus its after_reply, see sim/plant_cell.py).

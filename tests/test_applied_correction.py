@@ -12,7 +12,9 @@ import pytest
 from control.kinematics import KR210_HOME_DEG
 from fuzz.rsi_cases import checked_parse, same_outcome
 from rsi.ethernet_config import EthernetConfigError, load_ethernet_config, parse_ethernet_config
-from rsi.codec import RejectReason, RobBuilder, RobParser, RsiRejected
+from rsi.errors import RejectReason, RsiRejected
+from rsi.rob_parser import RobParser
+from rsi.robot_side import RobBuilder
 
 REPO = Path(__file__).resolve().parents[1]
 CORRACT_CONFIG = REPO / "deploy" / "krl" / "RSI_EthernetConfig_corract.xml"
@@ -161,7 +163,7 @@ def test_applied_channels_must_be_axis_doubles() -> None:
 def test_the_corract_variant_only_adds_the_echo_to_the_default_file(tmp_path: Path) -> None:
     from gateway.config import parse_config
     from gateway.loop.settings import loop_settings
-    from rsi.codec import CorrectionMode
+    from rsi.elements import CorrectionMode
 
     default = load_ethernet_config(REPO / "deploy" / "krl" / "RSI_EthernetConfig.xml")
     variant = load_ethernet_config(CORRACT_CONFIG)

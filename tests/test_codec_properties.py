@@ -36,16 +36,10 @@ from drivers.slcan import CanFrame, LineSplitter, SlcanError, decode_frame, enco
 from gateway.config import SECTIONS, CellConfig, load_config, parse_config
 from rsi.ethernet_config import EthernetConfig, EthernetConfigError, EthernetConfigMismatch, parse_ethernet_config
 from fuzz.rsi_cases import checked_parse, nominal, render, same_outcome, structured_rob
-from rsi.codec import (
-    AXIS_VALUE_LIMIT_DEG_OR_MM,
-    CorrectionMode,
-    EmptyRobFrame,
-    RejectReason,
-    RobotFrame,
-    RobParser,
-    RsiRejected,
-    parse_rob,
-)
+from rsi.elements import AXIS_VALUE_LIMIT_DEG_OR_MM, CorrectionMode
+from rsi.errors import RejectReason, RsiRejected
+from rsi.rob_parser import RobParser, parse_rob
+from rsi.robot_frame import EmptyRobFrame, RobotFrame
 from tests.cia406_network import on_a_network
 
 FAST = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])

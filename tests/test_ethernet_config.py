@@ -13,7 +13,9 @@ from rsi.ethernet_config import (
     load_ethernet_config,
     parse_ethernet_config,
 )
-from rsi.codec import RsiDataType, SenBuilder, TextElementSpec, parse_sen
+from rsi.elements import RsiDataType, TextElementSpec
+from rsi.robot_side import parse_sen
+from rsi.sen_reply import SenBuilder
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY_CONFIG = REPO / "deploy" / "krl" / "RSI_EthernetConfig.xml"

@@ -60,7 +60,7 @@ def test_the_harness_holds_on_its_corpus_and_random_inputs(harness) -> None:
 
 def test_the_harness_fails_on_an_out_of_bounds_frame(harness, monkeypatch: pytest.MonkeyPatch) -> None:
     """The invariant can fail: a parser that let a Delay past 2**31-1 through is reported."""
-    from rsi import codec as rsi
+    from rsi import robot_frame as rsi
 
     monkeypatch.setattr(rsi, "RSI_LONG_MAX", 2**63)  # both parser paths now accept a larger Delay
     datagram = b'<Rob Type="KUKA"><Delay D="2147483648"/><IPOC>1</IPOC></Rob>'

@@ -12,7 +12,9 @@ import time
 import pytest
 
 from control.kinematics import KR210_HOME_DEG
-from rsi.codec import RobBuilder, RobLayout, RsiDataType, parse_sen
+from rsi.elements import RsiDataType
+from rsi.rob_layout import RobLayout
+from rsi.robot_side import RobBuilder, parse_sen
 from gateway.loop.states import GatewayState
 from gateway.ipc.status_block import Command
 from gateway.ops.supervisor import Gateway

@@ -7,7 +7,10 @@ import pytest
 from control.kinematics import KR210_HOME_DEG
 from drivers.sample import EncoderSample, SampleFlags
 from gateway.loop.cycle import CycleLoop, LoopSettings
-from rsi.codec import CorrectionMode, RobBuilder, RobLayout, RsiDataType, SenLayout, parse_sen
+from rsi.elements import CorrectionMode, RsiDataType
+from rsi.rob_layout import RobLayout
+from rsi.robot_side import RobBuilder, parse_sen
+from rsi.sen_reply import SenLayout
 from gateway.loop.safety import SafetyLimits, SafetyStage
 from gateway.loop.states import GatewayState, HoldReason
 

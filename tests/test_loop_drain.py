@@ -8,7 +8,10 @@ import threading
 from control.kinematics import KR210_HOME_DEG
 from drivers.sample import EncoderSample, SampleFlags
 from gateway.loop.cycle import CycleLoop, LoopSettings
-from rsi.codec import CorrectionMode, RobBuilder, RobLayout, SenLayout, parse_sen
+from rsi.elements import CorrectionMode
+from rsi.rob_layout import RobLayout
+from rsi.robot_side import RobBuilder, parse_sen
+from rsi.sen_reply import SenLayout
 from gateway.loop.safety import SafetyLimits, SafetyStage
 
 HOME = list(KR210_HOME_DEG)

@@ -8,7 +8,10 @@ import pytest
 from control.kinematics import KR210_HOME_DEG
 from drivers.sample import SampleFlags
 from gateway.loop.cycle import CycleLoop, LoopSettings
-from rsi.codec import CorrectionMode, RobBuilder, RobLayout, SenLayout
+from rsi.elements import CorrectionMode
+from rsi.rob_layout import RobLayout
+from rsi.robot_side import RobBuilder
+from rsi.sen_reply import SenLayout
 from gateway.loop.safety import SafetyLimits, SafetyStage
 from gateway.loop.states import GatewayState, HoldReason
 

@@ -11,7 +11,7 @@ from drivers.options import ConfigError
 from gateway.config import parse_config
 from control.kinematics import kr210_r2700_extra_description
 from gateway.loop.settings import loop_settings, safety_limits
-from rsi.codec import SenBuilder
+from rsi.sen_reply import SenBuilder
 
 SEND_DEFAULT = ("DEF_RIst", "DEF_AIPos", "DEF_ASPos", "DEF_Delay")
 

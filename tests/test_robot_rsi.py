@@ -29,7 +29,11 @@ from rsi.ethernet_config import (
     load_ethernet_config,
     parse_ethernet_config,
 )
-from rsi.codec import CorrectionMode, RejectReason, RobotFrame, SenBuilder, parse_rob
+from rsi.elements import CorrectionMode
+from rsi.errors import RejectReason
+from rsi.rob_parser import parse_rob
+from rsi.robot_frame import RobotFrame
+from rsi.sen_reply import SenBuilder
 from sim_devices.robot_rsi import (
     EmulatedRobotController,
     LagDeadTimeServo,

@@ -5,14 +5,9 @@ from __future__ import annotations
 
 import pytest
 
-from rsi.codec import (
-    AXIS_VALUE_LIMIT_DEG_OR_MM,
-    RSI_LONG_MAX,
-    UINT64_MAX,
-    RejectReason,
-    RobParser,
-    RsiRejected,
-)
+from rsi.elements import AXIS_VALUE_LIMIT_DEG_OR_MM, RSI_LONG_MAX, UINT64_MAX
+from rsi.errors import RejectReason, RsiRejected
+from rsi.rob_parser import RobParser
 from gateway.ipc.status_block import COUNTER_NAMES, N_BUCKETS, StatusBlock
 
 BASE = (

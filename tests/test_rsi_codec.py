@@ -9,27 +9,23 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from control.kinematics import KR210_HOME_DEG
-from rsi.codec import (
+from control.joints import joint_index
+from rsi.elements import (
+    AXIS_ATTRIBUTES,
     AXIS_VALUE_LIMIT_DEG_OR_MM,
     UINT64_MAX,
-    EmptyRobFrame,
-    RejectReason,
-    RobBuilder,
-    RobLayout,
-    RobotFrame,
-    RobParser,
     RsiDataType,
-    RsiRejected,
-    SenBuilder,
-    SenLayout,
     TextElementSpec,
-    UserElementSpec,
-    build_rob,
-    build_sen,
-    parse_rob,
-    parse_sen,
-    parse_strict_float,
+    axis_index,
+    axis_joint,
 )
+from rsi.errors import RejectReason, RsiRejected
+from rsi.rob_layout import RobLayout, UserElementSpec
+from rsi.rob_parser import RobParser, parse_rob
+from rsi.robot_frame import EmptyRobFrame, RobotFrame
+from rsi.robot_side import RobBuilder, build_rob, parse_sen
+from rsi.sen_reply import SenBuilder, SenLayout, build_sen
+from rsi.xml_scan import parse_strict_float
 
 EXAMPLE_ROB = (
     b'<Rob Type="KUKA"><RIst X="1765.0" Y="0.0" Z="1784.0" A="0.0" B="90.0" C="0.0"/>'
@@ -373,6 +369,19 @@ def test_build_axes_fills_each_attribute_from_its_own_joint() -> None:
         subset.build_axes((0.0, 0.0, 0.0), "9")
     # build() stays positional, in attribute order.
     assert shuffled.build((3, 2, 1, 6, 5, 4), "7") == shuffled.build_axes((1, 2, 3, 4, 5, 6), "7")
+
+
+def test_axis_numbering_counts_joints_from_one() -> None:
+    """rsi's own joint numbering (it imports nothing of control/) agrees with control.joints."""
+    assert [axis_joint(axis) for axis in AXIS_ATTRIBUTES] == [1, 2, 3, 4, 5, 6]
+    assert [AXIS_ATTRIBUTES[axis_index(joint)] for joint in (1, 2, 3, 4, 5, 6)] == list(AXIS_ATTRIBUTES)
+    assert [axis_index(joint) for joint in (1, 2, 3, 4, 5, 6)] == [joint_index(joint) for joint in (1, 2, 3, 4, 5, 6)]
+    for bad_joint in (0, 7, -1, True, 1.0, "1"):
+        with pytest.raises(ValueError, match="is not a joint number 1..6"):
+            axis_index(bad_joint)  # type: ignore[arg-type]
+    for bad_axis in ("A0", "A7", "a1", "X", "E1"):
+        with pytest.raises(ValueError, match="is not one of A1 A2 A3 A4 A5 A6"):
+            axis_joint(bad_axis)
 
 
 def test_sen_numbers_ignore_the_locale() -> None:

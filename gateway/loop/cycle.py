@@ -19,7 +19,11 @@ from dataclasses import dataclass, field
 from typing import Callable, Protocol, Sequence
 
 from drivers.sample import UNUSABLE, SampleFlags
-from rsi.codec import CorrectionMode, EmptyRobFrame, RobParser, RsiRejected, SenBuilder, SenLayout
+from rsi.elements import CorrectionMode
+from rsi.errors import RsiRejected
+from rsi.rob_parser import RobParser
+from rsi.robot_frame import EmptyRobFrame
+from rsi.sen_reply import SenBuilder, SenLayout
 from gateway.loop.safety import Clamp, SafetyStage
 from gateway.loop.session_judge import SessionJudge, Verdict
 from gateway.loop.states import GatewayState, HoldReason, StateMachine

@@ -11,7 +11,8 @@ from drivers.options import ConfigError
 from gateway.config import CellConfig
 from rsi.ethernet_config import EthernetConfig, EthernetConfigError, EthernetConfigMismatch, load_ethernet_config
 from gateway.loop.cycle import LoopSettings
-from rsi.codec import DEFAULT_APPLIED_CORRECTION_ELEMENT, CorrectionMode, SenLayout
+from rsi.elements import DEFAULT_APPLIED_CORRECTION_ELEMENT, CorrectionMode
+from rsi.sen_reply import SenLayout
 from gateway.loop.safety import SafetyLimits
 from gateway.loop.control_setup import robot_description
 from control.kinematics import joint_limits_deg

@@ -593,7 +593,7 @@ def check_devices(
 def check_ethernet_config(config: CellConfig) -> CheckResult:
     """Port, SENTYPE, correction element, HOLDON vs mode, IP: the robot's file vs the cell file."""
     from rsi.ethernet_config import EthernetConfigError, EthernetConfigMismatch, load_ethernet_config
-    from rsi.codec import CorrectionMode
+    from rsi.elements import CorrectionMode
     from gateway.loop.settings import CORRECTING_CONTROL_MODES
 
     name = "RSI Ethernet config"
