@@ -16,6 +16,7 @@ import re
 from math import nan as _NAN
 from typing import Callable, Mapping, Sequence
 
+from rsi import xml_scan
 from rsi.elements import (
     AXIS_ATTRIBUTES,
     AXIS_VALUE_LIMIT_DEG_OR_MM,
@@ -27,20 +28,25 @@ from rsi.elements import (
 )
 from rsi.robot_frame import NO_USER, EmptyRobFrame, RobotFrame, scan_rob
 from rsi.xml_scan import (
-    ATTRIBUTE,
-    CHILD,
     DEFAULT_MAX_DATAGRAM_BYTES,
     DEFAULT_MAX_ELEMENTS,
     DQ_CHARS,
-    NAME_RE,
-    ROOT_OPEN,
     TEXT_CHARS,
-    UNSIGNED_RE,
     checked_text,
     tuple_getter,
 )
 
 __all__ = ["RobParser", "parse_rob"]
+
+# The patterns whose methods this module calls are bound by assignment, not `from ... import`:
+# CPython 3.11 compiles `imported_name.method(...)` without its method-call fast path (it takes
+# such a name for a module), which would cost every match a bound-method object.
+_ATTR = xml_scan.ATTRIBUTE
+_CHILD = xml_scan.CHILD
+_NAME_RE = xml_scan.NAME_RE
+_ROOT_OPEN = xml_scan.ROOT_OPEN
+_UNSIGNED_RE = xml_scan.UNSIGNED_RE
+
 
 # A subset of the scanner's strict number pattern (rsi.xml_scan) that cannot overflow to inf
 # (at most 200 integer digits, 2 exponent digits: below 1e300), possessive so matching never
@@ -95,17 +101,17 @@ class _LearnedLayout:
     )
 
     def __init__(self, text: str, frame: RobotFrame, applied_element: str | None = None) -> None:
-        root_match = ROOT_OPEN.match(text)
+        root_match = _ROOT_OPEN.match(text)
         if root_match is None or "'" in text:
             raise _NotLearnable("single quotes or no root")
         attributes: list[tuple[str, str, str]] = []  # document order: (kind, element, attribute)
         bodies: dict[int, tuple[str, str]] = {}  # text offset -> ("ipoc"|"user_text", element)
-        for _ in ATTRIBUTE.finditer(text, root_match.start(2), root_match.end(2)):
+        for _ in _ATTR.finditer(text, root_match.start(2), root_match.end(2)):
             attributes.append(("literal", "", ""))
         user_order: list[str] = []
         pos = root_match.end()
         while True:
-            child = CHILD.match(text, pos)
+            child = _CHILD.match(text, pos)
             if child is None:
                 break
             name = child.group(1)
@@ -113,7 +119,7 @@ class _LearnedLayout:
             builtin = name in ROB_NUMERIC_ELEMENTS or name in ("Delay", "IPOC") or (name == applied_element)
             if not builtin:
                 user_order.append(name)
-            for attr in ATTRIBUTE.finditer(text, child.start(2), child.end(2)):
+            for attr in _ATTR.finditer(text, child.start(2), child.end(2)):
                 kind = (
                     "number"
                     if name in ROB_NUMERIC_ELEMENTS
@@ -255,7 +261,7 @@ class _LearnedLayout:
                     if user_texts is None:
                         user_texts = {}
                     user_texts[element] = texts[text_index]
-        if UNSIGNED_RE.fullmatch(ipoc_text) is None:
+        if _UNSIGNED_RE.fullmatch(ipoc_text) is None:
             return None
         number_texts = self.numbers(quoted)
         if number_texts and _FINITE_LIST.fullmatch('"'.join(number_texts)) is None:
@@ -263,7 +269,7 @@ class _LearnedLayout:
         delay = None
         if self.delay_index is not None:
             delay_text = quoted[self.delay_index]
-            if UNSIGNED_RE.fullmatch(delay_text) is None:
+            if _UNSIGNED_RE.fullmatch(delay_text) is None:
                 return None
             delay = int(delay_text)
             if delay > RSI_LONG_MAX:
@@ -342,7 +348,7 @@ class RobParser:
         applied_correction_element: str | None = None,
     ) -> None:
         if applied_correction_element is not None and (
-            NAME_RE.fullmatch(applied_correction_element) is None
+            _NAME_RE.fullmatch(applied_correction_element) is None
             or applied_correction_element in (*ROB_NUMERIC_ELEMENTS, "Delay", "IPOC")
         ):
             raise ValueError(

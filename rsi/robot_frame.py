@@ -14,6 +14,7 @@ from math import nan as _NAN
 from types import MappingProxyType
 from typing import Literal, Mapping, NamedTuple, Sequence, overload
 
+from rsi import xml_scan
 from rsi.elements import (
     AXIS_ATTRIBUTES,
     AXIS_VALUE_LIMIT_DEG_OR_MM,
@@ -25,12 +26,7 @@ from rsi.elements import (
 )
 from rsi.errors import RejectReason, RsiRejected
 from rsi.xml_scan import (
-    CHILD,
     DEFAULT_MAX_ELEMENTS,
-    ROOT_CLOSE,
-    ROOT_OPEN,
-    TRAILING_WS,
-    UNSIGNED_RE,
     attribute_pairs,
     check_number,
     diagnose,
@@ -42,6 +38,15 @@ from rsi.xml_scan import (
 )
 
 __all__ = ["EmptyRobFrame", "NO_USER", "RobotFrame", "scan_rob"]
+
+# The patterns whose methods this module calls are bound by assignment, not `from ... import`:
+# CPython 3.11 compiles `imported_name.method(...)` without its method-call fast path (it takes
+# such a name for a module), which would cost every match a bound-method object.
+_CHILD = xml_scan.CHILD
+_ROOT_CLOSE = xml_scan.ROOT_CLOSE
+_ROOT_OPEN = xml_scan.ROOT_OPEN
+_TRAILING_WS = xml_scan.TRAILING_WS
+_UNSIGNED_RE = xml_scan.UNSIGNED_RE
 
 
 class RobotFrame(NamedTuple):
@@ -147,7 +152,7 @@ def scan_rob(
     `text` has passed :func:`rsi.xml_scan.checked_text`. :class:`rsi.rob_parser.RobParser` is
     the parser to hold; it calls this for every layout it has not learned.
     """
-    root_match = ROOT_OPEN.match(text)
+    root_match = _ROOT_OPEN.match(text)
     if root_match is None:
         diagnose(text, 0)
     root, root_attrs, self_closing = root_match.groups()
@@ -161,7 +166,7 @@ def scan_rob(
     ipoc_text: str | None = None
     user: dict[str, UserElement] | None = None
     if not self_closing:
-        match_child = CHILD.match
+        match_child = _CHILD.match
         count = 0
         while True:
             child = match_child(text, pos)
@@ -240,12 +245,12 @@ def scan_rob(
                 elif name in user:
                     raise duplicate_element(name)
                 user[name] = UserElement(attribute_pairs(name, attrs), body)
-        close_match = ROOT_CLOSE.fullmatch(text, pos)
+        close_match = _ROOT_CLOSE.fullmatch(text, pos)
         if close_match is None:
             diagnose(text, pos)
         if close_match.group(1) != root:
             raise RsiRejected(RejectReason.MALFORMED, f"<{root}> closed by </{close_match.group(1)}>")
-    elif TRAILING_WS.fullmatch(text, pos) is None:
+    elif _TRAILING_WS.fullmatch(text, pos) is None:
         diagnose(text, pos)
 
     user_elements: Mapping[str, UserElement] = user if user is not None else NO_USER
@@ -282,7 +287,7 @@ def _delay_count(attr_text: str) -> int:
     if len(attributes) != 1:
         extra = [name for name in attributes if name != "D"]
         raise RsiRejected(RejectReason.UNEXPECTED_ATTRIBUTE, f"<Delay> has unexpected attribute(s) {extra}")
-    if UNSIGNED_RE.fullmatch(value) is None:
+    if _UNSIGNED_RE.fullmatch(value) is None:
         raise RsiRejected(RejectReason.BAD_NUMBER, f"<Delay> D={value!r} is not an unsigned decimal integer")
     count = int(value)
     if count > RSI_LONG_MAX:

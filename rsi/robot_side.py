@@ -13,6 +13,7 @@ from __future__ import annotations
 from math import isfinite
 from typing import Iterable, Mapping, NamedTuple, Sequence
 
+from rsi import xml_scan
 from rsi.elements import (
     AXIS_ATTRIBUTES,
     ROB_NUMERIC_ELEMENTS,
@@ -25,14 +26,9 @@ from rsi.elements import (
 from rsi.errors import RejectReason, RsiRejected
 from rsi.rob_layout import RobLayout
 from rsi.xml_scan import (
-    CHILD,
     DEFAULT_MAX_DATAGRAM_BYTES,
     DEFAULT_MAX_ELEMENTS,
     FORMAT_BY_TYPE,
-    LONG_RE,
-    ROOT_CLOSE,
-    ROOT_OPEN,
-    TRAILING_WS,
     attribute_pairs,
     check_name,
     check_number,
@@ -47,6 +43,15 @@ from rsi.xml_scan import (
 )
 
 __all__ = ["RobBuilder", "SensorReply", "build_rob", "parse_sen"]
+
+# The patterns whose methods this module calls are bound by assignment, not `from ... import`:
+# CPython 3.11 compiles `imported_name.method(...)` without its method-call fast path (it takes
+# such a name for a module), which would cost every match a bound-method object.
+_CHILD = xml_scan.CHILD
+_LONG_RE = xml_scan.LONG_RE
+_ROOT_CLOSE = xml_scan.ROOT_CLOSE
+_ROOT_OPEN = xml_scan.ROOT_OPEN
+_TRAILING_WS = xml_scan.TRAILING_WS
 
 
 # <Sen> parsing
@@ -74,7 +79,7 @@ def _typed_text(tag: str, data_type: RsiDataType, body: str | None) -> bool | in
             return False
         raise RsiRejected(RejectReason.BAD_NUMBER, f"<{tag}> {text!r} is not a BOOL (0 or 1)")
     if data_type is RsiDataType.LONG:
-        if LONG_RE.fullmatch(text) is None:
+        if _LONG_RE.fullmatch(text) is None:
             raise RsiRejected(RejectReason.BAD_NUMBER, f"<{tag}> {text!r} is not a LONG")
         return int(text)
     return check_number(tag, "text", text)
@@ -109,7 +114,7 @@ def parse_sen(
     else:
         text_types = {spec.tag: spec.data_type for spec in text_elements}
     text = checked_text(datagram, max_bytes)
-    root_match = ROOT_OPEN.match(text)
+    root_match = _ROOT_OPEN.match(text)
     if root_match is None:
         diagnose(text, 0)
     root, root_attrs, self_closing = root_match.groups()
@@ -133,7 +138,7 @@ def parse_sen(
     if not self_closing:
         count = 0
         while True:
-            child = CHILD.match(text, pos)
+            child = _CHILD.match(text, pos)
             if child is None:
                 break
             count += 1
@@ -162,12 +167,12 @@ def parse_sen(
                 raise RsiRejected(RejectReason.UNKNOWN_ELEMENT, f"unknown element <{name}> in <Sen>")
             else:
                 user[name] = UserElement(attribute_pairs(name, attrs), body)
-        close_match = ROOT_CLOSE.fullmatch(text, pos)
+        close_match = _ROOT_CLOSE.fullmatch(text, pos)
         if close_match is None:
             diagnose(text, pos)
         if close_match.group(1) != root:
             raise RsiRejected(RejectReason.MALFORMED, f"<{root}> closed by </{close_match.group(1)}>")
-    elif TRAILING_WS.fullmatch(text, pos) is None:
+    elif _TRAILING_WS.fullmatch(text, pos) is None:
         diagnose(text, pos)
     if correction is None:
         raise RsiRejected(RejectReason.MISSING_ELEMENT, f"<Sen> lacks the correction element <{correction_tag}>")
