@@ -38,9 +38,7 @@ from rsi.xml_scan import (
 
 __all__ = ["RobParser", "parse_rob"]
 
-# The patterns whose methods this module calls are bound by assignment, not `from ... import`:
-# CPython 3.11 compiles `imported_name.method(...)` without its method-call fast path (it takes
-# such a name for a module), which would cost every match a bound-method object.
+# Bound by assignment, not imported by name: see "Using the patterns" in rsi.xml_scan.
 _ATTR = xml_scan.ATTRIBUTE
 _CHILD = xml_scan.CHILD
 _NAME_RE = xml_scan.NAME_RE

@@ -39,9 +39,7 @@ from rsi.xml_scan import (
 
 __all__ = ["EmptyRobFrame", "NO_USER", "RobotFrame", "scan_rob"]
 
-# The patterns whose methods this module calls are bound by assignment, not `from ... import`:
-# CPython 3.11 compiles `imported_name.method(...)` without its method-call fast path (it takes
-# such a name for a module), which would cost every match a bound-method object.
+# Bound by assignment, not imported by name: see "Using the patterns" in rsi.xml_scan.
 _CHILD = xml_scan.CHILD
 _ROOT_CLOSE = xml_scan.ROOT_CLOSE
 _ROOT_OPEN = xml_scan.ROOT_OPEN

@@ -44,9 +44,7 @@ from rsi.xml_scan import (
 
 __all__ = ["RobBuilder", "SensorReply", "build_rob", "parse_sen"]
 
-# The patterns whose methods this module calls are bound by assignment, not `from ... import`:
-# CPython 3.11 compiles `imported_name.method(...)` without its method-call fast path (it takes
-# such a name for a module), which would cost every match a bound-method object.
+# Bound by assignment, not imported by name: see "Using the patterns" in rsi.xml_scan.
 _CHILD = xml_scan.CHILD
 _LONG_RE = xml_scan.LONG_RE
 _ROOT_CLOSE = xml_scan.ROOT_CLOSE

@@ -12,6 +12,12 @@ raises :class:`rsi.errors.RsiRejected`.
 
 These are building blocks for rsi/'s own parsers and builders, not an API for the rest of
 the product.
+
+Using the patterns: a module that calls their methods binds them by assignment
+(``_CHILD = xml_scan.CHILD``), not with ``from rsi.xml_scan import CHILD``. CPython 3.11
+compiles ``name.method(...)`` on a from-imported name without its method-call fast path (it
+takes such a name for a module), which would cost every match on the reply path a
+bound-method object.
 """
 
 from __future__ import annotations
