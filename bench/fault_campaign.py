@@ -50,7 +50,8 @@ from bench.common import write_result
 from control.joints import JOINT_NUMBERS, joint_index
 from control.robot_description import KR210_HOME_DEG
 from drivers.sample import SampleFlags
-from rsi.codec import RobBuilder, RobLayout
+from rsi.rob_layout import RobLayout
+from rsi.robot_side import RobBuilder
 from gateway.loop.states import GatewayState, HoldReason
 from gateway.ipc.status_block import Command
 from gateway.trace.read import read_trace, trace_info

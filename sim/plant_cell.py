@@ -24,7 +24,7 @@ from control.joints import JOINT_INDEX, joint_indexes
 from control.robot_description import KR210_HOME_DEG, kr210_joint_limits_deg
 from rsi.ethernet_config import EthernetConfig, load_ethernet_config
 from gateway.loop.cycle import CycleLoop, LoopSettings, SampleSource
-from rsi.codec import CorrectionMode
+from rsi.elements import CorrectionMode
 from gateway.loop.safety import SafetyLimits, SafetyStage
 from sim_devices.robot_rsi import EmulatedRobotController, RobotRsiSettings
 from sim_devices.virtual_krc import CYCLE_NS, VirtualKrc

@@ -23,7 +23,7 @@ import numpy as np
 from control.joints import JOINT_INDEX, joint_index
 from control.robot_description import KR210_HOME_DEG
 from rsi.ethernet_config import load_ethernet_config
-from rsi.codec import CorrectionMode
+from rsi.elements import CorrectionMode
 from sim_devices.biss_can import BissCanEmulator
 from sim_devices.canhub import CanHub
 from sim_devices.cia406 import Cia406Emulator

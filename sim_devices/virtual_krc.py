@@ -22,7 +22,8 @@ from typing import Callable
 from control.joints import JOINT_INDEX, joint_indexes
 from control.robot_description import KR210_HOME_DEG
 from rsi.ethernet_config import EthernetConfig
-from rsi.codec import RobBuilder, RsiRejected, parse_sen
+from rsi.errors import RsiRejected
+from rsi.robot_side import RobBuilder, parse_sen
 from sim_devices.robot_rsi import kr210_flange_pose_mm_deg
 
 #: The gateway side: (datagram, arrival time ns) -> reply bytes or None (e.g. CycleLoop.handle

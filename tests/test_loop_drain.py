@@ -8,7 +8,10 @@ import threading
 from control.robot_description import KR210_HOME_DEG, kr210_joint_limits_deg
 from drivers.sample import EncoderSample, SampleFlags
 from gateway.loop.cycle import CycleLoop, LoopSettings
-from rsi.codec import CorrectionMode, RobBuilder, RobLayout, SenLayout, parse_sen
+from rsi.elements import CorrectionMode
+from rsi.rob_layout import RobLayout
+from rsi.robot_side import RobBuilder, parse_sen
+from rsi.sen_reply import SenLayout
 from gateway.loop.safety import SafetyLimits, SafetyStage
 
 HOME = list(KR210_HOME_DEG)

@@ -21,7 +21,7 @@ from control.robot_description import (
 )
 from gateway.loop.robot_model import robot_description
 from gateway.loop.settings import loop_settings, safety_limits
-from rsi.codec import SenBuilder
+from rsi.sen_reply import SenBuilder
 
 SEND_DEFAULT = ("DEF_RIst", "DEF_AIPos", "DEF_ASPos", "DEF_Delay")
 
