@@ -3,6 +3,10 @@
 Both peers read the same file the controller loads, so SENTYPE, port, element names and the
 HOLDON of each correction channel cannot silently disagree. Parsing uses expat with the DTD
 refused (no entity expansion, no external fetches) and a size cap.
+
+Why one module past 500 lines: `EthernetConfig` (260 lines) is the file's one model, and what it
+derives (the reply layout, the robot's SEND layout, the HOLDON checks) reads the same elements
+the hardened reader below builds.
 """
 
 from __future__ import annotations
