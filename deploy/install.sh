@@ -9,10 +9,13 @@ REPO=$(cd "$(dirname "$0")/.." && pwd)
 usage() {
     cat <<EOF
 usage: $PROG [options]            install or update
+       $PROG --wheelhouse DIR [options]  the same, offline: every package from DIR
+       $PROG --build-wheelhouse DIR [--python PY]  on a connected machine: make DIR
        $PROG --uninstall [--purge] [options]
 
 Installs hil-gateway from this source tree ($REPO):
-  PREFIX/venv                    a virtualenv with the pinned requirements.lock and the package
+  PREFIX/venv                    a virtualenv with requirements/runtime.lock (hash-checked; no
+                                 test or check tools) and the package
   PREFIX/bin/hilgw               -> PREFIX/venv/bin/hilgw
   PREFIX/share/deploy            robot-side files, example cell file, README (register maps)
   ROOT/etc/hil-gateway/          cell.toml (never overwritten), RSI_EthernetConfig.xml,
@@ -31,7 +34,20 @@ options:
                    system files go under DIR too and no user is created (test installs).
   --root DIR       put every system path under DIR (e.g. a staging tree); implies --no-system
   --no-system      do not create the user, chown, or reload systemd/udev
-  --python PY      interpreter for the venv (default: python3; needs >= 3.11)
+  --python PY      interpreter for the venv (default: python3; needs >= 3.11); with
+                   --build-wheelhouse the one whose pip downloads and builds (needs setuptools:
+                   make wheelhouse passes the dev venv's)
+  --wheelhouse DIR install from DIR (made by make wheelhouse or --build-wheelhouse) with
+                   pip --no-index --find-links DIR --require-hashes: no network at all. DIR
+                   must match this tree (same runtime.lock and sources) and the venv's Python
+  --build-wheelhouse DIR
+                   download the wheels of requirements/runtime.lock (hash-checked) and build
+                   the project's wheel into DIR (replaced whole), for this machine's Python
+                   and platform unless told otherwise below; installs nothing
+  --wheel-python-version X.Y, --wheel-platform TAG
+                   with --build-wheelhouse: wheels for another IPC (pip download
+                   --python-version/--platform, e.g. 3.12 and manylinux_2_28_x86_64); every
+                   locked version must have a wheel there, else re-lock (make lock)
   --user NAME      service user name (default hilgw)
   --load-nftables  also load the installed hil-gateway.nft into the kernel (nft -c, then
                    nft -f; \$NFT names another nft). Only once its variables fit the cell:
@@ -46,6 +62,7 @@ options:
 examples:
   sudo deploy/install.sh                       the real thing, into /opt/hil-gateway
   deploy/install.sh --prefix /tmp/hgw          a self-contained test install
+  make wheelhouse; sudo deploy/install.sh --wheelhouse dist/wheelhouse   air-gapped IPC
   sudo deploy/install.sh --uninstall
 EOF
 }
@@ -61,6 +78,14 @@ PURGE=0
 COMPILE=--compile
 LOAD_NFT=0
 NFT=${NFT:-nft}
+WHEELHOUSE=""
+WHEEL_PYTHON_VERSION=""
+WHEEL_PLATFORM=""
+LOCK=requirements/runtime.lock
+# What a wheelhouse holds besides the wheels: a copy of the lock it was made from, and the
+# hash of the sources its project wheel was built from, and the Python X.Y of its wheels.
+WHEELHOUSE_SOURCE=hil-gateway.source-sha256
+WHEELHOUSE_PYTHON=python-version
 
 die() { echo "$PROG: $*" >&2; exit 2; }
 say() { echo "$PROG: $*"; }
@@ -78,6 +103,14 @@ while [ $# -gt 0 ]; do
         --load-nftables) LOAD_NFT=1; shift ;;
         --uninstall) ACTION=uninstall; shift ;;
         --purge) PURGE=1; shift ;;
+        --wheelhouse) [ $# -ge 2 ] || die "--wheelhouse needs a directory"; WHEELHOUSE=$2; shift 2 ;;
+        --wheelhouse=*) WHEELHOUSE=${1#*=}; shift ;;
+        --build-wheelhouse) [ $# -ge 2 ] || die "--build-wheelhouse needs a directory"
+            WHEELHOUSE=$2; ACTION=build-wheelhouse; shift 2 ;;
+        --build-wheelhouse=*) WHEELHOUSE=${1#*=}; ACTION=build-wheelhouse; shift ;;
+        --wheel-python-version) [ $# -ge 2 ] || die "--wheel-python-version needs X.Y"
+            WHEEL_PYTHON_VERSION=$2; shift 2 ;;
+        --wheel-platform) [ $# -ge 2 ] || die "--wheel-platform needs a platform tag"; WHEEL_PLATFORM=$2; shift 2 ;;
         -h|--help) usage; exit 0 ;;
         *) die "unknown option '$1' (see --help)" ;;
     esac
@@ -100,6 +133,13 @@ if [ "$SYSTEM" = 1 ] && [ "$(id -u)" != 0 ]; then
     SYSTEM=0
 fi
 [ "$PURGE" = 0 ] || [ "$ACTION" = uninstall ] || die "--purge only goes with --uninstall"
+[ -z "$WHEEL_PYTHON_VERSION$WHEEL_PLATFORM" ] || [ "$ACTION" = build-wheelhouse ] \
+    || die "--wheel-python-version and --wheel-platform only go with --build-wheelhouse"
+[ -z "$WHEELHOUSE" ] || [ "$ACTION" != uninstall ] || die "--wheelhouse only goes with an install"
+if [ -n "$WHEELHOUSE" ]; then
+    case "$WHEELHOUSE" in /*) ;; *) WHEELHOUSE=$(pwd)/$WHEELHOUSE ;; esac
+    WHEELHOUSE=${WHEELHOUSE%/}
+fi
 if [ "$LOAD_NFT" = 1 ]; then
     [ "$ACTION" = install ] || die "--load-nftables only goes with an install"
     # Checked before anything is installed, not after minutes of venv building.
@@ -112,6 +152,70 @@ UNIT_DIR=$ROOT/etc/systemd/system
 UDEV_DIR=$ROOT/etc/udev/rules.d
 NFT_DIR=$ROOT/etc/nftables.d
 UNITS="hil-gateway.service hil-gateway-can0.service hil-gateway-vcan0.service"
+
+# The project's top-level packages, one per layer (docs/architecture.md).
+PACKAGES="rsi drivers control gateway sim_devices campaign sim cli"
+
+# The hash of what the installed venv is made from: the runtime lock, the project metadata and
+# the package files. An install is redone when it changes; a wheelhouse records it.
+source_hash() {
+    (cd "$REPO" && cat "$LOCK" pyproject.toml &&
+        find $PACKAGES -name '*.py' -o -name '*.toml' -o -name '*.xml' -o -name '*.eds' \
+            2>/dev/null | LC_ALL=C sort | xargs cat) | sha256sum | cut -d' ' -f1
+}
+
+# Copy the project's sources to a fresh directory (printed), so that building leaves no build/
+# or egg-info litter in the source tree. The caller removes it.
+stage_sources() {
+    stage=$(mktemp -d)
+    (cd "$REPO" && tar -cf - --exclude='__pycache__' pyproject.toml README.md \
+        $(for d in $PACKAGES; do [ -d "$d" ] && echo "$d"; done)) | (cd "$stage" && tar -xf -)
+    echo "$stage"
+}
+
+python_version_of() { "$1" -c 'import sys; print("%d.%d" % sys.version_info[:2])'; }
+
+need_source_tree() {
+    [ -f "$REPO/$LOCK" ] && [ -f "$REPO/pyproject.toml" ] || die "$REPO is not a hil-gateway source tree (no $LOCK)"
+}
+
+# ---- build a wheelhouse (connected machine) --------------------------------------------------
+if [ "$ACTION" = build-wheelhouse ]; then
+    need_source_tree
+    "$PYTHON" -c 'import setuptools, pip' 2>/dev/null \
+        || die "--build-wheelhouse: $PYTHON lacks pip or setuptools (make wheelhouse uses .venv/bin/python; or --python)"
+    # Replaced whole, and only if it is a wheelhouse already (or absent, or empty): never
+    # another directory that happens to be named.
+    if [ -d "$WHEELHOUSE" ] && [ -n "$(ls -A "$WHEELHOUSE")" ] && [ ! -f "$WHEELHOUSE/$WHEELHOUSE_SOURCE" ]; then
+        die "--build-wheelhouse: $WHEELHOUSE exists and is no wheelhouse (no $WHEELHOUSE_SOURCE): choose another directory"
+    fi
+    TARGET_VERSION=${WHEEL_PYTHON_VERSION:-$(python_version_of "$PYTHON")}
+    TARGET_OPTS=""
+    if [ -n "$WHEEL_PYTHON_VERSION$WHEEL_PLATFORM" ]; then
+        # pip download for another interpreter takes wheels only (nothing can be built for it).
+        TARGET_OPTS="--only-binary=:all: --python-version $TARGET_VERSION"
+        [ -z "$WHEEL_PLATFORM" ] || TARGET_OPTS="$TARGET_OPTS --platform $WHEEL_PLATFORM"
+    fi
+    BUILD_DIR=$WHEELHOUSE.partial
+    STAGE=""
+    trap 'rm -rf "$BUILD_DIR" ${STAGE:+"$STAGE"}' EXIT
+    rm -rf "$BUILD_DIR"
+    mkdir -p "$BUILD_DIR"
+    PIP="$PYTHON -m pip --disable-pip-version-check --no-input --quiet"
+    say "downloading the wheels of $LOCK for Python $TARGET_VERSION${WHEEL_PLATFORM:+ on $WHEEL_PLATFORM} into $WHEELHOUSE"
+    # shellcheck disable=SC2086  # TARGET_OPTS is a list of options
+    $PIP download --require-hashes --only-binary=:all: $TARGET_OPTS --dest "$BUILD_DIR" -r "$REPO/$LOCK"
+    STAGE=$(stage_sources)
+    $PIP wheel --no-deps --no-build-isolation --wheel-dir "$BUILD_DIR" "$STAGE"
+    cp "$REPO/$LOCK" "$BUILD_DIR/runtime.lock"
+    source_hash > "$BUILD_DIR/$WHEELHOUSE_SOURCE"
+    echo "$TARGET_VERSION" > "$BUILD_DIR/$WHEELHOUSE_PYTHON"
+    rm -rf "$WHEELHOUSE"
+    mv "$BUILD_DIR" "$WHEELHOUSE"
+    say "wheelhouse $WHEELHOUSE: $(ls "$WHEELHOUSE" | grep -c '\.whl$') wheels, $(du -sh "$WHEELHOUSE" | cut -f1);" \
+        "install offline with: deploy/install.sh --wheelhouse DIR"
+    exit 0
+fi
 
 # ---- uninstall -----------------------------------------------------------------------------
 if [ "$ACTION" = uninstall ]; then
@@ -154,36 +258,66 @@ if [ "$ACTION" = uninstall ]; then
 fi
 
 # ---- install -------------------------------------------------------------------------------
-[ -f "$REPO/requirements.lock" ] && [ -f "$REPO/pyproject.toml" ] || die "$REPO is not a hil-gateway source tree"
+need_source_tree
 "$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null \
     || die "$PYTHON is missing or older than Python 3.11 (use --python)"
+SOURCE_HASH=$(source_hash)
+LOCK_HASH=$(sha256sum < "$REPO/$LOCK" | cut -d' ' -f1)
+if [ -n "$WHEELHOUSE" ]; then
+    # Checked before anything is installed: a wheelhouse is only good for the tree it came from.
+    [ -f "$WHEELHOUSE/$WHEELHOUSE_SOURCE" ] \
+        || die "--wheelhouse: $WHEELHOUSE is no wheelhouse (no $WHEELHOUSE_SOURCE; make one with make wheelhouse)"
+    cmp -s "$WHEELHOUSE/runtime.lock" "$REPO/$LOCK" \
+        || die "--wheelhouse: $WHEELHOUSE was made from another $LOCK than $REPO's: rebuild it (make wheelhouse)"
+    [ "$(cat "$WHEELHOUSE/$WHEELHOUSE_SOURCE")" = "$SOURCE_HASH" ] \
+        || die "--wheelhouse: $WHEELHOUSE was built from other sources than $REPO's: rebuild it (make wheelhouse)"
+    WHEEL_VERSION=$(cat "$WHEELHOUSE/$WHEELHOUSE_PYTHON")
+    [ "$(python_version_of "$PYTHON")" = "$WHEEL_VERSION" ] \
+        || die "--wheelhouse: $WHEELHOUSE holds wheels for Python $WHEEL_VERSION, $PYTHON is $(python_version_of "$PYTHON") (use --python, or --wheel-python-version when building it)"
+    set -- "$WHEELHOUSE"/hil_gateway-*.whl
+    [ $# = 1 ] && [ -f "$1" ] || die "--wheelhouse: $WHEELHOUSE holds no single hil_gateway wheel"
+    PROJECT_WHEEL=$1
+fi
 
 say "installing into $PREFIX${ROOT:+ (system files under $ROOT)}"
 mkdir -p "$PREFIX/bin" "$PREFIX/share"
 
-# 1. The venv: created once; packages re-installed only when the lock or the source changed.
-if [ ! -x "$PREFIX/venv/bin/python" ]; then
-    "$PYTHON" -m venv "$PREFIX/venv"
-fi
+# 1. The venv: holds exactly the lock, so a changed lock (or a stamp from before the locks were
+#    split, when test tools were installed too) gets a new venv; changed sources only re-install
+#    the project. A venv without a working pip is what a failed creation leaves: made again, and
+#    removed if making it fails.
 VPY=$PREFIX/venv/bin/python
+STAMP_FILE=$PREFIX/.install-stamp
+STAMP_NOW="lock $LOCK_HASH sources $SOURCE_HASH"
+STAMP_OLD=$(cat "$STAMP_FILE" 2>/dev/null || true)
+if [ -d "$PREFIX/venv" ] && [ "${STAMP_OLD%% sources *}" != "lock $LOCK_HASH" ]; then
+    say "a new venv: $LOCK changed since the last install"
+    rm -rf "$PREFIX/venv" "$STAMP_FILE"
+fi
+if ! "$VPY" -m pip --version >/dev/null 2>&1; then
+    rm -rf "$PREFIX/venv" "$STAMP_FILE"
+    "$PYTHON" -m venv "$PREFIX/venv" || {
+        rm -rf "$PREFIX/venv"
+        die "'$PYTHON -m venv $PREFIX/venv' failed (on Debian: apt-get install python3-venv); nothing left behind"
+    }
+fi
 PIP="$VPY -m pip --disable-pip-version-check --no-input --quiet"
 INSTALL="install $COMPILE"
-# The project's top-level packages, one per layer (docs/architecture.md).
-PACKAGES="rsi drivers control gateway sim_devices campaign sim cli"
-SOURCE_HASH=$( (cd "$REPO" && cat requirements.lock pyproject.toml &&
-                find $PACKAGES -name '*.py' -o -name '*.toml' -o -name '*.xml' -o -name '*.eds' \
-                    2>/dev/null | LC_ALL=C sort | xargs cat) | sha256sum | cut -d' ' -f1)
-if [ "$(cat "$PREFIX/.install-stamp" 2>/dev/null || true)" = "$SOURCE_HASH" ] && [ -x "$PREFIX/venv/bin/hilgw" ]; then
+if [ "$STAMP_OLD" = "$STAMP_NOW" ] && [ -x "$PREFIX/venv/bin/hilgw" ]; then
     say "venv up to date (lock and source unchanged)"
+elif [ -n "$WHEELHOUSE" ]; then
+    # Offline: no index, only DIR; every file checked against the lock's hashes.
+    $PIP $INSTALL --no-index --find-links "$WHEELHOUSE" --require-hashes -r "$REPO/$LOCK"
+    $PIP $INSTALL --no-index --find-links "$WHEELHOUSE" --no-deps --force-reinstall "$PROJECT_WHEEL"
+    echo "$STAMP_NOW" > "$STAMP_FILE"
+    say "installed from the wheelhouse $WHEELHOUSE (no index)"
 else
-    $PIP $INSTALL -r "$REPO/requirements.lock"
-    # Build from a copy so the source tree gets no build/ or egg-info litter.
-    STAGE=$(mktemp -d)
+    $PIP $INSTALL --require-hashes -r "$REPO/$LOCK"
+    # The project in a separate call: a local source tree has no hash to check.
+    STAGE=$(stage_sources)
     trap 'rm -rf "$STAGE"' EXIT
-    (cd "$REPO" && tar -cf - --exclude='__pycache__' pyproject.toml README.md \
-        $(for d in $PACKAGES; do [ -d "$d" ] && echo "$d"; done)) | (cd "$STAGE" && tar -xf -)
     $PIP $INSTALL --no-deps --no-build-isolation --force-reinstall "$STAGE"
-    echo "$SOURCE_HASH" > "$PREFIX/.install-stamp"
+    echo "$STAMP_NOW" > "$STAMP_FILE"
 fi
 ln -sfn "$PREFIX/venv/bin/hilgw" "$PREFIX/bin/hilgw"
 
