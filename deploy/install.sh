@@ -300,6 +300,8 @@ if ! "$VPY" -m pip --version >/dev/null 2>&1; then
         rm -rf "$PREFIX/venv"
         die "'$PYTHON -m venv $PREFIX/venv' failed (on Debian: apt-get install python3-venv); nothing left behind"
     }
+    # The new venv is this lock's: an install that fails half-way is finished by the next run.
+    echo "lock $LOCK_HASH sources none" > "$STAMP_FILE"
 fi
 PIP="$VPY -m pip --disable-pip-version-check --no-input --quiet"
 INSTALL="install $COMPILE"
