@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -66,8 +67,36 @@ def test_installed_hilgw_runs(installed):
         text=True,
         timeout=60,
         cwd=prefix,
+        env={key: value for key, value in os.environ.items() if key != "PYTHONPATH"},  # not this tree's
     )
     assert where.stdout.strip().startswith(str(prefix / "venv"))
+
+
+@pytest.mark.slow
+def test_installed_venv_holds_the_runtime_lock_and_no_test_tools(installed):
+    prefix, _ = installed
+    listed = subprocess.run(
+        [
+            str(prefix / "venv" / "bin" / "python"),
+            "-m",
+            "pip",
+            "list",
+            "--format=freeze",
+            "--disable-pip-version-check",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert listed.returncode == 0, listed.stderr
+    installed_names = {line.split("==")[0].lower().replace("_", "-") for line in listed.stdout.splitlines()}
+    locked_names = {
+        line.split("==")[0].lower().replace("_", "-")
+        for line in (REPO / "requirements" / "runtime.lock").read_text().splitlines()
+        if "==" in line and not line.startswith(("#", " "))
+    }
+    assert installed_names - {"pip", "hil-gateway"} == locked_names
+    assert not installed_names & {"pytest", "hypothesis", "ruff", "mypy", "import-linter"}
 
 
 @pytest.mark.slow
