@@ -14,15 +14,17 @@ WHEELHOUSE_PLATFORM ?=
 
 setup: $(STAMP)
 
+CHECK_PYTHON = $(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null || { \
+  echo "make: '$(PYTHON)' is missing or older than Python 3.11, which hil-gateway needs;" \
+       "name another interpreter with PYTHON=, e.g. make setup PYTHON=python3.12" >&2; exit 1; }
+
 # Re-install only when a lock or the project metadata changed (idempotent). The dev venv is
 # requirements/dev.lock (runtime + test and check tools), every file checked against its hash;
 # then the project, editable, in a separate call (a source tree has no hash). A venv that this
 # rule created and could not finish is removed, and one without a working pip (what a failed
 # creation leaves) is made again, so a failure never leaves a half venv behind.
 $(STAMP): $(LOCKS) pyproject.toml
-	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null || { \
-	  echo "make: '$(PYTHON)' is missing or older than Python 3.11, which hil-gateway needs;" \
-	       "name another interpreter with PYTHON=, e.g. make setup PYTHON=python3.12" >&2; exit 1; }
+	@$(CHECK_PYTHON)
 	@if ! $(PY) -m pip --version >/dev/null 2>&1; then \
 	  rm -rf $(VENV); echo "$(PYTHON) -m venv $(VENV)"; \
 	  $(PYTHON) -m venv $(VENV) && touch $(VENV)/.new || { rm -rf $(VENV); \
@@ -48,6 +50,7 @@ UV_COMPILE = --quiet --no-config --generate-hashes --python-version 3.11 \
 RUNTIME_LOCK_NOTE := \# The venv on the IPC (deploy/install.sh, make wheelhouse): no test tools. pip --require-hashes
 DEV_LOCK_NOTE := \# The dev venv (make setup): runtime.lock plus the test and check tools. pip --require-hashes
 lock:
+	@$(CHECK_PYTHON)
 	@tool=$$(mktemp -d) && trap 'rm -rf "$$tool"' EXIT && set -e && \
 	$(PYTHON) -m venv "$$tool" && \
 	"$$tool/bin/pip" install --quiet --disable-pip-version-check --require-hashes -r requirements/lock-tool.txt && \
