@@ -51,7 +51,7 @@ RUNTIME_LOCK_NOTE := \# The venv on the IPC (deploy/install.sh, make wheelhouse)
 DEV_LOCK_NOTE := \# The dev venv (make setup): runtime.lock plus the test and check tools. pip --require-hashes
 lock:
 	@$(CHECK_PYTHON)
-	@tool=$$(mktemp -d) && trap 'rm -rf "$$tool"' EXIT && set -e && \
+	@tool=$$(mktemp -d) && trap 'rm -rf "$$tool"' EXIT && set -e && export UV_CACHE_DIR="$$tool/cache" && \
 	$(PYTHON) -m venv "$$tool" && \
 	"$$tool/bin/pip" install --quiet --disable-pip-version-check --require-hashes -r requirements/lock-tool.txt && \
 	"$$tool/bin/uv" pip compile $(UV_COMPILE) pyproject.toml requirements/runtime.in \

@@ -38,7 +38,7 @@ options:
                    --build-wheelhouse the one whose pip downloads and builds (needs setuptools:
                    make wheelhouse passes the dev venv's)
   --wheelhouse DIR install from DIR (made by make wheelhouse or --build-wheelhouse) with
-                   pip --no-index --find-links DIR --require-hashes: no network at all. DIR
+                   pip --isolated --no-index --find-links DIR --require-hashes: no network. DIR
                    must match this tree (same runtime.lock and sources) and the venv's Python
   --build-wheelhouse DIR
                    download the wheels of requirements/runtime.lock (hash-checked) and build
@@ -308,9 +308,10 @@ INSTALL="install $COMPILE"
 if [ "$STAMP_OLD" = "$STAMP_NOW" ] && [ -x "$PREFIX/venv/bin/hilgw" ]; then
     say "venv up to date (lock and source unchanged)"
 elif [ -n "$WHEELHOUSE" ]; then
-    # Offline: no index, only DIR; every file checked against the lock's hashes.
-    $PIP $INSTALL --no-index --find-links "$WHEELHOUSE" --require-hashes -r "$REPO/$LOCK"
-    $PIP $INSTALL --no-index --find-links "$WHEELHOUSE" --no-deps --force-reinstall "$PROJECT_WHEEL"
+    # Offline: no index, only DIR (--isolated: no PIP_FIND_LINKS or user pip.conf adds other
+    #  places); every file checked against the lock's hashes.
+    $PIP $INSTALL --isolated --no-index --find-links "$WHEELHOUSE" --require-hashes -r "$REPO/$LOCK"
+    $PIP $INSTALL --isolated --no-index --find-links "$WHEELHOUSE" --no-deps --force-reinstall "$PROJECT_WHEEL"
     echo "$STAMP_NOW" > "$STAMP_FILE"
     say "installed from the wheelhouse $WHEELHOUSE (no index)"
 else

@@ -2,8 +2,8 @@
 
 The wheelhouse test runs the real deploy/install.sh on a copy of the source tree whose runtime
 lock names one package that exists nowhere but in a wheel this test makes, so the install can
-only succeed from the wheelhouse directory. The package index and the HTTP(S) proxies all point
-at a local socket that counts connections: the offline install must make none.
+only succeed from the wheelhouse directory. The package index, PIP_FIND_LINKS and the HTTP(S)
+proxies all point at a local socket that counts connections: the offline install must make none.
 """
 
 from __future__ import annotations
@@ -171,9 +171,10 @@ def network_watch():
 
 
 def _watched_env(url: str) -> dict[str, str]:
-    """Every way pip could reach out, the index and the proxies, leads to the watch socket."""
+    """Every way pip could reach out, the index, extra find-links from the environment (as some
+    machines set) and the proxies, leads to the watch socket."""
     proxies = {name: url for name in ("HTTP_PROXY", "HTTPS_PROXY", "http_proxy", "https_proxy", "ALL_PROXY")}
-    env = _pip_env(PIP_INDEX_URL=f"{url}/simple", **proxies)
+    env = _pip_env(PIP_INDEX_URL=f"{url}/simple", PIP_FIND_LINKS=f"{url}/links", **proxies)
     env.pop("NO_PROXY", None)
     env.pop("no_proxy", None)
     return env
