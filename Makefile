@@ -65,12 +65,12 @@ lock:
 # Every wheel of requirements/runtime.lock (hash-checked) and a wheel of the project, plus a copy
 # of the lock, in one directory to carry to an air-gapped IPC: there, deploy/install.sh
 # --wheelhouse DIR installs with no network. For this machine's Python and platform unless
-# WHEELHOUSE_PYTHON_VERSION (e.g. 3.12) and WHEELHOUSE_PLATFORM (e.g. manylinux_2_28_x86_64) say
-# otherwise (see deploy/README.md).
+# WHEELHOUSE_PYTHON_VERSION (e.g. 3.12) and WHEELHOUSE_PLATFORM (platform tags, space-separated)
+# say otherwise (see deploy/README.md).
 wheelhouse: $(STAMP)
 	sh deploy/install.sh --build-wheelhouse $(WHEELHOUSE) --python $(PY) \
 	  $(if $(WHEELHOUSE_PYTHON_VERSION),--wheel-python-version $(WHEELHOUSE_PYTHON_VERSION)) \
-	  $(if $(WHEELHOUSE_PLATFORM),--wheel-platform $(WHEELHOUSE_PLATFORM))
+	  $(foreach tag,$(WHEELHOUSE_PLATFORM),--wheel-platform $(tag))
 
 # The main job: the paper's experiment on the digital twin through the real stack (97-117 s
 # per seed on 2 cores; `hilgw demo` is the one-minute look at the closed loop).

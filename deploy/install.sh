@@ -44,10 +44,11 @@ options:
                    download the wheels of requirements/runtime.lock (hash-checked) and build
                    the project's wheel into DIR (replaced whole), for this machine's Python
                    and platform unless told otherwise below; installs nothing
-  --wheel-python-version X.Y, --wheel-platform TAG
+  --wheel-python-version X.Y, --wheel-platform TAG (repeatable)
                    with --build-wheelhouse: wheels for another IPC (pip download
-                   --python-version/--platform, e.g. 3.12 and manylinux_2_28_x86_64); every
-                   locked version must have a wheel there, else re-lock (make lock)
+                   --python-version/--platform, e.g. 3.12 and each of manylinux_2_28_x86_64
+                   manylinux_2_17_x86_64 manylinux1_x86_64: pip takes only the tags given);
+                   every locked version must have a wheel there, else re-lock (make lock)
   --user NAME      service user name (default hilgw)
   --load-nftables  also load the installed hil-gateway.nft into the kernel (nft -c, then
                    nft -f; \$NFT names another nft). Only once its variables fit the cell:
@@ -82,8 +83,8 @@ WHEELHOUSE=""
 WHEEL_PYTHON_VERSION=""
 WHEEL_PLATFORM=""
 LOCK=requirements/runtime.lock
-# What a wheelhouse holds besides the wheels: a copy of the lock it was made from, and the
-# hash of the sources its project wheel was built from, and the Python X.Y of its wheels.
+# What a wheelhouse holds besides the wheels: a copy of the lock it was made from (runtime.lock),
+# the hash of the sources its project wheel was built from, and the Python X.Y of its wheels.
 WHEELHOUSE_SOURCE=hil-gateway.source-sha256
 WHEELHOUSE_PYTHON=python-version
 
@@ -110,7 +111,8 @@ while [ $# -gt 0 ]; do
         --build-wheelhouse=*) WHEELHOUSE=${1#*=}; ACTION=build-wheelhouse; shift ;;
         --wheel-python-version) [ $# -ge 2 ] || die "--wheel-python-version needs X.Y"
             WHEEL_PYTHON_VERSION=$2; shift 2 ;;
-        --wheel-platform) [ $# -ge 2 ] || die "--wheel-platform needs a platform tag"; WHEEL_PLATFORM=$2; shift 2 ;;
+        --wheel-platform) [ $# -ge 2 ] || die "--wheel-platform needs a platform tag"
+            WHEEL_PLATFORM="$WHEEL_PLATFORM $2"; shift 2 ;;
         -h|--help) usage; exit 0 ;;
         *) die "unknown option '$1' (see --help)" ;;
     esac
@@ -191,19 +193,18 @@ if [ "$ACTION" = build-wheelhouse ]; then
     fi
     TARGET_VERSION=${WHEEL_PYTHON_VERSION:-$(python_version_of "$PYTHON")}
     TARGET_OPTS=""
-    if [ -n "$WHEEL_PYTHON_VERSION$WHEEL_PLATFORM" ]; then
-        # pip download for another interpreter takes wheels only (nothing can be built for it).
-        TARGET_OPTS="--only-binary=:all: --python-version $TARGET_VERSION"
-        [ -z "$WHEEL_PLATFORM" ] || TARGET_OPTS="$TARGET_OPTS --platform $WHEEL_PLATFORM"
-    fi
+    [ -z "$WHEEL_PYTHON_VERSION" ] || TARGET_OPTS="--python-version $WHEEL_PYTHON_VERSION"
+    # pip takes exactly the platform tags given (no older manylinux implied): one option each.
+    for tag in $WHEEL_PLATFORM; do TARGET_OPTS="$TARGET_OPTS --platform $tag"; done
     BUILD_DIR=$WHEELHOUSE.partial
     STAGE=""
     trap 'rm -rf "$BUILD_DIR" ${STAGE:+"$STAGE"}' EXIT
     rm -rf "$BUILD_DIR"
     mkdir -p "$BUILD_DIR"
     PIP="$PYTHON -m pip --disable-pip-version-check --no-input --quiet"
-    say "downloading the wheels of $LOCK for Python $TARGET_VERSION${WHEEL_PLATFORM:+ on $WHEEL_PLATFORM} into $WHEELHOUSE"
-    # shellcheck disable=SC2086  # TARGET_OPTS is a list of options
+    say "downloading the wheels of $LOCK for Python $TARGET_VERSION${WHEEL_PLATFORM:+ on$WHEEL_PLATFORM} into $WHEELHOUSE"
+    # Wheels only: an sdist would have to be built on the IPC, and the wheel built from it has
+    # no hash in the lock. TARGET_OPTS is a list of options (unquoted on purpose).
     $PIP download --require-hashes --only-binary=:all: $TARGET_OPTS --dest "$BUILD_DIR" -r "$REPO/$LOCK"
     STAGE=$(stage_sources)
     $PIP wheel --no-deps --no-build-isolation --wheel-dir "$BUILD_DIR" "$STAGE"
