@@ -102,5 +102,6 @@ fuzz: $(STAMP)
 soak: $(STAMP)
 	$(PY) -m bench.soak --minutes 60
 
+# The default wheelhouse only: one named with WHEELHOUSE= may be elsewhere and is kept.
 clean:
-	rm -rf $(VENV) build *.egg-info $(WHEELHOUSE) $(WHEELHOUSE).partial
+	rm -rf $(VENV) build *.egg-info dist/wheelhouse dist/wheelhouse.partial
