@@ -167,6 +167,7 @@ def main() -> int:
             args.repeat,
         )
         select, selection = _timed(lambda: window.select(directory, "-60", None), args.repeat)
+        segments_chosen = len(selection.files)  # type: ignore[attr-defined]
         read, _ = _timed(lambda: window.read_window(directory, "-60", None), args.repeat)
         result = {
             "segments": args.segments,
@@ -180,7 +181,7 @@ def main() -> int:
             "info_cli_text": cli_text,
             "info_cli_json": cli_json,
             "cli_startup_version_only": startup,
-            "window_select_last_minute": {**select, "segments_chosen": len(selection.files)},  # type: ignore[attr-defined]
+            "window_select_last_minute": {**select, "segments_chosen": segments_chosen},
             "window_read_last_minute": read,
         }
         path = write_result("bench_trace_retention", result)
