@@ -5,11 +5,11 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
 from drivers import open_encoder
+from tests.support.paths import REPO_ROOT
 
 HILGW = [sys.executable, "-m", "cli"]
 
@@ -40,14 +40,10 @@ def test_config_check_good_file():
 
 
 def test_config_check_shows_encoders_sharing_a_driver_host(tmp_path):
-    text = (
-        (Path(__file__).resolve().parent.parent / "deploy" / "examples" / "cell.toml")
-        .read_text()
-        .replace('# host = "usb"', 'host = "usb"', 1)
-    )
+    text = (REPO_ROOT / "deploy" / "examples" / "cell.toml").read_text().replace('# host = "usb"', 'host = "usb"', 1)
     cell = tmp_path / "cell.toml"
     # The robot's Ethernet config is read too: name it where the copy can find it.
-    robot_file = Path(__file__).resolve().parent.parent / "deploy" / "krl" / "RSI_EthernetConfig.xml"
+    robot_file = REPO_ROOT / "deploy" / "krl" / "RSI_EthernetConfig.xml"
     text = text.replace('ethernet_config = "../krl/RSI_EthernetConfig.xml"', f'ethernet_config = "{robot_file}"', 1)
     cell.write_text(text.replace('url = "/dev/hilgw-e201-a2"', 'url = "/dev/hilgw-e201-a2"\nhost = "usb"', 1))
     result = run("config", "check", str(cell))

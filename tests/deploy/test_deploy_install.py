@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import shutil
 import subprocess
-from pathlib import Path
 
 import pytest
+from tests.support.paths import REPO_ROOT
 
-REPO = Path(__file__).resolve().parents[1]
-INSTALL = REPO / "deploy" / "install.sh"
+INSTALL = REPO_ROOT / "deploy" / "install.sh"
 
 
 def _run(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:

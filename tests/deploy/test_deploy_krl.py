@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 from gateway.config import load_config
 from rsi.ethernet_config import load_ethernet_config
+from tests.support.paths import REPO_ROOT
 
-KRL = Path(__file__).resolve().parents[1] / "deploy" / "krl"
+KRL = REPO_ROOT / "deploy" / "krl"
 SRC = (KRL / "hilgw_points.src").read_text()
 DAT = (KRL / "hilgw_points.dat").read_text()
 

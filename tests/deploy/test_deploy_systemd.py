@@ -9,26 +9,12 @@ from pathlib import Path
 
 import pytest
 
-SYSTEMD_DIR = Path(__file__).resolve().parents[1] / "deploy" / "systemd"
+from tests.support.paths import REPO_ROOT
+from tests.support.systemd_units import parse_unit
+
+SYSTEMD_DIR = REPO_ROOT / "deploy" / "systemd"
 UNITS = ("hil-gateway.service", "hil-gateway-can0.service", "hil-gateway-vcan0.service")
 SYSTEMD_ANALYZE = shutil.which("systemd-analyze")
-
-
-def parse_unit(text: str) -> dict[str, dict[str, list[str]]]:
-    """Sections -> key -> values (a key may repeat), the way systemd reads them."""
-    sections: dict[str, dict[str, list[str]]] = {}
-    current = None
-    for line in text.splitlines():
-        stripped = line.strip()
-        if not stripped or stripped[0] in "#;":
-            continue
-        if stripped.startswith("["):
-            current = sections.setdefault(stripped.strip("[]"), {})
-            continue
-        assert current is not None, f"key outside a section: {line!r}"
-        key, _, value = stripped.partition("=")
-        current.setdefault(key.strip(), []).append(value.strip())
-    return sections
 
 
 def test_no_trailing_comments_on_value_lines():

@@ -8,8 +8,9 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from tests.support.paths import REPO_ROOT
 
-DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
+DEPLOY = REPO_ROOT / "deploy"
 RULES = DEPLOY / "udev" / "99-hil-gateway.rules"
 NFT_FILE = DEPLOY / "nftables" / "hil-gateway.nft"
 NFT = shutil.which("nft")

@@ -6,13 +6,13 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
-from pathlib import Path
 
 import pytest
 
-from tests.test_deploy_systemd import parse_unit
+from tests.support.paths import REPO_ROOT
+from tests.support.systemd_units import parse_unit
 
-UNIT = Path(__file__).resolve().parents[1] / "deploy" / "systemd" / "hil-gateway.service"
+UNIT = REPO_ROOT / "deploy" / "systemd" / "hil-gateway.service"
 SYSTEMD_ANALYZE = shutil.which("systemd-analyze")
 #: systemd-analyze's 0-10 exposure scale; the unit scored 2.5 with systemd 252 (Debian 12).
 #: Most of what is left is needed: the network, real-time scheduling, memory locking, serial

@@ -16,8 +16,8 @@ from drivers.sample import SampleFlags
 from sim_devices.biss_can import BissCanEmulator, BissCanFaults
 from sim_devices.canhub import socketcan_available
 from sim_devices.readhead import Readhead, ReadheadParams
-from tests.procs import child
-from tests.waiting import wait_for
+from tests.support.procs import child
+from tests.support.waiting import wait_for
 
 
 def test_payload_is_little_endian_word_then_seq_then_status() -> None:

@@ -21,8 +21,8 @@ from sim_devices.biss_can import BissCanEmulator
 from sim_devices.canhub import CanHub
 from sim_devices.cia406 import Cia406Emulator
 from sim_devices.readhead import Readhead, ReadheadParams
-from tests.waiting import wait_for
-from tests.cia406_network import on_a_network
+from tests.support.waiting import wait_for
+from tests.support.cia406_network import on_a_network
 
 NODE = 12
 MS = 1_000_000

@@ -16,9 +16,9 @@ from drivers.sample import SampleFlags
 from sim_devices.canhub import socketcan_available
 from sim_devices.cia406 import DEFAULT_EDS, Cia406Emulator, Cia406Faults
 from sim_devices.readhead import Readhead, ReadheadParams
-from tests.procs import child
-from tests.scripted_bus import ScriptedBus
-from tests.waiting import wait_for
+from tests.support.procs import child
+from tests.support.scripted_bus import ScriptedBus
+from tests.support.waiting import wait_for
 
 NODE = 5
 

@@ -7,7 +7,7 @@ import time
 from drivers import cia406_profile as profile
 from drivers.cia406 import Cia406Driver
 from drivers.sample import SampleFlags
-from tests.cia406_network import on_a_network
+from tests.support.cia406_network import on_a_network
 
 NODE = 11
 

@@ -46,7 +46,7 @@ from rsi.codec import (
     RsiRejected,
     parse_rob,
 )
-from tests.cia406_network import on_a_network
+from tests.support.cia406_network import on_a_network
 
 FAST = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

@@ -27,7 +27,7 @@ from sim_devices.biss_can import BissCanEmulator
 from sim_devices.cia406 import Cia406Emulator
 from sim_devices.e201 import E201Device, E201Emulator, E201Faults
 from sim_devices.readhead import Readhead, ReadheadParams
-from tests.waiting import wait_for
+from tests.support.waiting import wait_for
 
 
 class Recorder:

@@ -16,6 +16,7 @@ from drivers import SampleFlags, open_encoder
 from drivers.e201 import E201Driver, _pollable_fd
 from sim_devices.e201 import E201Device, E201Emulator, E201Faults
 from sim_devices.readhead import Readhead, ReadheadParams
+from tests.support.waiting import wait_for
 
 ANGLE_DEG = 12.345
 BITS = 26
@@ -76,15 +77,6 @@ def cell(request, tmp_path):
     yield readhead, device, emulator, driver, recorder
     driver.stop()
     emulator.close()
-
-
-def wait_for(predicate, timeout_s=3.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 def assert_no_wrong_ok_sample(samples, expected_counts):

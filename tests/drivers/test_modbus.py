@@ -19,8 +19,8 @@ from drivers.sample import SampleFlags
 from sim_devices.modbus import ModbusEmulator, ModbusFaults
 from sim_devices.ptypair import PtyPair
 from sim_devices.readhead import Readhead, ReadheadParams
-from tests.procs import child
-from tests.waiting import wait_for
+from tests.support.procs import child
+from tests.support.waiting import wait_for
 
 
 def crc16_modbus(data: bytes) -> bytes:

@@ -1,7 +1,7 @@
 """fuzz/fuzz_rsi.py's own logic runs in CI without atheris (a fuzz-only dependency): a stand-in
 module provides instrument_imports and FuzzedDataProvider, and the harness's test_one_input
 runs on every seed of fuzz/corpus/rsi plus random raw and structured inputs. The real
-time-boxed runs are `python -m fuzz.run` (tests/test_fuzz_smoke.py when atheris is installed)."""
+time-boxed runs are `python -m fuzz.run` (tests/fuzz/test_fuzz_smoke.py when atheris is installed)."""
 
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ import importlib
 import random
 import sys
 import types
-from pathlib import Path
 
 import pytest
+from tests.support.paths import REPO_ROOT
 
-CORPUS = Path(__file__).resolve().parents[1] / "fuzz" / "corpus" / "rsi"
+CORPUS = REPO_ROOT / "fuzz" / "corpus" / "rsi"
 
 
 class _Provider:

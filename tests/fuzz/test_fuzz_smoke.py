@@ -4,19 +4,17 @@ that crashes on the seed corpus fails the suite. The time-boxed runs are `python
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
+from tests.support.paths import REPO_ROOT
 
 pytest.importorskip("atheris", reason="atheris is a fuzz-only dependency (fuzz/requirements.txt), not installed")
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_every_harness_runs_its_corpus_and_mutations_without_a_crash(tmp_path):
     process = subprocess.run(
         [sys.executable, "-m", "fuzz.run", "--runs", "1500", "--out", str(tmp_path)],
-        cwd=ROOT,
+        cwd=REPO_ROOT,
         capture_output=True,
         text=True,
         timeout=120,
@@ -26,5 +24,5 @@ def test_every_harness_runs_its_corpus_and_mutations_without_a_crash(tmp_path):
     assert set(summary) == {"rsi", "e201", "slo"}
     for name, result in summary.items():
         assert result["execs"] == 1500 and not result["crash_files"], result
-        assert any((ROOT / "fuzz" / "corpus" / name).iterdir())
+        assert any((REPO_ROOT / "fuzz" / "corpus" / name).iterdir())
         assert result["corpus"] > 0 and result["coverage"] > 0  # the seeds were loaded and instrumented

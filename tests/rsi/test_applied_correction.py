@@ -13,9 +13,9 @@ from control.kinematics import KR210_HOME_DEG
 from fuzz.rsi_cases import checked_parse, same_outcome
 from rsi.ethernet_config import EthernetConfigError, load_ethernet_config, parse_ethernet_config
 from rsi.codec import RejectReason, RobBuilder, RobParser, RsiRejected
+from tests.support.paths import REPO_ROOT
 
-REPO = Path(__file__).resolve().parents[1]
-CORRACT_CONFIG = REPO / "deploy" / "krl" / "RSI_EthernetConfig_corract.xml"
+CORRACT_CONFIG = REPO_ROOT / "deploy" / "krl" / "RSI_EthernetConfig_corract.xml"
 
 ROB = (
     '<Rob Type="KUKA"><AIPos A1="0.0" A2="-90.0" A3="90.0" A4="0.0" A5="0.0" A6="0.0"/>'
@@ -131,7 +131,7 @@ def test_the_shipped_corract_config_gives_a_layout_the_builder_fills() -> None:
     with pytest.raises(ValueError, match="applied_correction_deg"):
         builder.build(43, **values)
     # The default file carries no echo: nothing changes for it.
-    default = load_ethernet_config(REPO / "deploy" / "krl" / "RSI_EthernetConfig.xml")
+    default = load_ethernet_config(REPO_ROOT / "deploy" / "krl" / "RSI_EthernetConfig.xml")
     assert default.applied_correction_attributes() is None
     assert default.rob_layout().applied_correction_element is None
 
@@ -163,7 +163,7 @@ def test_the_corract_variant_only_adds_the_echo_to_the_default_file(tmp_path: Pa
     from gateway.loop.settings import loop_settings
     from rsi.codec import CorrectionMode
 
-    default = load_ethernet_config(REPO / "deploy" / "krl" / "RSI_EthernetConfig.xml")
+    default = load_ethernet_config(REPO_ROOT / "deploy" / "krl" / "RSI_EthernetConfig.xml")
     variant = load_ethernet_config(CORRACT_CONFIG)
     assert variant.receive == default.receive and variant.sentype == default.sentype
     assert variant.port == default.port and variant.sends_delay
@@ -171,7 +171,7 @@ def test_the_corract_variant_only_adds_the_echo_to_the_default_file(tmp_path: Pa
     assert echo == {f"CorrAct.A{i}": i for i in range(1, 7)}  # ETHERNET inputs 1..6, as the README says
     assert [e for e in variant.send if e.element_name != "CorrAct"] == list(default.send)
     variant.check_against(CorrectionMode.ABSOLUTE, stop_tag="Stop", settled_tag="Settled")
-    readme = (REPO / "deploy" / "krl" / "README.md").read_text()
+    readme = (REPO_ROOT / "deploy" / "krl" / "README.md").read_text()
     assert "AXISCORR output `A1` to ETHERNET In1" in readme
     cell = parse_config(
         {"rsi": {"robot_ip": "192.168.1.1", "ethernet_config": str(CORRACT_CONFIG)}}, source=tmp_path / "cell.toml"

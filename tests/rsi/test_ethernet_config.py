@@ -14,8 +14,9 @@ from rsi.ethernet_config import (
     parse_ethernet_config,
 )
 from rsi.codec import RsiDataType, SenBuilder, TextElementSpec, parse_sen
+from tests.support.paths import REPO_ROOT
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = REPO_ROOT
 DEPLOY_CONFIG = REPO / "deploy" / "krl" / "RSI_EthernetConfig.xml"
 RELATIVE_CONFIG = REPO / "tests" / "data" / "RSI_EthernetConfig_relative.xml"
 

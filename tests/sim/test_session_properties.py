@@ -1,6 +1,6 @@
 """Property: over random sequences of sessions, pauses, reboots, losses, replays and absurd
 datagrams, every value the robot takes is within limits.step_deg of what it applied before, and
-the gateway keeps answering. Virtual time (tests/virtual_krc.py), the real CycleLoop and codec."""
+the gateway keeps answering. Virtual time (sim_devices/virtual_krc.py), the real CycleLoop and codec."""
 
 from __future__ import annotations
 

@@ -6,7 +6,7 @@ import pytest
 
 from drivers.registry import open_encoder, validate_encoder
 from sim_devices.bus_cell import BusCell
-from tests.waiting import wait_for
+from tests.support.waiting import wait_for
 
 
 def test_every_path_of_the_bus_cell_streams_the_joint_angle() -> None:

@@ -12,7 +12,7 @@ import pytest
 
 from drivers.slcan import CanFrame, LineSplitter, SlcanError, decode_frame, encode_frame
 from sim_devices.canhub import CanHub, SlcanChannel, parse_host_port, socketcan_available
-from tests.procs import child
+from tests.support.procs import child
 
 
 # --- codec ------------------------------------------------------------------------------------

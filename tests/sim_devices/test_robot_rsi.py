@@ -10,7 +10,6 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -40,8 +39,9 @@ from sim_devices.robot_rsi import (
     kr210_flange_pose_mm_deg,
     run,
 )
+from tests.support.paths import REPO_ROOT
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = REPO_ROOT
 DEPLOY_CONFIG = load_ethernet_config(REPO / "deploy" / "krl" / "RSI_EthernetConfig.xml")
 RELATIVE_CONFIG = load_ethernet_config(REPO / "tests" / "data" / "RSI_EthernetConfig_relative.xml")
 HOME = KR210_HOME_DEG

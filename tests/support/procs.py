@@ -10,8 +10,9 @@ import time
 from contextlib import contextmanager
 from typing import Iterator
 
+from tests.support.paths import REPO_ROOT
+
 _ADDRESS = re.compile(r"(socket://[0-9.]+:\d+|tcp://[0-9.]+:\d+|/dev/pts/\d+|/\S+)")
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @contextmanager
@@ -22,7 +23,7 @@ def child(
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
         [sys.executable, "-m", module, *args],
-        cwd=ROOT,
+        cwd=REPO_ROOT,
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,

@@ -22,15 +22,10 @@ from sim_devices.cell import CellSpec, EmulatedCell
 from sim_devices.e201 import E201Device, E201Emulator, E201Faults
 from sim_devices.program import PointProgram
 from sim_devices.readhead import Readhead, ReadheadParams
+from tests.support.net import free_udp_port
 
 HOME = KR210_HOME_DEG
 POINTS = [(5.0, -80.0, 85.0, 0.0, 10.0, 0.0), (-3.0, -95.0, 100.0, 0.0, 20.0, 0.0)]
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_full_session_armed_with_three_gratings_on_three_paths(tmp_path):

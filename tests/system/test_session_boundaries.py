@@ -36,17 +36,15 @@ def test_hilgw_run_armed_with_three_e201_gratings_at_4_ms_survives_rsi_off_on(tm
     the loop process of `hilgw run --arm` (feedback), three E201 adapters on ptys, the emulated
     KRC at 4 ms on the wall clock, its IPOC a running millisecond clock as real KRCs log it.
     RSI_OFF, 300 ms, RSI_ON once the correction has grown. (Before issue #15: a 0.1 deg step.)"""
-    import socket
     import time
 
     from gateway.config import load_config
     from gateway.ops.supervisor import Gateway
     from sim_devices.cell import CellSpec, EmulatedCell
     from sim_devices.robot_rsi import IpocAcrossSessions
+    from tests.support.net import free_udp_port
 
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_udp_port()
     spec = CellSpec(
         gateway_port=port,
         cycle_ms=4,

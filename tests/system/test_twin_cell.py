@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 
 import numpy as np
 
@@ -14,15 +13,10 @@ from sim_devices.program import PointProgram
 from sim_devices.tracker import EmulatedTracker, read_tracker_csv
 from sim_devices.twin import KR210Twin
 from sim_devices.twin_plant import TwinAxisPlant
+from tests.support.net import free_udp_port
 
 HOME = KR210_HOME_DEG
 POINTS = [(5.0, -80.0, 95.0, 0.0, 30.0, 0.0), (-3.0, -70.0, 100.0, 2.0, 45.0, 0.0)]
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_gateway_holds_the_twins_output_side_through_real_backlash(tmp_path) -> None:
@@ -39,7 +33,7 @@ def test_gateway_holds_the_twins_output_side_through_real_backlash(tmp_path) -> 
     # in wall time; on a loaded machine the gateway holds (DEGRADED) while samples are stale.
     program = PointProgram(POINTS, HOME, settle_timeout_s=15.0, on_measure=on_measure)
     spec = CellSpec(
-        gateway_port=_free_udp_port(),
+        gateway_port=free_udp_port(),
         cycle_ms=12,
         lockstep=True,
         program=program,

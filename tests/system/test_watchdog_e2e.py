@@ -11,20 +11,14 @@ import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
 from gateway.ops.procutil import descendants
+from tests.support.paths import REPO_ROOT
+from tests.support.net import free_udp_port
 
-ROOT = Path(__file__).resolve().parents[1]
 WATCHDOG_USEC = 2_000_000
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _messages(sock: socket.socket, seconds: float) -> list[tuple[float, str]]:
@@ -66,7 +60,7 @@ def test_watchdog_fed_while_the_robot_is_silent_and_not_while_the_loop_is_stoppe
     log = open(tmp_path / "gateway.log", "w+")
     supervisor = subprocess.Popen(
         [sys.executable, "-m", "cli", "run", "--config", str(tmp_path / "cell.toml"), "--status-interval-s", "0"],
-        cwd=ROOT,
+        cwd=REPO_ROOT,
         env=env,
         stdout=log,
         stderr=subprocess.STDOUT,

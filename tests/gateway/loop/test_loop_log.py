@@ -10,7 +10,7 @@ import select
 import time
 
 from gateway.loop.process import LogHandOff
-from tests.waiting import wait_for
+from tests.support.waiting import wait_for
 
 
 def test_messages_reach_the_stream_in_order():

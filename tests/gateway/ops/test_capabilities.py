@@ -14,9 +14,8 @@ import pytest
 
 from gateway.ops.procutil import CAP_IPC_LOCK, CAP_NET_BIND_SERVICE, CAP_SYS_NICE
 from gateway.ops.side_processes import SideProcess
-from tests.waiting import wait_for
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.support.waiting import wait_for
+from tests.support.paths import REPO_ROOT
 
 
 def cap_eff(pid: int) -> int:
@@ -49,11 +48,11 @@ def test_drop_is_a_no_op_without_capabilities_and_works_as_root():
     )
     result = subprocess.run(
         [sys.executable, "-c", code],
-        cwd=ROOT,
+        cwd=REPO_ROOT,
         capture_output=True,
         text=True,
         timeout=60,
-        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+        env=dict(os.environ, PYTHONPATH=str(REPO_ROOT)),
     )
     assert result.stdout.split() == ["True", "0000000000000000"], result.stderr
 
@@ -105,11 +104,11 @@ def test_a_service_user_s_children_get_no_capabilities_but_the_loop_keeps_them()
             "-c",
             _AMBIENT_PROBE,
         ],
-        cwd=ROOT,
+        cwd=REPO_ROOT,
         capture_output=True,
         text=True,
         timeout=60,
-        env={"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "PYTHONPATH": str(ROOT)},
+        env={"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "PYTHONPATH": str(REPO_ROOT)},
     )
     assert result.returncode == 0, result.stderr
     plain, loop_like, ambient_after = result.stdout.split(maxsplit=2)
@@ -127,10 +126,10 @@ def test_drop_capabilities_keeps_only_what_it_is_asked_to_in_this_process():
     )
     result = subprocess.run(
         [sys.executable, "-c", code],
-        cwd=ROOT,
+        cwd=REPO_ROOT,
         capture_output=True,
         text=True,
         timeout=60,
-        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+        env=dict(os.environ, PYTHONPATH=str(REPO_ROOT)),
     )
     assert int(result.stdout) == cap_eff(os.getpid()) & (1 << CAP_SYS_NICE), result.stderr

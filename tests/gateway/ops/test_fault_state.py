@@ -85,16 +85,13 @@ def test_where_the_file_lives(tmp_path):
 @pytest.mark.slow
 def test_the_loop_process_starts_in_the_persisted_fault_even_with_arm(tmp_path, monkeypatch):
     """The wiring: loop_main finds the file where fault_state_path says, and --arm does not clear it."""
-    import socket
-
     from gateway.loop.states import GatewayState
     from gateway.ops.supervisor import Gateway
-    from tests.waiting import wait_for
+    from tests.support.net import free_udp_port
+    from tests.support.waiting import wait_for
 
     monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path / "state"))
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
+    port = free_udp_port()
     cell = tmp_path / "cell.toml"
     cell.write_text(
         f'[rsi]\nrobot_ip = "127.0.0.1"\nlisten = "127.0.0.1"\nport = {port}\n\n'

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import time
 
 import pytest
@@ -15,13 +14,8 @@ from gateway.ops import supervisor as supervisor_module
 from gateway.loop.states import GatewayState
 from gateway.ipc.status_block import COUNTER_NAMES, N_BUCKETS, Command, StatusBlock
 from gateway.ops.supervisor import Gateway
-from tests.waiting import wait_for
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from tests.support.waiting import wait_for
+from tests.support.net import free_udp_port
 
 
 @pytest.mark.slow

@@ -6,7 +6,6 @@ import asyncio
 import re
 import struct
 import time
-from pathlib import Path
 
 from pymodbus.client import AsyncModbusTcpClient
 
@@ -14,8 +13,9 @@ from gateway.ops import plc_status
 from gateway.config import StatusConfig
 from gateway.loop.states import GatewayState
 from gateway.ipc.status_block import COUNTER_NAMES, N_BUCKETS, Command, StatusBlock
+from tests.support.paths import REPO_ROOT
 
-README = Path(__file__).resolve().parents[1] / "deploy" / "README.md"
+README = REPO_ROOT / "deploy" / "README.md"
 
 JOINTS = [(0.001234, -0.0035, 1_500_000, 5), (-0.25, 0.125, 250_000, 0)] + [(0.0, 0.0, 0, 0)] * 4
 

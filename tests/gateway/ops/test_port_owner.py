@@ -12,8 +12,7 @@ import pytest
 
 from gateway.ops.port_owner import PortHolder, port_in_use_message, udp_port_holders
 from gateway.ops.preflight import Level, SystemPaths, check_rsi_port
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.support.paths import REPO_ROOT
 
 
 @pytest.fixture
@@ -93,7 +92,7 @@ def test_hilgw_run_names_the_holder_and_exits_2(tmp_path, held_port):
     env = dict(os.environ, STATE_DIRECTORY=str(tmp_path), PYTHONUNBUFFERED="1")
     result = subprocess.run(
         [sys.executable, "-m", "cli", "run", "--config", str(tmp_path / "cell.toml")],
-        cwd=ROOT,
+        cwd=REPO_ROOT,
         env=env,
         capture_output=True,
         text=True,

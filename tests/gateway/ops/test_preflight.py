@@ -13,9 +13,9 @@ import pytest
 from gateway.ops import preflight
 from gateway.config import EncoderConfig, load_config
 from gateway.ops.preflight import Level, ProcessLimits, SystemPaths
+from tests.support.paths import REPO_ROOT
 
-REPO = Path(__file__).resolve().parents[1]
-EXAMPLE = REPO / "deploy" / "examples" / "cell.toml"
+EXAMPLE = REPO_ROOT / "deploy" / "examples" / "cell.toml"
 
 
 def _write(root: Path, relative: str, text: str | bytes) -> None:
@@ -241,7 +241,7 @@ def test_trace_space_in_hours(cell):
 
 
 def test_service_unit_limits(tmp_path, cell):
-    unit = REPO / "deploy" / "systemd" / "hil-gateway.service"
+    unit = REPO_ROOT / "deploy" / "systemd" / "hil-gateway.service"
     result = preflight.check_service_unit(unit, cell.rt)
     assert result.level is Level.PASS and "LimitRTPRIO=90, LimitMEMLOCK=infinity" in result.detail
     low = tmp_path / "hil-gateway.service"
@@ -284,7 +284,7 @@ segment_mb = 1.0
 """)
     try:
         status = preflight.main(
-            ["--config", str(cell_file), "--unit", str(REPO / "deploy" / "systemd" / "hil-gateway.service")]
+            ["--config", str(cell_file), "--unit", str(REPO_ROOT / "deploy" / "systemd" / "hil-gateway.service")]
         )
     finally:
         listener.close()

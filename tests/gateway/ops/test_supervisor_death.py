@@ -7,8 +7,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from tests.support.paths import REPO_ROOT
 
-ROOT = Path(__file__).resolve().parent.parent
 
 _SUPERVISOR = """
 from gateway.ops.driver_host import start_host
@@ -45,7 +45,7 @@ def _alive(pid: int) -> bool:
 
 
 def test_driver_host_exits_when_the_supervisor_is_killed_while_waiting_for_it():
-    supervisor = subprocess.Popen([sys.executable, "-c", _SUPERVISOR], cwd=ROOT)
+    supervisor = subprocess.Popen([sys.executable, "-c", _SUPERVISOR], cwd=REPO_ROOT)
     try:
         deadline = time.monotonic() + 30
         hosts = []

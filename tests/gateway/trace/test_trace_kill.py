@@ -12,7 +12,6 @@ import json
 import multiprocessing
 import os
 import signal
-import time
 from pathlib import Path
 
 import pytest
@@ -20,7 +19,8 @@ import pytest
 from gateway.trace.read import trace_info
 from gateway.trace.ring import TraceRing
 from gateway.trace.writer import StopFlag, run_writer
-from trace_helpers import FAULT, SCHEMA, config, make_record, produce, segment_seqs
+from tests.support.waiting import wait_for
+from tests.support.trace_helpers import FAULT, SCHEMA, config, make_record, produce, segment_seqs
 
 FORK = multiprocessing.get_context("fork")
 FLUSH_MS = 20.0
@@ -42,14 +42,6 @@ def start_writer(ring: TraceRing, directory: Path, stop) -> multiprocessing.Proc
     )
     process.start()
     return process
-
-
-def wait_for(condition, timeout_s: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError("timed out waiting for the trace processes")
-        time.sleep(0.01)
 
 
 def check_directory(directory: Path) -> list[int]:

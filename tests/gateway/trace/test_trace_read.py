@@ -11,7 +11,7 @@ import pytest
 from gateway.trace.read import TraceReadError, add_arguments, read_trace, run, trace_info
 from gateway.trace.ring import TraceRing
 from gateway.trace.writer import TraceWriter, repair_partial_rows
-from trace_helpers import SCHEMA, FakeClock, config, make_record
+from tests.support.trace_helpers import SCHEMA, FakeClock, config, make_record
 
 
 @pytest.fixture

@@ -10,7 +10,7 @@ import pytest
 
 from gateway.trace import ring as trace_ring
 from gateway.trace.ring import RingError, TraceRing
-from trace_helpers import SCHEMA, check_record, make_record
+from tests.support.trace_helpers import SCHEMA, check_record, make_record
 
 FORK = multiprocessing.get_context("fork")
 

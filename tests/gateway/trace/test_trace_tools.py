@@ -3,7 +3,6 @@ emulated cell (lockstep RSI, three gratings on three device paths)."""
 
 from __future__ import annotations
 
-import socket
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -23,6 +22,7 @@ from sim_devices.cell import CellSpec, EmulatedCell
 from sim_devices.program import PointProgram
 from sim_devices.recorded_program import RecordedProgram, program_setpoints_deg
 from sim_devices.robot_rsi import LagDeadTimeServo, SensorInputs
+from tests.support.net import free_udp_port
 
 HOME = KR210_HOME_DEG
 POINTS = [(5.0, -82.0, 86.0, 0.0, 10.0, 0.0), (-2.0, -92.0, 95.0, 0.0, 15.0, 0.0)]
@@ -36,12 +36,6 @@ NO_FAULT_LATCH = "[limits]\ndegraded_fault_cycles = 1000000\n"
 PACE_S = 0.002  # and each lockstep cycle takes at least this much wall time (the emulators get the GIL)
 START_TIMEOUT_S = 300.0  # process start-up on a machine shared with other work can be slow
 REPLY_TIMEOUT_S = 5.0  # a lockstep reply is late only after this: no timing is judged here
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

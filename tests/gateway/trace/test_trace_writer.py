@@ -15,7 +15,16 @@ from gateway import __version__
 from gateway.trace.read import read_trace, trace_info
 from gateway.trace.ring import TraceRing
 from gateway.trace.writer import TraceWriter
-from trace_helpers import ARMED, FAULT, SCHEMA, FakeClock, config, make_record, read_csv_strict, segment_seqs
+from tests.support.trace_helpers import (
+    ARMED,
+    FAULT,
+    SCHEMA,
+    FakeClock,
+    config,
+    make_record,
+    read_csv_strict,
+    segment_seqs,
+)
 
 FORK = multiprocessing.get_context("fork")
 
