@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test check bench fuzz soak setup clean
+.PHONY: demo test test-quick check bench fuzz soak setup clean
 
 setup: $(STAMP)
 
@@ -32,6 +32,11 @@ check: $(STAMP)
 
 test: check
 	$(PY) -m pytest -q
+
+# For local work: the tests not marked slow (whole-stack runs, process start-ups, long
+# property and concurrency runs), in under a minute on 2 cores. `make test` runs them all.
+test-quick: $(STAMP)
+	$(PY) -m pytest -q -m "not slow"
 
 bench: $(STAMP)
 	$(PY) -m bench.run_all

@@ -3,7 +3,7 @@ tests/support/ only, and nothing edits sys.path."""
 
 from __future__ import annotations
 
-import ast
+import re
 from pathlib import Path
 
 from tests.support.paths import REPO_ROOT
@@ -11,10 +11,31 @@ from tests.support.paths import REPO_ROOT
 TESTS = REPO_ROOT / "tests"
 #: Folders of tests that are not one package's: whole-stack runs and the shared helpers.
 OWN_FOLDERS = {"system", "support"}
+#: An import statement, also an indented one: `from MODULE import NAMES` or `import MODULES`.
+SYS_PATH_EDIT = re.compile(r"\bsys\.path\s*(?:\.\w+\(|\[|\+?=)")
+IMPORT = re.compile(r"^\s*(?:from\s+([\w.]+)\s+import\s+(.*)|import\s+([\w., ]+))")
 
 
 def _modules() -> list[Path]:
     return sorted(p for p in TESTS.rglob("*.py") if "__pycache__" not in p.parts)
+
+
+def _names_a_test_module(from_module: str | None, names: str | None, modules: str | None) -> bool:
+    """True for an import of a test module, or of anything under tests/ but tests.support."""
+    if from_module is None:
+        candidates = [m.strip().split(" ")[0] for m in (modules or "").split(",")]
+    elif from_module == "tests" or from_module.startswith("tests."):
+        # `from tests import test_x` / `from tests.rsi import test_x` name the module in NAMES
+        candidates = [from_module] + [f"{from_module}.{n.strip()}" for n in (names or "").strip("()").split(",")]
+    else:
+        candidates = [from_module]
+    for module in candidates:
+        parts = module.split(".")
+        if any(part.startswith("test_") for part in parts):
+            return True
+        if parts[0] == "tests" and len(parts) > 1 and parts[1] != "support":
+            return True
+    return False
 
 
 def test_every_test_folder_is_a_package() -> None:
@@ -47,18 +68,10 @@ def test_helpers_live_in_support_and_nothing_imports_a_test_module_or_edits_sys_
             and relative.parts[0] != "support"
         ):
             problems.append(f"{relative}: a helper outside tests/support/")
-        tree = ast.parse(path.read_text(), filename=str(path))
-        for node in ast.walk(tree):
-            if isinstance(node, ast.ImportFrom) and node.module:
-                imported = [node.module] + [f"{node.module}.{alias.name}" for alias in node.names]
-            elif isinstance(node, ast.Import):
-                imported = [alias.name for alias in node.names]
-            else:
-                imported = []
-            for module in imported:
-                last = module.rsplit(".", 1)[-1]
-                if last.startswith("test_") or (module.startswith("tests.") and not module.startswith("tests.support")):
-                    problems.append(f"{relative}:{node.lineno}: imports {module}")
-            if isinstance(node, ast.Attribute) and node.attr == "path" and getattr(node.value, "id", None) == "sys":
-                problems.append(f"{relative}:{node.lineno}: uses sys.path")
+        for number, line in enumerate(path.read_text().splitlines(), 1):
+            imported = IMPORT.match(line)
+            if imported and _names_a_test_module(*imported.groups()):
+                problems.append(f"{relative}:{number}: {line.strip()}")
+            if SYS_PATH_EDIT.search(line):
+                problems.append(f"{relative}:{number}: uses sys.path")
     assert not problems, problems

@@ -223,6 +223,7 @@ def _cycle_trace(n_poses: int = 2) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in rows.items()}
 
 
+@pytest.mark.slow
 def test_plots_and_report_non_blank(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     errors = {
@@ -252,6 +253,7 @@ def test_plots_and_report_non_blank(tmp_path: Path) -> None:
     assert markdown_table({}).count("\n") == 2
 
 
+@pytest.mark.slow
 def test_cli_plan_fit_validate_report(tmp_path: Path, budget: Path, capsys) -> None:
     out = tmp_path / "camp"
     assert (

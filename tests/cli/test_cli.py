@@ -32,6 +32,7 @@ def test_no_command_prints_help_and_fails():
     assert result.returncode == 2 and "COMMAND" in result.stdout
 
 
+@pytest.mark.slow
 def test_config_check_good_file():
     result = run("config", "check", "deploy/examples/cell.toml")
     assert result.returncode == 0, result.stderr
@@ -39,6 +40,7 @@ def test_config_check_good_file():
     assert "driver processes: e201-j1 (J1), e201-j2 (J2), e201-j3 (J3)" in result.stdout
 
 
+@pytest.mark.slow
 def test_config_check_shows_encoders_sharing_a_driver_host(tmp_path):
     text = (REPO_ROOT / "deploy" / "examples" / "cell.toml").read_text().replace('# host = "usb"', 'host = "usb"', 1)
     cell = tmp_path / "cell.toml"
@@ -51,6 +53,7 @@ def test_config_check_shows_encoders_sharing_a_driver_host(tmp_path):
     assert "driver processes: host-usb (J1 J2), e201-j3 (J3)" in result.stdout
 
 
+@pytest.mark.slow
 def test_config_check_bad_file_exits_2_and_names_the_key(tmp_path):
     bad = tmp_path / "cell.toml"
     bad.write_text('[rsi]\nrobot_ip = "10.0.0.2"\ncycle_ms = 8\n')
@@ -94,6 +97,7 @@ def test_emulator_process_serves_the_real_driver_and_stops_on_ctrl_c(emulator_pr
     assert process.returncode == 0 and "stopped after" in out
 
 
+@pytest.mark.slow
 def test_stream_command_against_an_emulator(emulator_process, tmp_path):
     _, address = emulator_process
     cell = tmp_path / "cell.toml"

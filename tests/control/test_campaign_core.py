@@ -150,6 +150,7 @@ def test_error_stats_and_approach_directions() -> None:
     np.testing.assert_array_equal(approach_directions(q, [0.0, 0.0]), [[1, 1], [-1, 1], [-1, 1], [1, -1]])
 
 
+@pytest.mark.slow
 def test_end_to_end_registration_kriging_far_below_uncompensated(nominal: Robot, campaign) -> None:
     rng, reg_plan, samples, validation = campaign
     cell = SyntheticCell.draw(nominal.description, seed=7, non_geometric=False)
@@ -185,6 +186,7 @@ def test_end_to_end_registration_kriging_far_below_uncompensated(nominal: Robot,
     assert exact_fit["max_mm"] < 0.01 < error_stats(np.linalg.norm(e_v0, axis=1))["mean_mm"]
 
 
+@pytest.mark.slow
 def test_approach_inputs_capture_lost_motion(nominal: Robot, campaign) -> None:
     rng, _, samples, validation = campaign
     cell = SyntheticCell.draw(nominal.description, seed=8, non_geometric=True, noise=False)
@@ -234,6 +236,7 @@ def test_identifiable_set_has_27_parameters(nominal: Robot, campaign) -> None:
     assert set(names) <= set(parameter_pool(6))
 
 
+@pytest.mark.slow
 def test_lm_recovers_injected_offsets_noise_free(nominal: Robot, campaign) -> None:
     _, _, samples, validation = campaign
     pool = parameter_pool(6)
@@ -272,6 +275,7 @@ def test_lm_recovers_injected_offsets_noise_free(nominal: Robot, campaign) -> No
     )
 
 
+@pytest.mark.slow
 def test_lm_reduces_error_on_noisy_data(nominal: Robot, campaign) -> None:
     rng, reg_plan, samples, validation = campaign
     cell = SyntheticCell.draw(nominal.description, seed=9, non_geometric=False)

@@ -250,6 +250,7 @@ def test_inverse_from_cholesky_is_the_inverse(m: int) -> None:
     )
 
 
+@pytest.mark.slow
 def test_likelihood_matches_the_reference_fit_for_one_and_several_outputs() -> None:
     x, y = samples(m=50)
     model = Kriging(shared_theta=False).fit(x, y, theta=0.7)
@@ -297,6 +298,7 @@ def test_screening_one_cholesky_scores_every_output() -> None:
             assert values[c, k] == pytest.approx(np.log(Kriging().fit(x, y[:, k], theta=theta).psi), abs=1e-9)
 
 
+@pytest.mark.slow
 def test_search_stops_when_it_joins_a_searched_basin() -> None:
     x, y = noisy_samples(m=60)
     model = Kriging().fit(x, y[:, 0], theta=1.0)
@@ -315,6 +317,7 @@ def test_search_stops_when_it_joins_a_searched_basin() -> None:
     assert np.linalg.norm(x_stop - end_x) < SEARCH_DEFAULT.join_radius and value >= end_value
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shared", [False, True])
 def test_default_search_is_no_worse_than_the_exhaustive_one_with_fewer_evaluations(shared: bool) -> None:
     x, y = noisy_samples(m=80)

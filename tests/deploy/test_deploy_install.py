@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 
 import pytest
+
 from tests.support.paths import REPO_ROOT
 
 INSTALL = REPO_ROOT / "deploy" / "install.sh"
@@ -58,13 +60,15 @@ def test_installed_hilgw_runs(installed):
     assert "skipping the system user" in first.stdout
     result = subprocess.run([str(prefix / "bin" / "hilgw"), "--help"], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0 and result.stdout.startswith("usage: hilgw")
-    # The installed package is a real copy, not the source tree.
+    # The installed package is a real copy, not the source tree (a PYTHONPATH of the caller's
+    # checkout would put the source tree first, as it would for the service: not inherited here).
     where = subprocess.run(
         [str(prefix / "venv" / "bin" / "python"), "-c", "import gateway; print(gateway.__file__)"],
         capture_output=True,
         text=True,
         timeout=60,
         cwd=prefix,
+        env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"},
     )
     assert where.stdout.strip().startswith(str(prefix / "venv"))
 

@@ -224,6 +224,7 @@ def test_readhead_error_and_warning_bits(pair) -> None:
     _recovers(emulator, driver)
 
 
+@pytest.mark.slow
 def test_across_processes_through_the_hub() -> None:
     with (
         child("sim_devices.canhub", "--listen", "127.0.0.1:0") as (_hub, address),
@@ -259,6 +260,7 @@ def test_across_processes_through_the_hub() -> None:
             assert driver.latest().ok and driver.counters.crc_errors == 0
 
 
+@pytest.mark.slow
 def test_hub_restart_is_survived_by_adapter_and_driver() -> None:
     with child("sim_devices.canhub", "--listen", "127.0.0.1:0") as (hub, address):
         port = address.rsplit(":", 1)[1]

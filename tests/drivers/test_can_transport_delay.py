@@ -231,6 +231,7 @@ def _ages_after_the_delay(hub: CanHub, recorder: _Recorder, driver) -> list[floa
     return [(published - sample.time_ns) / MS for published, sample in recorder.since(settled_ns)]
 
 
+@pytest.mark.slow
 def test_cia406_samples_through_a_delaying_hub_are_at_least_as_old_as_the_delay() -> None:
     recorder = _Recorder()
     with CanHub() as hub:
@@ -262,6 +263,7 @@ def test_cia406_samples_through_a_delaying_hub_are_at_least_as_old_as_the_delay(
     assert min(ages_ms) >= DELAY_MS, ages_ms
 
 
+@pytest.mark.slow
 def test_biss_can_samples_through_a_hub_that_starts_holding_frames_are_aged() -> None:
     recorder = _Recorder()
     with CanHub() as hub:

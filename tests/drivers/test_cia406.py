@@ -357,6 +357,7 @@ def test_device_reboot_is_reconfigured(pair) -> None:
 
 
 # --- across processes through the hub ---------------------------------------------------------
+@pytest.mark.slow
 def test_across_processes_through_hub_and_recovers_from_hub_restart() -> None:
     with child("sim_devices.canhub", "--listen", "127.0.0.1:0") as (hub, address):
         port = address.rsplit(":", 1)[1]

@@ -229,6 +229,7 @@ def test_unplug_and_replug_recover_without_restart(cell):
     assert driver.latest().raw_counts == readhead.counts_at(ANGLE_DEG)
 
 
+@pytest.mark.slow
 def test_silent_adapter_is_reopened_and_resumes(cell):
     _, device, _, driver, _ = cell
     assert wait_for(lambda: driver.latest().ok)

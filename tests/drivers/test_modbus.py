@@ -376,6 +376,7 @@ def test_rtu_over_a_pty_pair(word_order) -> None:
             assert driver.counters.malformed == 0
 
 
+@pytest.mark.slow
 def test_across_processes_tcp() -> None:
     with child("sim_devices.modbus", "--listen", "127.0.0.1:0", "--position-bits", "32", "--angle-deg", "-20") as (
         _proc,
@@ -387,6 +388,7 @@ def test_across_processes_tcp() -> None:
             assert driver.latest().raw_counts == Readhead(ReadheadParams(position_bits=32)).counts_at(-20.0)
 
 
+@pytest.mark.slow
 def test_across_processes_rtu_on_a_pty_pair() -> None:
     with child("sim_devices.modbus", "--pty", "--baudrate", "115200", "--position-bits", "36") as (_proc, path):
         driver = _driver(path, baudrate=115200, poll_ms=5.0)

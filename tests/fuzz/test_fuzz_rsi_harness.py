@@ -12,6 +12,7 @@ import sys
 import types
 
 import pytest
+
 from tests.support.paths import REPO_ROOT
 
 CORPUS = REPO_ROOT / "fuzz" / "corpus" / "rsi"

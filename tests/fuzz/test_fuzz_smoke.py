@@ -6,11 +6,13 @@ import subprocess
 import sys
 
 import pytest
+
 from tests.support.paths import REPO_ROOT
 
 pytest.importorskip("atheris", reason="atheris is a fuzz-only dependency (fuzz/requirements.txt), not installed")
 
 
+@pytest.mark.slow
 def test_every_harness_runs_its_corpus_and_mutations_without_a_crash(tmp_path):
     process = subprocess.run(
         [sys.executable, "-m", "fuzz.run", "--runs", "1500", "--out", str(tmp_path)],

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+import pytest
 
 from sim.plant_cell import STEP_DEG, virtual_plant
 from sim.session_scenarios import play
@@ -30,6 +31,7 @@ EVENTS = st.one_of(
 )
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(events=st.lists(EVENTS, min_size=1, max_size=12), seed=st.integers(0, 2**16))
 def test_every_value_the_robot_takes_is_within_the_step_limit(events, seed):

@@ -179,6 +179,7 @@ def test_lockstep_barrier_waits_for_two_fresh_readings_and_gives_up_on_a_silent_
         cell.close()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_a_reduced_experiment_runs_every_stage_through_the_real_stack(tmp_path, capsys, monkeypatch):
     out = tmp_path / "exp"
@@ -337,6 +338,7 @@ def _scheduled(tmp_path, monkeypatch, after):
     return experiment, started
 
 
+@pytest.mark.slow
 def test_sessions_start_while_an_earlier_session_is_analysed(tmp_path, monkeypatch):
     analysed = []
 

@@ -9,6 +9,7 @@ from sim_devices.bus_cell import BusCell
 from tests.support.waiting import wait_for
 
 
+@pytest.mark.slow
 def test_every_path_of_the_bus_cell_streams_the_joint_angle() -> None:
     angles = {1: lambda: 10.0, 2: lambda: -5.0, 3: lambda: 0.25}
     # Every device and driver shares this one process here; a lighter bus keeps the GIL free enough

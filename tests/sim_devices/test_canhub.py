@@ -164,6 +164,7 @@ bus.shutdown()
 """
 
 
+@pytest.mark.slow
 def test_python_can_across_processes_through_hub_process() -> None:
     with child("sim_devices.canhub", "--listen", "127.0.0.1:0") as (_hub, address):
         rx = can.Bus(interface="slcan", channel=address, sleep_after_open=0, bitrate=500_000)

@@ -217,6 +217,7 @@ def test_uncompensated_error_of_the_shipped_seed_is_in_the_budget_range() -> Non
     assert result["max_mm"] < 2.0
 
 
+@pytest.mark.slow
 def test_kriging_on_the_quasi_static_twin_removes_most_of_the_error() -> None:
     text = (
         SHIPPED_BUDGET_PATH.read_text()

@@ -6,8 +6,9 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.slow  # whole-stack run: make test-quick leaves it out
 
-@pytest.mark.slow
+
 def test_cell_demo_runs_and_reports(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "cli", "demo", "--out", str(tmp_path)], capture_output=True, text=True, timeout=180

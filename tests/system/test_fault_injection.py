@@ -11,6 +11,7 @@ import resource
 import time
 
 import numpy as np
+import pytest
 
 from bench.cell_run import CellRun, LoopingProgram, POINTS_DEG
 from bench.fault_campaign import STALE_NS, _pace
@@ -18,6 +19,8 @@ from control.kinematics import KR210_HOME_DEG
 from drivers.sample import SampleFlags
 from gateway.loop.states import GatewayState, HoldReason
 from gateway.trace.read import read_trace, trace_info
+
+pytestmark = pytest.mark.slow  # whole-stack run: make test-quick leaves it out
 
 PATHS = {1: "e201-pty", 2: "cia406", 3: "modbus"}
 _UNUSABLE = int(~SampleFlags.WARNING) & 0xFFFF

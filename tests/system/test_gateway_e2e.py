@@ -24,6 +24,8 @@ from sim_devices.program import PointProgram
 from sim_devices.readhead import Readhead, ReadheadParams
 from tests.support.net import free_udp_port
 
+pytestmark = pytest.mark.slow  # whole-stack run: make test-quick leaves it out
+
 HOME = KR210_HOME_DEG
 POINTS = [(5.0, -80.0, 85.0, 0.0, 10.0, 0.0), (-3.0, -95.0, 100.0, 0.0, 20.0, 0.0)]
 

@@ -15,6 +15,8 @@ import pytest
 from sim.plant_cell import STEP_DEG
 from sim.session_scenarios import UDP_SCENARIOS, run_udp_scenario
 
+pytestmark = pytest.mark.slow  # whole-stack run: make test-quick leaves it out
+
 
 @pytest.mark.parametrize("name", list(UDP_SCENARIOS))
 def test_no_scenario_makes_the_robot_step_more_than_the_limit(name):
@@ -30,7 +32,6 @@ def test_no_scenario_makes_the_robot_step_more_than_the_limit(name):
     assert result["correction_before_deg"][:3] == pytest.approx([-0.2, 0.1, -0.15], abs=0.002), result
 
 
-@pytest.mark.slow
 def test_hilgw_run_armed_with_three_e201_gratings_at_4_ms_survives_rsi_off_on(tmp_path, ipoc="clock"):
     """The integrator's test of issue #15, on the whole stack: the supervisor, driver hosts and
     the loop process of `hilgw run --arm` (feedback), three E201 adapters on ptys, the emulated

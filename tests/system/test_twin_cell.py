@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-
 import numpy as np
+import pytest
 
 from control.kinematics import KR210_HOME_DEG
 from gateway.ops.supervisor import Gateway
@@ -14,6 +14,8 @@ from sim_devices.tracker import EmulatedTracker, read_tracker_csv
 from sim_devices.twin import KR210Twin
 from sim_devices.twin_plant import TwinAxisPlant
 from tests.support.net import free_udp_port
+
+pytestmark = pytest.mark.slow  # whole-stack run: make test-quick leaves it out
 
 HOME = KR210_HOME_DEG
 POINTS = [(5.0, -80.0, 95.0, 0.0, 30.0, 0.0), (-3.0, -70.0, 100.0, 2.0, 45.0, 0.0)]

@@ -18,6 +18,8 @@ from gateway.ops.procutil import descendants
 from tests.support.paths import REPO_ROOT
 from tests.support.net import free_udp_port
 
+pytestmark = pytest.mark.slow  # whole-stack run: make test-quick leaves it out
+
 WATCHDOG_USEC = 2_000_000
 
 
@@ -39,7 +41,6 @@ def _largest_gap_s(times: list[float]) -> float:
     return max(b - a for a, b in zip(times, times[1:]))
 
 
-@pytest.mark.slow
 def test_watchdog_fed_while_the_robot_is_silent_and_not_while_the_loop_is_stopped(tmp_path):
     port = free_udp_port()
     (tmp_path / "cell.toml").write_text(

@@ -2,6 +2,8 @@
 
 import multiprocessing as mp
 
+import pytest
+
 from drivers.sample import EncoderSample, SampleFlags
 from gateway.ipc.sample_board import SampleBoard
 
@@ -26,6 +28,7 @@ def test_empty_slot_reads_none_and_round_trip():
         board.close()
 
 
+@pytest.mark.slow
 def test_concurrent_writer_process_is_never_torn():
     board = SampleBoard.create()
     try:

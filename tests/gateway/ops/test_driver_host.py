@@ -11,6 +11,7 @@ from sim_devices.e201 import E201Device, E201Emulator
 from sim_devices.readhead import Readhead, ReadheadParams
 
 
+@pytest.mark.slow
 def test_host_process_publishes_samples_and_counters():
     readhead = Readhead(ReadheadParams(position_bits=26))
     readhead.set_angle_deg(-42.0)
@@ -54,6 +55,7 @@ def test_grouping_one_host_per_adapter_or_bus():
         )
 
 
+@pytest.mark.slow
 def test_hosts_start_together_and_a_host_that_fails_takes_the_others_down():
     readhead = Readhead(ReadheadParams(position_bits=26))
     board, counters = SampleBoard.create(), CounterBoard.create()

@@ -10,6 +10,8 @@ import signal
 import sys
 import time
 
+import pytest
+
 from gateway.ops.driver_host import start_host
 from gateway.ops.procutil import without_main_import
 from gateway.ipc.sample_board import CounterBoard, SampleBoard
@@ -49,6 +51,7 @@ def _usable_since(board: SampleBoard, joint: int, since_ns: int) -> bool:
     )
 
 
+@pytest.mark.slow
 def test_killed_hosts_are_restarted_and_their_joints_deliver_usable_samples_again() -> None:
     e201_head, cia_head, biss_head = _readhead(-10.0, 26), _readhead(4.0, 32), _readhead(7.0, 26)
     messages: list[str] = []

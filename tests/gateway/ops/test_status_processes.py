@@ -11,6 +11,7 @@ import time
 import urllib.request
 
 from pymodbus.client import AsyncModbusTcpClient
+import pytest
 
 from gateway.ops import plc_status
 from gateway.loop.states import GatewayState
@@ -78,6 +79,7 @@ def _publish(block, heartbeat, state):
     )
 
 
+@pytest.mark.slow
 def test_processes_follow_the_status_block(tmp_path):
     block = StatusBlock.create()
     _publish(block, 5, GatewayState.PASSIVE)
@@ -141,6 +143,7 @@ def test_attach_status_block_survives_a_reader_process_exit():
         block.close()
 
 
+@pytest.mark.slow
 def test_missing_status_block_is_reported(tmp_path):
     cell = _cell(tmp_path, _free_port(), _free_port())
     for module in ("gateway.ops.plc_status", "gateway.ops.metrics"):
@@ -153,6 +156,7 @@ def test_missing_status_block_is_reported(tmp_path):
         assert result.returncode == 1 and "no status block named 'hilgw-no-such-block'" in result.stderr
 
 
+@pytest.mark.slow
 def test_side_processes_from_the_cell_file(tmp_path):
     from gateway.config import load_config
     from gateway.ops.side_processes import restart_dead, side_processes

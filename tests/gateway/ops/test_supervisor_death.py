@@ -7,6 +7,9 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import pytest
+
 from tests.support.paths import REPO_ROOT
 
 
@@ -44,6 +47,7 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
+@pytest.mark.slow
 def test_driver_host_exits_when_the_supervisor_is_killed_while_waiting_for_it():
     supervisor = subprocess.Popen([sys.executable, "-c", _SUPERVISOR], cwd=REPO_ROOT)
     try:

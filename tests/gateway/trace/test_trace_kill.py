@@ -68,6 +68,7 @@ def ring():
     created.close()
 
 
+@pytest.mark.slow
 def test_sigkill_of_the_writer_loses_at_most_the_unflushed_rows(ring, tmp_path):
     stop_producer, stop_writer = StopFlag(FORK), StopFlag(FORK)
     producer = FORK.Process(target=produce, args=(ring.name, stop_producer, PERIOD_S))
@@ -107,6 +108,7 @@ def test_sigkill_of_the_writer_loses_at_most_the_unflushed_rows(ring, tmp_path):
                 process.kill()
 
 
+@pytest.mark.slow
 def test_sigkill_of_the_producer_loses_nothing_published(ring, tmp_path):
     stop_producer, stop_writer = StopFlag(FORK), StopFlag(FORK)
     producer = FORK.Process(target=produce, args=(ring.name, stop_producer, PERIOD_S))
@@ -134,6 +136,7 @@ def test_sigkill_of_the_producer_loses_nothing_published(ring, tmp_path):
                 process.kill()
 
 
+@pytest.mark.slow
 def test_sigterm_stops_a_spawned_writer_cleanly(ring, tmp_path):
     from gateway.trace.writer import start_writer_process
 

@@ -141,6 +141,7 @@ def _producer(name: str, count: int, results) -> None:
     results.put(accepted)
 
 
+@pytest.mark.slow
 def test_concurrent_producer_process_nothing_corrupted_counts_exact():
     count = 60_000
     ring = TraceRing.create(None, SCHEMA, 64)

@@ -141,6 +141,7 @@ def _value_strategy(code):
     return st.integers(low, high)
 
 
+@pytest.mark.slow
 def test_every_code_round_trips_through_struct_and_csv_text():
     from hypothesis import given, settings
     from hypothesis import strategies as st

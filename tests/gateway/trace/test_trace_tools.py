@@ -82,6 +82,7 @@ def assert_real_png(path: Path, min_kb: float = 15.0, max_kb: float = 400.0) -> 
 # --- plot -------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_the_recording_has_one_arrival_per_point_and_settles(recording):
     trace = read_trace(recording)
     runs = arrival_runs(trace)
@@ -93,6 +94,7 @@ def test_the_recording_has_one_arrival_per_point_and_settles(recording):
         assert np.abs(trace["j2.error_deg"][start:end][settled]).max() <= 0.0005
 
 
+@pytest.mark.slow
 def test_limits_come_from_the_cell_file_the_sidecar_names(recording):
     limits = limits_for_trace(recording)
     assert limits.cycle_ms == 12.0  # from the sidecar (the default would be 4)
@@ -105,6 +107,7 @@ def test_limits_come_from_the_cell_file_the_sidecar_names(recording):
     assert "cell.toml" in limits.source
 
 
+@pytest.mark.slow
 def test_overview_and_pose_plots_are_real_images(recording, tmp_path):
     trace = read_trace(recording)
     overview = plot_overview(trace, limits_for_trace(recording), tmp_path / "overview.png")
@@ -119,6 +122,7 @@ def test_overview_and_pose_plots_are_real_images(recording, tmp_path):
         plot_pose_convergence(trace, 0, [4], 0.0005, tmp_path / "none.png")
 
 
+@pytest.mark.slow
 def test_plot_cli_writes_overview_and_pose_files(recording, tmp_path, capsys):
     out = tmp_path / "plots" / "run.png"
     assert (
@@ -151,6 +155,7 @@ def test_plot_cli_writes_overview_and_pose_files(recording, tmp_path, capsys):
 # --- export -----------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_parquet_round_trip_keeps_values_types_and_units(recording, tmp_path):
     pytest.importorskip("pyarrow", reason="the optional export extra pyarrow is not installed")
     import pyarrow.parquet as pq
@@ -167,6 +172,7 @@ def test_parquet_round_trip_keeps_values_types_and_units(recording, tmp_path):
     assert b'"cycle_ms": 12' in table.schema.metadata[b"hilgw.sidecar"]
 
 
+@pytest.mark.slow
 def test_mf4_round_trip_keeps_values_units_and_time(recording, tmp_path):
     pytest.importorskip("asammdf", reason="the optional export extra asammdf is not installed")
     from asammdf import MDF
@@ -193,13 +199,14 @@ def test_mf4_round_trip_keeps_values_units_and_time(recording, tmp_path):
 @pytest.mark.parametrize(
     "fmt, module, pin", [("parquet", "pyarrow", "pyarrow==26.0.1"), ("mf4", "asammdf", "asammdf==8.8.28")]
 )
-def test_a_missing_extra_names_the_package_and_the_pip_command(
-    recording, tmp_path, monkeypatch, capsys, fmt, module, pin
-):
+def test_a_missing_extra_names_the_package_and_the_pip_command(tmp_path, monkeypatch, capsys, fmt, module, pin):
+    # An empty trace directory: the missing extra is named before any trace is read.
+    empty = tmp_path / "traces"
+    empty.mkdir()
     monkeypatch.setitem(sys.modules, module, None)  # import now fails as if not installed
     with pytest.raises(MissingExtra, match=rf"pip install '{pin}'"):
-        export_trace(recording, fmt, tmp_path / "out")
-    assert hilgw(["trace", "export", str(recording), "--format", fmt, "--out", str(tmp_path / "out")]) == 1
+        export_trace(empty, fmt, tmp_path / "out")
+    assert hilgw(["trace", "export", str(empty), "--format", fmt, "--out", str(tmp_path / "out")]) == 1
     assert module in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
@@ -237,6 +244,7 @@ def test_recorded_program_hands_out_rows_in_order_then_holds_the_last():
     assert program.settled == [True, True, True]
 
 
+@pytest.mark.slow
 def test_replay_into_a_fresh_gateway_sends_the_recorded_setpoints(recording, tmp_path):
     session = load_session(recording)
     recorded = read_trace(recording)
@@ -285,6 +293,7 @@ def test_replay_into_a_fresh_gateway_sends_the_recorded_setpoints(recording, tmp
     assert not np.array_equal(replayed["corr.a1_deg"], recorded["corr.a1_deg"])
 
 
+@pytest.mark.slow
 def test_replay_cli_refuses_bad_input_by_name(recording, tmp_path, capsys):
     assert (
         hilgw(
