@@ -51,7 +51,11 @@ class PyserialReadsE201(E201Driver):
         self._raw_io = False
 
 
-@pytest.fixture(params=["pty", "tcp", "pty-pyserial"])
+# The pty link is the quick set's; the TCP adapter and pyserial reads repeat every test on
+# their own link (make test runs all three).
+@pytest.fixture(
+    params=["pty", pytest.param("tcp", marks=pytest.mark.slow), pytest.param("pty-pyserial", marks=pytest.mark.slow)]
+)
 def cell(request, tmp_path):
     readhead = Readhead(ReadheadParams(position_bits=BITS, radius_mm=400.0))
     readhead.set_angle_deg(ANGLE_DEG)
