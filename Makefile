@@ -10,7 +10,7 @@ WHEELHOUSE ?= dist/wheelhouse
 WHEELHOUSE_PYTHON_VERSION ?=
 WHEELHOUSE_PLATFORM ?=
 
-.PHONY: demo test check bench fuzz soak setup clean lock wheelhouse
+.PHONY: demo test test-quick check bench fuzz soak setup clean lock wheelhouse
 
 setup: $(STAMP)
 
@@ -89,6 +89,11 @@ check: $(STAMP)
 
 test: check
 	$(PY) -m pytest -q
+
+# For local work: the tests not marked slow (whole-stack runs, process start-ups, long
+# property and concurrency runs), in under a minute on 2 cores. `make test` runs them all.
+test-quick: $(STAMP)
+	$(PY) -m pytest -q -m "not slow"
 
 bench: $(STAMP)
 	$(PY) -m bench.run_all

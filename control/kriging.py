@@ -30,7 +30,7 @@ The settings live in Kriging.search (SearchSettings). SEARCH_EXHAUSTIVE is the p
 optimiser: the same without the early stop (10-15 % more evaluations for the same optima
 on bench/bench_kriging_robustness.py's data sets). Looser exploratory tolerances are not
 safe: searches stopped on a flat stretch miss basins that the tight ones reach (psi 1 %
-worse on tests/test_control_kriging.py's noisy field).
+worse on tests/control/test_control_kriging.py's noisy field).
 Fewer starts (e.g. n_starts=3, n_screen=40) are faster again and enough on smooth error
 fields, not always on noisy ones.
 

@@ -1,7 +1,7 @@
 """atheris harness: the RSI <Rob> parser (generic and learned fast path, with and without the
 applied-correction element) and the <Sen> parser.
 
-Invariant (fuzz/rsi_cases.py, also checked by tests/test_codec_properties.py): a parser either
+Invariant (fuzz/rsi_cases.py, also checked by tests/drivers/test_codec_properties.py): a parser either
 returns a frame whose every number is within its bound (axes 1e5 deg/mm, Cartesian 1e6,
 Delay 0..2**31-1, IPOC 0..2**64-1, finite) or raises RsiRejected, never another exception;
 the generic scanner and the learned fast path give the same outcome.

@@ -1,5 +1,5 @@
 """RSI `<Rob>` cases shared by the atheris harness (fuzz/fuzz_rsi.py) and the hypothesis
-properties (tests/test_codec_properties.py), so CI checks the same invariant the fuzzer does:
+properties (tests/drivers/test_codec_properties.py), so CI checks the same invariant the fuzzer does:
 
     a parser either returns a frame whose every number is within its bound, or raises
     RsiRejected -- never another exception, never an out-of-range value.

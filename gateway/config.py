@@ -149,7 +149,7 @@ DEFAULT_ROBOT_MODEL = "kr210_r2700_extra"
 
 def _builtin_robot_model(value: str) -> str | None:
     # Loading a cell file needs no numpy: the table (control.robot_description) is imported only for
-    # a model other than the default (tests/test_loop_settings.py checks the default is in it).
+    # a model other than the default (tests/gateway/loop/test_loop_settings.py checks the default is in it).
     if value == DEFAULT_ROBOT_MODEL:
         return None
     from control.robot_description import ROBOT_MODELS

@@ -1,6 +1,6 @@
 """Session-boundary scenarios: named ones over real UDP, random ones in virtual time.
 
-Shared by the tests (tests/test_session_boundaries.py, tests/test_session_properties.py) and
+Shared by the tests (tests/system/test_session_boundaries.py, tests/sim/test_session_properties.py) and
 the figures in docs/rsi-sessions.md (`python -m bench.bench_sessions`). Every figure is what
 the robot itself applied: the largest change per cycle of the correction an axis carries.
 """

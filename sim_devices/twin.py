@@ -442,7 +442,7 @@ class KR210Twin:
     ) -> list[float]:
         """`output_deg` for the dynamic plant's every cycle: the same model on plain floats
         (six joints: numpy's per-call overhead was most of the cost), held to `output_deg`
-        by tests/test_twin_plant.py."""
+        by tests/sim_devices/test_twin_plant.py."""
         fast = self._per_cycle
         if fast is None:
             fast = self._per_cycle = _PerCycleTerms(self)
