@@ -2,6 +2,10 @@
 
 Every error names the key, the value and what was expected (`ConfigError`); the CLI turns it
 into exit status 2. `deploy/examples/cell.toml` is the commented reference.
+
+Why one module past 500 lines: the file's nine sections are one schema; each section's option
+table sits beside the dataclass it fills and the cross-section checks (hosts, limits, encoder
+bounds) that read several of them, so the whole contract of the cell file is read in one place.
 """
 
 from __future__ import annotations
