@@ -13,36 +13,38 @@ bytes; `CycleLoop.serve()` adds the socket.
 from __future__ import annotations
 
 import math
-import socket
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Protocol, Sequence
 
-from drivers.sample import UNUSABLE, SampleFlags
-from rsi.codec import CorrectionMode, EmptyRobFrame, RobParser, RsiRejected, SenBuilder, SenLayout
+from control.joints import JOINT_NUMBERS, axis_name, joint_number
+from rsi.codec import CorrectionMode, EmptyRobFrame, RobotFrame, RobParser, RsiRejected, SenBuilder, SenLayout
+from gateway.loop.after_reply import AfterReply, FaultStore, TraceSink, TraceSlots
+from gateway.loop.counters import (
+    C_CLAMPS,
+    C_DUP,
+    C_GAPS,
+    C_HOLDS,
+    C_INTERNAL,
+    C_LOST,
+    C_NOT_TAKEN,
+    C_PACKETS,
+    C_REJECTED,
+    C_REORDER,
+    C_SESSIONS,
+    C_UNSURE,
+    C_WRONG_SOURCE,
+    LoopCounters,
+)
+from gateway.loop.gratings import GratingReader, SampleSource
 from gateway.loop.safety import Clamp, SafetyStage
+from gateway.loop.serving import MAX_DRAIN_PER_CYCLE, SocketServing
 from gateway.loop.session_judge import SessionJudge, Verdict
 from gateway.loop.states import GatewayState, HoldReason, StateMachine
-from gateway.ipc.status_block import COUNTER_NAMES, N_BUCKETS, Command, StatusBlock, bucket_index
-from gateway.trace.schema import TraceFlags
+from gateway.ipc.status_block import N_BUCKETS, StatusBlock
 
-SLOW_SERVICE_NS = 2_000_000  # the best public driver warns above 2 ms receive-to-send
-_RECV_BUFFER = 65536
+__all__ = ["MAX_DRAIN_PER_CYCLE", "Compensator", "CycleLoop", "FaultStore", "LoopSettings", "SampleSource", "TraceSink"]
 
-
-class SampleSource(Protocol):
-    """Where the loop finds samples: tuples (raw_counts, position_mm, flags, joint, time_ns, seq)."""
-
-    def read_fields(self, joint: int) -> tuple | None: ...
-    def read_good_fields(self, joint: int) -> tuple | None: ...
-
-
-#: Flags of a newest sample that say only that one poll failed on the link, not that the
-#: position is wrong: the newest good sample may stand in for it while it is fresh.
-_LINK_ONLY = int(SampleFlags.TIMEOUT | SampleFlags.CRC_ERROR)
-_UNUSABLE = int(UNUSABLE)
-_NO_SAMPLE_FLAGS = 0xFFFF  # traced when a joint has no sample at all
-_RAW, _FLAGS, _TIME = 0, 2, 4  # fields of a sample record
 # HoldReason as plain ints: enum arithmetic costs microseconds per operation in the cycle.
 _H_NONE = int(HoldReason.NONE)
 _H_NOT_ARMED = int(HoldReason.NOT_ARMED)
@@ -52,7 +54,7 @@ _H_COMPENSATOR = int(HoldReason.COMPENSATOR)
 _H_FAULT = int(HoldReason.FAULT)
 _H_NEW_SESSION = int(HoldReason.NEW_SESSION)
 _H_MOVING = int(HoldReason.MOVING)
-_F_SETTLED, _F_ARRIVED = int(TraceFlags.SETTLED), int(TraceFlags.ARRIVED)  # trace flags as plain ints
+_UNANSWERED = -1  # what _judge_session returns for a datagram that gets no reply
 
 
 class Compensator(Protocol):
@@ -64,18 +66,6 @@ class Compensator(Protocol):
     def step(self, grating_joint_deg: Sequence[float]) -> list[float]: ...
     @property
     def settled(self) -> bool: ...
-
-
-class FaultStore(Protocol):
-    """Where a latched FAULT outlives the process (gateway/ops/fault_state.py)."""
-
-    def load(self) -> str | None: ...
-    def save(self, reason: str) -> None: ...
-    def clear(self) -> None: ...
-
-
-class TraceSink(Protocol):
-    def push(self, *values: object) -> bool: ...
 
 
 @dataclass(frozen=True)
@@ -119,31 +109,11 @@ class LoopSettings:
     delay_in_rob: bool = True
 
 
-@dataclass
-class LoopCounters:
-    values: list[int] = field(default_factory=lambda: [0] * len(COUNTER_NAMES))
+class CycleLoop(AfterReply, SocketServing):
+    """Per-cycle logic of the gateway (see module docstring).
 
-    def __getitem__(self, name: str) -> int:
-        return self.values[_COUNTER_INDEX[name]]
-
-
-_COUNTER_INDEX = {name: i for i, name in enumerate(COUNTER_NAMES)}
-_C_PACKETS, _C_REPLIES, _C_REJECTED, _C_WRONG_SOURCE = (
-    _COUNTER_INDEX[n] for n in ("packets", "replies", "rejected", "wrong_source")
-)
-_C_DUP, _C_REORDER, _C_GAPS, _C_LOST, _C_SESSIONS = (
-    _COUNTER_INDEX[n] for n in ("duplicates", "reordered", "gaps", "lost_cycles", "sessions")
-)
-_C_DRAINED, _C_HOLDS, _C_CLAMPS, _C_SLOW, _C_TRACE_DROP, _C_INTERNAL = (
-    _COUNTER_INDEX[n] for n in ("drained", "holds", "clamps", "slow_service", "trace_dropped", "internal_errors")
-)
-_C_UNSURE, _C_NOT_TAKEN, _C_AFTER_REPLY = (_COUNTER_INDEX[n] for n in ("unsure", "not_taken", "after_reply_errors"))
-#: At most this many queued datagrams are read per cycle: a flood cannot keep the loop draining.
-MAX_DRAIN_PER_CYCLE = 64
-
-
-class CycleLoop:
-    """Per-cycle logic of the gateway (see module docstring)."""
+    What follows a reply is in AfterReply (gateway/loop/after_reply.py), the socket in
+    SocketServing (gateway/loop/serving.py), the gratings in GratingReader (gateway/loop/gratings.py)."""
 
     def __init__(
         self,
@@ -168,7 +138,6 @@ class CycleLoop:
         answer (the previous loop's death); a Timeout after it, the robot has stopped.
         `fault_store`: where a latched FAULT is persisted across restarts."""
         self.settings = settings
-        self.samples = samples
         self.to_angle_deg = to_angle_deg
         self.compensator = compensator
         self.safety = safety
@@ -181,7 +150,7 @@ class CycleLoop:
         )
         self.sen = SenBuilder(settings.sen_layout)
         self.corrected_joints = self.sen.corrected_joints
-        self._corrected = [joint in self.corrected_joints for joint in range(1, 7)]
+        self._corrected = [joint in self.corrected_joints for joint in JOINT_NUMBERS]
         self.judge = SessionJudge(settings.session_timeout_cycles, settings.cycle_ms * 1_000_000)
         self._absolute = settings.mode is CorrectionMode.ABSOLUTE
         self._echo = settings.applied_correction_element is not None
@@ -213,7 +182,6 @@ class CycleLoop:
             self.judge.resume(robot_silent_since_ns if robot_silent_since_ns is not None else clock_ns())
             self.total_deg[:] = self._initial_total  # published as held until the robot speaks
         self._increments = [0.0] * 6
-        self._angles = [math.nan] * 6
         self._program_deg = [math.nan] * 6
         self._previous_program_deg = [math.nan] * 6
         self._still_cycles = 0
@@ -229,14 +197,29 @@ class CycleLoop:
         self.hold_reason = HoldReason.NOT_ARMED
         self.clamp_flags = 0
         self.last_frame = None
-        self._samples: list[tuple | None] = [None] * 6
         gated = settings.grating_joints if settings.gated_joints is None else settings.gated_joints
-        self._gated = [joint in gated for joint in range(1, 7)]
+        missing = [joint for joint in settings.grating_joints if joint not in to_angle_deg]
+        if missing:
+            raise ValueError(f"no angle conversion (to_angle_deg) for grating joints {missing}")
+        self.gratings = GratingReader(
+            samples,
+            to_angle_deg,
+            settings.grating_joints,
+            gated,
+            stale_after_ns=settings.stale_after_ns,
+            max_disagreement_deg=settings.max_disagreement_deg,
+            frozen_motion_deg=settings.frozen_motion_deg,
+            report=self._report,
+        )
+        # The reader's lists, shared (it never rebinds them): the trace and the status read them.
+        self._samples = self.gratings.samples
+        self._angles = self.gratings.angles_deg
         self._errors = [math.nan] * 6
-        self._count_reference: list[tuple[int, float] | None] = [None] * 6  # (counts, AIPos) when counts last changed
-        self._implausible = [False] * 6
+        # Left by one step of the cycle for the next ones (handle()).
+        self._cycle_state = GatewayState.PASSIVE
+        self._cycle_settled = False
         self._trace_record: list[object] = [0] * len(trace_fields)
-        self._trace_slots = _TraceSlots(trace_fields, settings.grating_joints)
+        self._trace_slots = TraceSlots(trace_fields, settings.grating_joints)
         self._trace_seq = 0
         self._ambiguous_reported = False
         self._superseded_range: tuple[list[float], ...] | None = None
@@ -247,6 +230,19 @@ class CycleLoop:
             if reason:
                 self._persisted_fault = reason
                 self.machine.fault(f"latched before this start: {reason}")
+
+    @property
+    def samples(self) -> SampleSource:
+        """The sample board the gratings are read from (replaceable, e.g. by a test)."""
+        return self.gratings.board
+
+    @samples.setter
+    def samples(self, board: SampleSource) -> None:
+        self.gratings.board = board
+
+    def _report(self, message: str) -> None:
+        """A message for the log, written after the reply."""
+        self._messages.append(message)
 
     # --- commands ----------------------------------------------------------------------
     def arm(self) -> None:
@@ -270,41 +266,79 @@ class CycleLoop:
 
     # --- the cycle ---------------------------------------------------------------------
     def handle(self, datagram: bytes | memoryview, address: tuple[str, int], recv_ns: int) -> bytes | None:
-        """Everything between receiving a datagram and sending its reply (None: no reply)."""
-        c = self.counters.values
+        """One cycle: everything between receiving a datagram and sending its reply (None: no reply).
+
+        The steps, in the order of docs/architecture.md ("One cycle, as data"). `hold` gathers
+        this cycle's HoldReason bits as a plain int; what else a step leaves for the next ones
+        is in attributes made once in __init__, so a cycle allocates nothing of its own.
+        """
+        if not self._accept_source(address, recv_ns):
+            return None
+        frame = self._parse(datagram)
+        if frame is None:
+            return None
+        hold = self._judge_session(frame, recv_ns)
+        if hold == _UNANSWERED:
+            return None
+        self._take_applied_range(frame)
+        self._note_robot(frame, address, recv_ns)
+        hold |= self._track_program_pose(frame.aspos_deg)
+        hold |= self._read_gratings(frame.aipos_deg, recv_ns, hold)
+        hold |= self._advance_state(hold)
+        hold |= self._compensate(hold)
+        if not self._bound_by_safety(frame.aspos_deg, hold):
+            return None
+        self._commit(hold)
+        return self._build_reply(frame)
+
+    def _accept_source(self, address: tuple[str, int], recv_ns: int) -> bool:
+        """Only the robot's address, and the port of its session (taken over once that went quiet)."""
         settings = self.settings
         if address[0] != settings.robot_ip:
-            c[_C_WRONG_SOURCE] += 1
-            return None
+            self.counters.values[C_WRONG_SOURCE] += 1
+            return False
         if self.robot_port is not None and address[1] != self.robot_port:
             # Another port of the robot's address: a restarted controller, or someone else.
             # Only take it over once the old session has gone quiet.
             silent_ns = recv_ns - self._last_valid_ns
             if silent_ns < settings.lost_after_cycles * settings.cycle_ms * 1_000_000:
-                c[_C_WRONG_SOURCE] += 1
-                return None
+                self.counters.values[C_WRONG_SOURCE] += 1
+                return False
             self.robot_port = None
-        c[_C_PACKETS] += 1
+        return True
+
+    def _parse(self, datagram: bytes | memoryview) -> RobotFrame | None:
+        """The robot's frame; None for a rejected datagram (counted) or an empty <Rob/>."""
+        c = self.counters.values
+        c[C_PACKETS] += 1
         try:
             frame = self.parser.parse(datagram)
         except RsiRejected:
-            c[_C_REJECTED] += 1
+            c[C_REJECTED] += 1
             return None
         if type(frame) is EmptyRobFrame:
             return None
+        return frame
+
+    def _judge_session(self, frame: RobotFrame, recv_ns: int) -> int:
+        """IPOC and Delay say which session this is and whether the robot took our last reply.
+
+        Returns the hold bits (NEW_SESSION while a session begins), or _UNANSWERED for a
+        duplicate, a stale or an unsure datagram. ABSOLUTE without Delay disarms."""
+        c = self.counters.values
         verdict, missing, taken = self.judge.observe(frame.ipoc, frame.delay_count, recv_ns)
         if verdict is Verdict.DUPLICATE:
-            c[_C_DUP] += 1
-            return None
+            c[C_DUP] += 1
+            return _UNANSWERED
         if verdict is Verdict.STALE:
-            c[_C_REORDER] += 1
-            return None
+            c[C_REORDER] += 1
+            return _UNANSWERED
         if verdict is Verdict.UNSURE:
-            c[_C_UNSURE] += 1
-            return None
+            c[C_UNSURE] += 1
+            return _UNANSWERED
         hold = _H_NONE
         if verdict is Verdict.NEW_SESSION or verdict is Verdict.RESUMED:
-            c[_C_SESSIONS] += 1
+            c[C_SESSIONS] += 1
             self._superseded_range = (
                 list(self._applied_low),
                 list(self._applied_high),
@@ -312,27 +346,37 @@ class CycleLoop:
                 list(self._pending_high),
             )
             self._new_session(resumed=verdict is Verdict.RESUMED)
-            hold |= _H_NEW_SESSION
+            hold = _H_NEW_SESSION
         elif verdict is Verdict.REVERTED:
             # The "new session" was old datagrams coming back; the robot still runs the one
             # before it and applies what it applied there.
-            c[_C_SESSIONS] -= 1
+            c[C_SESSIONS] -= 1
             self._revert_session(taken)
-            hold |= _H_NEW_SESSION
+            hold = _H_NEW_SESSION
         else:
             if verdict is Verdict.GAP:
-                c[_C_GAPS] += 1
-                c[_C_LOST] += missing
+                c[C_GAPS] += 1
+                c[C_LOST] += missing
             if taken is None and not self._absolute:
                 taken = True  # RELATIVE without Delay: a lost increment is a bounded drift
-            c[_C_NOT_TAKEN] = self.judge.counters.reply_not_taken
+            c[C_NOT_TAKEN] = self.judge.counters.reply_not_taken
             self._take_evidence(taken)
         if frame.delay_count is None and self._absolute and self.machine.armed:
             self.machine.disarm()
             self._messages.append("disarmed: the robot sends no Delay; ABSOLUTE mode needs DEF_Delay in its SEND list")
+        return hold
+
+    def _take_applied_range(self, frame: RobotFrame) -> None:
+        """What the robot applies now: its own echo when wired, else the evidence's range; and its middle."""
         applied_echo = frame.applied_correction_deg if self._echo else None
         if applied_echo is not None:
             self._take_echo(applied_echo)
+        low, high, mid = self._applied_low, self._applied_high, self._applied_mid
+        for axis in range(6):
+            mid[axis] = 0.5 * (low[axis] + high[axis])
+
+    def _note_robot(self, frame: RobotFrame, address: tuple[str, int], recv_ns: int) -> None:
+        """The robot is there: its session's port, its last frame, IPOC and Delay."""
         if self.robot_port is None:
             self.robot_port = address[1]
         self._last_valid_ns = recv_ns
@@ -341,37 +385,52 @@ class CycleLoop:
         self.last_ipoc = frame.ipoc
         if frame.delay_count is not None:
             self.robot_delay = frame.delay_count
-        low, high, mid = self._applied_low, self._applied_high, self._applied_mid
-        for axis in range(6):
-            mid[axis] = 0.5 * (low[axis] + high[axis])
-        hold |= self._update_program_pose(frame.aspos_deg)
-        healthy = self._read_gratings(recv_ns)
-        self._track_counts(frame.aipos_deg)
-        if healthy and not hold & HoldReason.MOVING:
-            healthy = self._plausible(frame.aipos_deg)
-        if not healthy:
-            hold |= _H_SAMPLE_UNUSABLE
+
+    def _read_gratings(self, aipos: Sequence[float] | None, recv_ns: int, hold: int) -> int:
+        """This cycle's grating angles, checked against AIPos at standstill: SAMPLE_UNUSABLE when not all usable."""
+        gratings = self.gratings
+        healthy = gratings.read(recv_ns)
+        gratings.track_counts(aipos)
+        if healthy and not hold & _H_MOVING:
+            healthy = gratings.plausible(aipos)
+        return _H_NONE if healthy else _H_SAMPLE_UNUSABLE
+
+    def _advance_state(self, hold: int) -> int:
+        """The state machine takes this cycle's health; returns the hold bits of the state and of a move."""
+        healthy = not hold & _H_SAMPLE_UNUSABLE
         usable = healthy and not (hold & _H_ROBOT_DATA)
         state = self.machine.cycle(
             usable,
             "data usable again" if usable else ("grating sample unusable" if not healthy else "robot data unusable"),
         )
+        self._cycle_state = state
+        bits = _H_NONE
         if state is not GatewayState.ARMED:
-            hold |= (
+            bits = (
                 _H_FAULT
                 if state is GatewayState.FAULT
                 else (_H_NOT_ARMED if state is GatewayState.PASSIVE else _H_NONE)
             )
         if not self.arrived:
-            hold |= _H_MOVING
+            bits |= _H_MOVING
+        return bits
+
+    def _compensate(self, hold: int) -> int:
+        """The wanted totals: what the robot applies, plus the compensator's step when nothing holds.
+
+        Leaves them in _desired (the steps in _increments) and whether the compensator has
+        settled; returns COMPENSATOR when it failed."""
+        c = self.counters.values
+        state = self._cycle_state
+        mid = self._applied_mid
         desired = self._desired
-        total = self.total_deg
         increments = self._increments
         corrected = self._corrected
         for axis in range(6):
             desired[axis] = mid[axis]
             increments[axis] = 0.0
         settled = False
+        bits = _H_NONE
         if state is GatewayState.ARMED and not hold and self.compensator is not None:
             try:
                 step = self.compensator.step(self._angles)
@@ -381,44 +440,66 @@ class CycleLoop:
                         desired[axis] = mid[axis] + step[axis]
                 settled = self.compensator.settled
             except Exception as exc:  # a compensator bug must become a hold, never a crash
-                c[_C_INTERNAL] += 1
+                c[C_INTERNAL] += 1
                 self.machine.fault(f"compensator failed: {exc!r}")
-                hold |= _H_COMPENSATOR
+                bits = _H_COMPENSATOR
         elif hold & ~_H_NOT_ARMED & 0xFFFF and state is not GatewayState.PASSIVE:
-            c[_C_HOLDS] += 1
+            c[C_HOLDS] += 1
+        self._cycle_settled = settled
+        return bits
+
+    def _bound_by_safety(self, aspos: Sequence[float] | None, hold: int) -> bool:
+        """The safety stage bounds _desired into _allowed; False: no reply is safe this cycle.
+
+        A clamp in `fault_on_clamp` latches FAULT and holds what the robot applies."""
+        c = self.counters.values
+        low, high, mid = self._applied_low, self._applied_high, self._applied_mid
         if self._absolute and not self.safety.window_exists(low, high):
             # No reply is within the step limit of everything the robot may apply now: guessing
             # is not allowed. Unanswered, the robot holds and counts Delay, which tells us more.
-            c[_C_UNSURE] += 1
+            c[C_UNSURE] += 1
             if not self._ambiguous_reported:
                 self._ambiguous_reported = True
                 self._messages.append(
                     "not answering: the robot applies between "
-                    + ", ".join(f"A{a + 1} {low[a]:+.4f}..{high[a]:+.4f}" for a in range(6) if high[a] > low[a])
+                    + ", ".join(
+                        f"{axis_name(joint_number(a))} {low[a]:+.4f}..{high[a]:+.4f}"
+                        for a in range(6)
+                        if high[a] > low[a]
+                    )
                     + " deg, wider than twice limits.step_deg; waiting for its Delay, its Timeout or a new session"
                 )
             self.hold_reason = hold | _H_ROBOT_DATA
             self.settled = False
-            return None
+            return False
         allowed = self._allowed
         if self._absolute:
-            clamps = self.safety.apply(desired, low, high, self._setpoint_for_limits(frame.aspos_deg), allowed)
+            clamps = self.safety.apply(self._desired, low, high, self._setpoint_for_limits(aspos), allowed)
         else:  # the increment alone is bounded; the robot adds it to whatever it holds
-            clamps = self.safety.apply(desired, mid, mid, self._setpoint_for_limits(frame.aspos_deg), allowed)
+            clamps = self.safety.apply(self._desired, mid, mid, self._setpoint_for_limits(aspos), allowed)
         self.clamp_flags = clamps
         if clamps:
-            c[_C_CLAMPS] += 1
-            if any(flag & settings.fault_on_clamp for flag in self.safety.flags):
+            c[C_CLAMPS] += 1
+            if any(flag & self.settings.fault_on_clamp for flag in self.safety.flags):
                 self.machine.fault(f"correction limit reached (clamp flags {clamps:#x})")
                 allowed[:] = mid  # a breach holds: the clamped value is not sent either
-                settled = False
+                self._cycle_settled = False
+        return True
+
+    def _commit(self, hold: int) -> None:
+        """What goes out: the values to send, what the robot applies once it takes them, the totals."""
+        low, high, mid = self._applied_low, self._applied_high, self._applied_mid
+        allowed = self._allowed
+        corrected = self._corrected
+        total = self.total_deg
         sent = self._sent
         pending_low, pending_high = self._pending_low, self._pending_high
+        absolute = self._absolute
         largest_step = 0.0
         for axis in range(6):
             value = allowed[axis] if corrected[axis] else 0.0
             change = value - mid[axis]
-            if self._absolute:
+            if absolute:
                 sent[axis] = value
                 pending_low[axis] = pending_high[axis] = value
             else:
@@ -430,18 +511,22 @@ class CycleLoop:
             total[axis] = value
         self._last_step_deg = largest_step
         self._ambiguous_reported = False
-        self.settled = settled
+        self.settled = self._cycle_settled
         self.hold_reason = hold
-        stop = settings.stop_on_fault and self.machine.state is GatewayState.FAULT
+
+    def _build_reply(self, frame: RobotFrame) -> bytes | None:
+        """The <Sen> datagram: the values to send, Settled, Stop on FAULT if configured, the IPOC echo."""
+        stop = self.settings.stop_on_fault and self.machine.state is GatewayState.FAULT
         try:
-            reply = self.sen.build_axes(sent, frame.ipoc_text, stop=stop, settled=settled)
+            reply = self.sen.build_axes(self._sent, frame.ipoc_text, stop=stop, settled=self.settled)
         except ValueError as exc:  # cannot happen with finite numbers; never send garbage
-            c[_C_INTERNAL] += 1
+            self.counters.values[C_INTERNAL] += 1
             self.machine.fault(f"reply could not be built: {exc}")
             return None
         self.judge.answered()
         return reply
 
+    # --- session events and the program pose --------------------------------------------
     def _revert_session(self, taken: bool | None) -> None:
         saved = self._superseded_range
         if saved is not None:
@@ -503,7 +588,7 @@ class CycleLoop:
         if self.compensator is not None:
             self.compensator.reset()
 
-    def _update_program_pose(self, aspos: Sequence[float] | None) -> int:
+    def _track_program_pose(self, aspos: Sequence[float] | None) -> int:
         """Track the program's own setpoint and detect arrival (standstill for N cycles)."""
         program = self._program_deg
         previous = self._previous_program_deg
@@ -537,7 +622,7 @@ class CycleLoop:
                     self.compensator.start(program, self._applied_mid)
                 except Exception as exc:  # e.g. a singular pose: no plan, hold, say why
                     self.arrived = False
-                    self.counters.values[_C_INTERNAL] += 1
+                    self.counters.values[C_INTERNAL] += 1
                     self._messages.append(f"no compensation plan at {program}: {exc}")
                     return _H_COMPENSATOR
         return _H_NONE
@@ -550,373 +635,3 @@ class CycleLoop:
 
     def _setpoint_for_limits(self, aspos: Sequence[float] | None) -> Sequence[float] | None:
         return self._program_deg if aspos is not None and len(aspos) >= 6 else None
-
-    def _read_gratings(self, now_ns: int) -> bool:
-        """A usable, fresh sample per grating joint; True when every joint has one.
-
-        The newest sample is used when it is ok. When only its link failed (a timed-out poll,
-        a CRC error), the newest good sample stands in while it is younger than the stale
-        limit: it is a real measurement of that age. A readhead error (nE, alarm) or no data
-        never has a stand-in.
-        """
-        healthy = True
-        stale_ns = self.settings.stale_after_ns
-        angles = self._angles
-        board = self.samples
-        for joint in self.settings.grating_joints:
-            sample = board.read_fields(joint)
-            if sample is None:
-                # Slot busy (its writer preempted mid-update) or never written: last cycle's
-                # sample is still a real measurement; its age keeps growing to the stale limit.
-                sample = self._samples[joint - 1]
-            if sample is not None and sample[_FLAGS] & _UNUSABLE and not sample[_FLAGS] & ~_LINK_ONLY:
-                good = board.read_good_fields(joint)
-                if good is not None:
-                    sample = good
-            self._samples[joint - 1] = sample
-            if sample is None or sample[_FLAGS] & _UNUSABLE or now_ns - sample[_TIME] > stale_ns:
-                angles[joint - 1] = math.nan
-                if self._gated[joint - 1]:
-                    healthy = False
-            else:
-                angles[joint - 1] = self.to_angle_deg[joint](sample[_RAW])
-        return healthy
-
-    def _track_counts(self, aipos: Sequence[float] | None) -> None:
-        """Every cycle, moving or not: remember AIPos whenever a grating's count changes.
-
-        The frozen check compares against it at standstill. Tracked only there, a count that
-        froze during a move looked like a count that had changed when the robot arrived, and
-        the loop corrected from a mid-move position (found by the fault campaign).
-        """
-        if self.settings.frozen_motion_deg is None or aipos is None or len(aipos) < 6:
-            return
-        references = self._count_reference
-        for joint in self.settings.grating_joints:
-            index = joint - 1
-            sample = self._samples[index]
-            if sample is None:
-                continue
-            reference = references[index]
-            if reference is None or sample[_RAW] != reference[0]:
-                references[index] = (sample[_RAW], aipos[index])
-
-    def _plausible(self, aipos: Sequence[float] | None) -> bool:
-        """Fresh, unflagged gratings that contradict the robot's own axis feedback are not used.
-
-        Runs only at standstill (while moving, the loop holds anyway and AIPos runs ahead of a
-        sample by up to its age). Two checks, each off when its setting is None: the grating
-        angle differs from AIPos by more than `max_disagreement_deg`; or its count has not
-        changed at all while AIPos moved more than `frozen_motion_deg` (at nanometre
-        resolution a real readhead's count always changes when the joint moves).
-        """
-        limit = self.settings.max_disagreement_deg
-        frozen_limit = self.settings.frozen_motion_deg
-        if aipos is None or len(aipos) < 6 or (limit is None and frozen_limit is None):
-            return True
-        plausible = True
-        for joint in self.settings.grating_joints:
-            index = joint - 1
-            sample = self._samples[index]
-            angle = self._angles[index]
-            axis = aipos[index]
-            problem = None
-            if limit is not None and not abs(angle - axis) <= limit:
-                problem = f"reads {angle:.4f} deg, the robot's A{joint} is at {axis:.4f} deg"
-            if frozen_limit is not None and sample is not None:
-                reference = self._count_reference[index]  # kept up to date by _track_counts
-                if reference is not None and sample[_RAW] == reference[0] and abs(axis - reference[1]) > frozen_limit:
-                    problem = (
-                        f"count {sample[_RAW]} unchanged while A{joint} moved {axis - reference[1]:+.4f} deg: frozen"
-                    )
-            if problem is not None:
-                self._angles[index] = math.nan
-                if self._gated[index]:
-                    plausible = False
-                if not self._implausible[index]:
-                    self._messages.append(f"grating J{joint} implausible, not used: {problem}")
-            elif self._implausible[index]:
-                self._messages.append(f"grating J{joint} plausible again")
-            self._implausible[index] = problem is not None
-        return plausible
-
-    # --- after the reply ---------------------------------------------------------------
-    def after_reply(self, recv_ns: int, send_ns: int) -> None:
-        """Trace, status, messages, commands: off the reply path, before the next receive.
-
-        Nothing here may end the loop: an exception is counted, logged and survived."""
-        try:
-            self._after_reply(recv_ns, send_ns)
-        except Exception as exc:  # noqa: BLE001 - the loop must keep answering
-            self._survive(exc)
-
-    def after_silence(self) -> None:
-        """A cycle without a datagram: the loop is alive (the watchdog sees the heartbeat)."""
-        try:
-            self.heartbeat += 1
-            self.publish_status()
-            self._sync_fault_store()
-            self._flush_messages()
-            self._poll_command()
-        except Exception as exc:  # noqa: BLE001 - the loop must keep answering
-            self._survive(exc)
-
-    def _survive(self, exc: BaseException) -> None:
-        self.counters.values[_C_AFTER_REPLY] += 1
-        try:
-            self.log(f"error after a reply, carrying on: {exc!r}")
-        except Exception:  # noqa: BLE001 - even a failing log must not end the loop
-            pass
-
-    def _sync_fault_store(self) -> None:
-        """Persist a newly latched FAULT, forget one the operator reset (rare: off the reply path)."""
-        store = self.fault_store
-        reason = self.machine.fault_reason
-        if store is None or reason == self._persisted_fault:
-            return
-        self._persisted_fault = reason
-        try:
-            if reason:
-                store.save(reason)
-            else:
-                store.clear()
-        except OSError as exc:  # the fault stays latched in memory; say the file could not follow
-            self._messages.append(f"fault state file not updated: {exc}")
-
-    def _after_reply(self, recv_ns: int, send_ns: int) -> None:
-        c = self.counters.values
-        service_ns = send_ns - recv_ns
-        self.heartbeat += 1
-        self._update_errors()
-        self.histogram[bucket_index(service_ns)] += 1
-        if service_ns > SLOW_SERVICE_NS:
-            c[_C_SLOW] += 1
-        if self.trace is not None and self._trace_record:
-            if not self.trace.push(*self._fill_trace(recv_ns, send_ns, service_ns)):
-                c[_C_TRACE_DROP] += 1
-        self.publish_status()
-        self._sync_fault_store()
-        self._flush_messages()
-        self._poll_command()
-
-    def _update_errors(self) -> None:
-        """Per-joint loop error of this cycle (NaN when no pose is being compensated)."""
-        errors = self._errors
-        state = getattr(getattr(self.compensator, "loop", None), "state", None)
-        last = getattr(state, "last_error_deg", None) if self.arrived else None
-        for j in range(6):
-            errors[j] = last[j] if last and j < len(last) and state.active[j] else math.nan
-
-    def publish_status(self) -> None:
-        if self.status is None:
-            return
-        now = self.clock_ns()
-        joints = []
-        for j in range(6):
-            sample = self._samples[j]
-            if sample is None:
-                joints.append((self._errors[j], self.total_deg[j], -1, _NO_SAMPLE_FLAGS))
-            else:
-                joints.append((self._errors[j], self.total_deg[j], now - sample[_TIME], sample[_FLAGS]))
-        self.status.write(
-            self.heartbeat,
-            self.last_ipoc,
-            int(self.machine.state),
-            self.machine.armed,
-            self.settled,
-            int(self.hold_reason),
-            self.robot_delay,
-            self.counters.values,
-            joints,
-            self.histogram,
-        )
-
-    def _fill_trace(self, recv_ns: int, send_ns: int, service_ns: int) -> list[object]:
-        record = self._trace_record
-        slots = self._trace_slots
-        frame = self.last_frame
-        self._trace_seq += 1
-        for position, value in (
-            (slots.seq, self._trace_seq),
-            (slots.ipoc, self.last_ipoc),
-            (slots.recv_ns, recv_ns),
-            (slots.send_ns, send_ns),
-            (slots.service_ns, service_ns),
-            (slots.state, int(self.machine.state)),
-            (slots.hold_reason, int(self.hold_reason)),
-            (slots.flags, (_F_SETTLED if self.settled else 0) | (_F_ARRIVED if self.arrived else 0)),
-            (slots.robot_delay, self.robot_delay),
-        ):
-            if position >= 0:
-                record[position] = value
-        aipos = frame.aipos_deg if frame is not None else None
-        aspos = frame.aspos_deg if frame is not None else None
-        for axis in range(6):
-            if slots.aipos[axis] >= 0:
-                record[slots.aipos[axis]] = _finite_or_nan(aipos, axis)
-            if slots.aspos[axis] >= 0:
-                record[slots.aspos[axis]] = _finite_or_nan(aspos, axis)
-            if slots.corr[axis] >= 0:
-                record[slots.corr[axis]] = self.total_deg[axis]
-        plan = getattr(self.compensator, "plan", None) if self.arrived else None
-        for joint, (raw, angle, age, flags, target, error, increment, clamp) in slots.joints:
-            j = joint - 1
-            sample = self._samples[j]
-            record[raw] = sample[_RAW] if sample is not None else 0
-            record[angle] = self._angles[j]
-            record[age] = recv_ns - sample[_TIME] if sample is not None else -1
-            record[flags] = sample[_FLAGS] if sample is not None else _NO_SAMPLE_FLAGS
-            record[target] = float(plan.target_deg[j]) if plan is not None else math.nan
-            record[error] = self._errors[j]
-            record[increment] = self._increments[j]
-            record[clamp] = (self.clamp_flags >> (4 * j)) & 0xF
-        c = self.counters.values
-        for position, value in (
-            (slots.packets, c[_C_PACKETS]),
-            (slots.duplicates, c[_C_DUP]),
-            (slots.gaps, c[_C_GAPS]),
-            (slots.rejected, c[_C_REJECTED]),
-            (slots.late, c[_C_SLOW]),
-        ):
-            if position >= 0:
-                record[position] = value
-        return record
-
-    # --- sockets -----------------------------------------------------------------------
-    def bind(self) -> socket.socket:
-        # No SO_REUSEADDR: with it another local process could bind the same port and receive
-        # the robot's datagrams (on UDP, any user's process).
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sock.bind((self.settings.listen, self.settings.port))
-        return sock
-
-    def serve(self, sock: socket.socket, should_stop: Callable[[], bool]) -> None:
-        """Answer datagrams on `sock` until `should_stop()`; counts silence as LOST."""
-        settings = self.settings
-        cycle_s = settings.cycle_ms / 1000.0
-        # Two buffers: while draining a backlog, the newest datagram from the robot is kept in
-        # one while the next is read into the other.
-        buffers = (bytearray(_RECV_BUFFER), bytearray(_RECV_BUFFER))
-        views = (memoryview(buffers[0]), memoryview(buffers[1]))
-        current = 0
-        silent_cycles = 0
-        c = self.counters.values
-        sock.settimeout(cycle_s)
-        recv_into = sock.recvfrom_into
-        clock = self.clock_ns
-        while not should_stop():
-            try:
-                size, address = recv_into(buffers[current])
-            except socket.timeout:
-                silent_cycles += 1
-                if silent_cycles >= settings.lost_after_cycles:
-                    self.machine.set_lost(True, f"no packet for {silent_cycles} cycles")
-                self.after_silence()
-                continue
-            except OSError:
-                continue
-            recv_ns = clock()
-            silent_cycles = 0
-            # Answer only the newest: a backlog answered in order keeps every reply late. But a
-            # datagram from another sender never displaces the robot's: a flood from elsewhere
-            # would otherwise leave the robot unanswered until its RSI Timeout.
-            sock.setblocking(False)
-            try:
-                for _ in range(MAX_DRAIN_PER_CYCLE):
-                    try:
-                        newer_size, newer_address = recv_into(buffers[1 - current])
-                    except (BlockingIOError, InterruptedError):
-                        break
-                    if not self._from_robot(newer_address) and self._from_robot(address):
-                        c[_C_WRONG_SOURCE] += 1
-                        continue
-                    current = 1 - current
-                    size, address = newer_size, newer_address
-                    c[_C_DRAINED] += 1
-                    recv_ns = clock()
-            finally:
-                sock.settimeout(cycle_s)
-            try:
-                reply = self.handle(views[current][:size], address, recv_ns)
-            except Exception as exc:  # noqa: BLE001 - a bug must become a hold, never a dead loop
-                c[_C_INTERNAL] += 1
-                self.machine.fault(f"cycle failed: {exc!r}")
-                self._survive(exc)
-                continue
-            if reply is None:
-                continue
-            try:
-                sock.sendto(reply, address)
-            except OSError:
-                c[_C_INTERNAL] += 1
-                continue
-            send_ns = clock()
-            c[_C_REPLIES] += 1
-            self.after_reply(recv_ns, send_ns)
-
-    def _from_robot(self, address: tuple[str, int]) -> bool:
-        """The robot's address, and the session's port once there is a session."""
-        return address[0] == self.settings.robot_ip and (self.robot_port is None or address[1] == self.robot_port)
-
-    def _flush_messages(self) -> None:
-        if self._messages:
-            for message in self._messages:
-                self.log(message)
-            self._messages.clear()
-
-    def _poll_command(self) -> None:
-        if self.status is not None:
-            command = self.status.take_command()
-            if command is Command.ARM:
-                self.arm()
-            elif command is Command.DISARM:
-                self.disarm()
-            elif command is Command.RESET:
-                self.reset_fault()
-
-
-class _TraceSlots:
-    """Positions of the trace schema's fields in the record list, looked up once (-1: absent)."""
-
-    def __init__(self, names: Sequence[str], grating_joints: Sequence[int]) -> None:
-        index = {name: i for i, name in enumerate(names)}
-        get = lambda name: index.get(name, -1)  # noqa: E731
-        for name in (
-            "seq",
-            "ipoc",
-            "recv_ns",
-            "send_ns",
-            "service_ns",
-            "state",
-            "hold_reason",
-            "flags",
-            "robot_delay",
-            "packets",
-            "duplicates",
-            "gaps",
-            "rejected",
-            "late",
-        ):
-            setattr(self, name, get(name))
-        self.aipos = [get(f"aipos.a{a}_deg") for a in range(1, 7)]
-        self.aspos = [get(f"aspos.a{a}_deg") for a in range(1, 7)]
-        self.corr = [get(f"corr.a{a}_deg") for a in range(1, 7)]
-        fields = (
-            "raw_counts",
-            "angle_deg",
-            "sample_age_ns",
-            "sample_flags",
-            "target_deg",
-            "error_deg",
-            "increment_deg",
-            "clamp_flags",
-        )
-        self.joints = [
-            (j, tuple(get(f"j{j}.{f}") for f in fields))
-            for j in grating_joints
-            if all(get(f"j{j}.{f}") >= 0 for f in fields)
-        ]
-
-
-def _finite_or_nan(values: Sequence[float] | None, axis: int) -> float:
-    return values[axis] if values is not None and axis < len(values) else math.nan
