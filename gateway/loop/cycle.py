@@ -19,6 +19,7 @@ from typing import Callable, Protocol, Sequence
 
 from control.joints import JOINT_NUMBERS, axis_name, joint_number
 from rsi.codec import CorrectionMode, EmptyRobFrame, RobotFrame, RobParser, RsiRejected, SenBuilder, SenLayout
+from gateway.loop.applied_range import AppliedRange
 from gateway.loop.after_reply import AfterReply, FaultStore, TraceSink, TraceSlots
 from gateway.loop.counters import (
     C_CLAMPS,
@@ -163,15 +164,9 @@ class CycleLoop(AfterReply, SocketServing):
         self.histogram = [0] * N_BUCKETS
         self.heartbeat = 0
         # Correction state, per axis (deg), as totals from the pose at RSI start whatever the
-        # mode. What the robot applies now lies in [_applied_low, _applied_high]: one value
-        # while the evidence is certain. _pending_* is what that range becomes when the robot
-        # takes the reply we sent last. total_deg is the total that reply commanded.
+        # mode: what the robot applies now (a range), and the total our last reply commanded.
+        self.applied = AppliedRange(self._corrected)
         self.total_deg = [0.0] * 6
-        self._applied_low = [0.0] * 6
-        self._applied_high = [0.0] * 6
-        self._pending_low = [0.0] * 6
-        self._pending_high = [0.0] * 6
-        self._applied_mid = [0.0] * 6
         self._desired = [0.0] * 6
         self._allowed = [0.0] * 6
         self._sent = [0.0] * 6
@@ -222,7 +217,6 @@ class CycleLoop(AfterReply, SocketServing):
         self._trace_slots = TraceSlots(trace_fields, settings.grating_joints)
         self._trace_seq = 0
         self._ambiguous_reported = False
-        self._superseded_range: tuple[list[float], ...] | None = None
         self.fault_store = fault_store
         self._persisted_fault = ""
         if fault_store is not None:
@@ -339,12 +333,6 @@ class CycleLoop(AfterReply, SocketServing):
         hold = _H_NONE
         if verdict is Verdict.NEW_SESSION or verdict is Verdict.RESUMED:
             c[C_SESSIONS] += 1
-            self._superseded_range = (
-                list(self._applied_low),
-                list(self._applied_high),
-                list(self._pending_low),
-                list(self._pending_high),
-            )
             self._new_session(resumed=verdict is Verdict.RESUMED)
             hold = _H_NEW_SESSION
         elif verdict is Verdict.REVERTED:
@@ -360,7 +348,7 @@ class CycleLoop(AfterReply, SocketServing):
             if taken is None and not self._absolute:
                 taken = True  # RELATIVE without Delay: a lost increment is a bounded drift
             c[C_NOT_TAKEN] = self.judge.counters.reply_not_taken
-            self._take_evidence(taken)
+            self.applied.take_evidence(taken)
         if frame.delay_count is None and self._absolute and self.machine.armed:
             self.machine.disarm()
             self._messages.append("disarmed: the robot sends no Delay; ABSOLUTE mode needs DEF_Delay in its SEND list")
@@ -370,10 +358,8 @@ class CycleLoop(AfterReply, SocketServing):
         """What the robot applies now: its own echo when wired, else the evidence's range; and its middle."""
         applied_echo = frame.applied_correction_deg if self._echo else None
         if applied_echo is not None:
-            self._take_echo(applied_echo)
-        low, high, mid = self._applied_low, self._applied_high, self._applied_mid
-        for axis in range(6):
-            mid[axis] = 0.5 * (low[axis] + high[axis])
+            self.applied.take_echo(applied_echo)
+        self.applied.update_mid()
 
     def _note_robot(self, frame: RobotFrame, address: tuple[str, int], recv_ns: int) -> None:
         """The robot is there: its session's port, its last frame, IPOC and Delay."""
@@ -422,7 +408,7 @@ class CycleLoop(AfterReply, SocketServing):
         settled; returns COMPENSATOR when it failed."""
         c = self.counters.values
         state = self._cycle_state
-        mid = self._applied_mid
+        mid = self.applied.mid
         desired = self._desired
         increments = self._increments
         corrected = self._corrected
@@ -453,7 +439,8 @@ class CycleLoop(AfterReply, SocketServing):
 
         A clamp in `fault_on_clamp` latches FAULT and holds what the robot applies."""
         c = self.counters.values
-        low, high, mid = self._applied_low, self._applied_high, self._applied_mid
+        applied = self.applied
+        low, high, mid = applied.low, applied.high, applied.mid
         if self._absolute and not self.safety.window_exists(low, high):
             # No reply is within the step limit of everything the robot may apply now: guessing
             # is not allowed. Unanswered, the robot holds and counts Delay, which tells us more.
@@ -488,12 +475,13 @@ class CycleLoop(AfterReply, SocketServing):
 
     def _commit(self, hold: int) -> None:
         """What goes out: the values to send, what the robot applies once it takes them, the totals."""
-        low, high, mid = self._applied_low, self._applied_high, self._applied_mid
+        applied = self.applied
+        low, high, mid = applied.low, applied.high, applied.mid
+        pending_low, pending_high = applied.pending_low, applied.pending_high
         allowed = self._allowed
         corrected = self._corrected
         total = self.total_deg
         sent = self._sent
-        pending_low, pending_high = self._pending_low, self._pending_high
         absolute = self._absolute
         largest_step = 0.0
         for axis in range(6):
@@ -528,43 +516,14 @@ class CycleLoop(AfterReply, SocketServing):
 
     # --- session events and the program pose --------------------------------------------
     def _revert_session(self, taken: bool | None) -> None:
-        saved = self._superseded_range
-        if saved is not None:
-            self._applied_low[:], self._applied_high[:] = saved[0], saved[1]
-            self._pending_low[:], self._pending_high[:] = saved[2], saved[3]
-        self._superseded_range = None
-        self._take_evidence(taken)
+        self.applied.revert_session()
+        self.applied.take_evidence(taken)
         self.robot_port = None
         self._still_cycles = 0
         self._leave_pose()
         self._messages.append(
             "the RSI session the gateway had taken for a new one was old datagrams: back to the running session"
         )
-
-    def _take_evidence(self, taken: bool | None) -> None:
-        """What the robot applies now, from whether it took our last reply."""
-        low, high = self._applied_low, self._applied_high
-        pending_low, pending_high = self._pending_low, self._pending_high
-        if taken is True:
-            low[:] = pending_low
-            high[:] = pending_high
-        elif taken is None:  # either: the range covers both
-            for axis in range(6):
-                if pending_low[axis] < low[axis]:
-                    low[axis] = pending_low[axis]
-                if pending_high[axis] > high[axis]:
-                    high[axis] = pending_high[axis]
-        pending_low[:] = low  # until we answer again, nothing of ours can be taken
-        pending_high[:] = high
-
-    def _take_echo(self, echo: Sequence[float]) -> None:
-        """The robot says what it applies (its AXISCORR output in a SEND channel): use it."""
-        low, high = self._applied_low, self._applied_high
-        for axis in range(min(6, len(echo))):
-            value = echo[axis]
-            if self._corrected[axis] and math.isfinite(value):
-                low[axis] = high[axis] = value
-                self._pending_low[axis] = self._pending_high[axis] = value
 
     def _new_session(self, resumed: bool = False) -> None:
         """RSI_ON made fresh correction objects: the robot applies 0 and ramps from there.
@@ -573,14 +532,7 @@ class CycleLoop(AfterReply, SocketServing):
         applies either what the previous loop last published (the same session, held) or 0
         (a new one): the range covers both, so the first replies are safe for either.
         """
-        initial = self._initial_total if resumed else None
-        for axis in range(6):
-            value = initial[axis] if initial is not None and self._corrected[axis] else 0.0
-            self._applied_low[axis] = min(0.0, value)
-            self._applied_high[axis] = max(0.0, value)
-            self.total_deg[axis] = value
-        self._pending_low[:] = self._applied_low
-        self._pending_high[:] = self._applied_high
+        self.applied.start_session(self._initial_total if resumed else None, self.total_deg)
         self.robot_port = None
         self._still_cycles = 0
         self.arrived = False
@@ -601,8 +553,9 @@ class CycleLoop(AfterReply, SocketServing):
         # Our own corrections move ASPos too; a late reply makes the robot apply one step
         # more or less than we think, so allow twice the last step on top of the tolerance.
         tolerance = self.settings.standstill_tolerance_deg + 2.0 * self._last_step_deg
+        mid = self.applied.mid
         for axis in range(6):
-            value = aspos[axis] - self._applied_mid[axis] if includes else aspos[axis]
+            value = aspos[axis] - mid[axis] if includes else aspos[axis]
             if not (abs(value - previous[axis]) <= tolerance):  # also true for NaN
                 moved = True
             previous[axis] = program[axis] = value
@@ -619,7 +572,7 @@ class CycleLoop(AfterReply, SocketServing):
             self.arrived = True
             if self.compensator is not None:
                 try:
-                    self.compensator.start(program, self._applied_mid)
+                    self.compensator.start(program, mid)
                 except Exception as exc:  # e.g. a singular pose: no plan, hold, say why
                     self.arrived = False
                     self.counters.values[C_INTERNAL] += 1
