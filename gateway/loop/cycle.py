@@ -7,7 +7,16 @@ that is not needed for the reply (trace record, status, transition messages, com
 happens after the reply has left.
 
 `CycleLoop.handle()` is the whole per-cycle logic without sockets, so tests drive it with
-bytes; `CycleLoop.serve()` adds the socket.
+bytes; `CycleLoop.serve()` adds the socket. handle() reads as the cycle, one method a step:
+accept the source, parse, judge the session, take the applied range, note the robot, track
+the program pose, read the gratings, advance the state, compensate, bound by the safety
+stage, commit, build the reply.
+
+Around the cycle, each in its own module: gratings.py (samples, freshness, plausibility),
+applied_range.py (what the robot applies now), after_reply.py (trace, status, messages,
+commands), serving.py (the socket), counters.py. What stays here (~600 lines) is CycleLoop's
+state, the steps that share it, and the session events and program pose that reset it: the
+steps read and write the same per-axis lists, so parting them would only move the reading.
 """
 
 from __future__ import annotations
@@ -114,7 +123,8 @@ class CycleLoop(AfterReply, SocketServing):
     """Per-cycle logic of the gateway (see module docstring).
 
     What follows a reply is in AfterReply (gateway/loop/after_reply.py), the socket in
-    SocketServing (gateway/loop/serving.py), the gratings in GratingReader (gateway/loop/gratings.py)."""
+    SocketServing (gateway/loop/serving.py), the gratings in GratingReader (gateway/loop/gratings.py),
+    what the robot applies in AppliedRange (gateway/loop/applied_range.py)."""
 
     def __init__(
         self,
@@ -264,7 +274,7 @@ class CycleLoop(AfterReply, SocketServing):
 
         The steps, in the order of docs/architecture.md ("One cycle, as data"). `hold` gathers
         this cycle's HoldReason bits as a plain int; what else a step leaves for the next ones
-        is in attributes made once in __init__, so a cycle allocates nothing of its own.
+        is in attributes made once in __init__, so the steps add no per-cycle allocation.
         """
         if not self._accept_source(address, recv_ns):
             return None
