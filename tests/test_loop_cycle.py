@@ -415,3 +415,22 @@ def test_a_restarted_loop_holds_its_predecessors_total_only_while_the_robot_may_
         assert sen.correction == (0.0,) * 6
     else:
         assert sen is None and loop.counters["unsure"] == 1
+
+
+def test_a_grating_joint_without_an_angle_conversion_is_refused_at_start():
+    """The cycle's joint indexes and conversions are looked up once, when the loop is made."""
+    settings = LoopSettings(
+        robot_ip=ROBOT[0],
+        listen="127.0.0.1",
+        port=0,
+        mode=CorrectionMode.ABSOLUTE,
+        cycle_ms=4,
+        sen_layout=SEN,
+        grating_joints=(1, 2, 3),
+    )
+    safety = SafetyStage(SafetyLimits(step_deg=0.005, total_deg=0.5))
+    with pytest.raises(ValueError, match=r"grating joints \[3\]"):
+        CycleLoop(settings, Board(), {j: (lambda c: c / 1000.0) for j in (1, 2)}, None, safety, log=lambda m: None)
+    with pytest.raises(ValueError, match="joint 7"):
+        bad = LoopSettings(**{**settings.__dict__, "grating_joints": (1, 7)})
+        CycleLoop(bad, Board(), {j: (lambda c: c / 1000.0) for j in (1, 7)}, None, safety, log=lambda m: None)
