@@ -38,7 +38,9 @@ from gateway.trace.read import TraceReadError, read_sidecar, segment_files
 from gateway.trace.schema import TraceFlags
 from gateway.trace import window
 
-SLOW_SERVICE_MS = 2.0  # the loop's `late` counter counts service times above this (gateway.loop.cycle)
+SLOW_SERVICE_MS = (
+    2.0  # the loop's `late` counter counts service times above this (gateway.loop.after_reply.SLOW_SERVICE_NS)
+)
 DPI = 90  # with these figure sizes: readable text, PNGs well under 200 KB
 #: Colour of each joint number (A1 first), the same in every figure.
 JOINT_COLOURS = dict(zip(JOINT_NUMBERS, ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")))
