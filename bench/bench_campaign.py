@@ -41,7 +41,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench.common import write_result  # noqa: E402
-from control.campaign import (  # noqa: E402
+from control.joint_table_fit import (  # noqa: E402
     CalibratedErrorModel,
     KrigingSettings,
     RigidTransform,

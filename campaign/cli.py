@@ -179,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
 def _plan(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from control.campaign import CampaignInputError, plan_poses
+    from control.joint_table_fit import CampaignInputError, plan_poses
     from control.robot_description import KR210_HOME_DEG
     from campaign.files import load_campaign_settings, plan_table, write_krl_points, write_plan_csv
 
@@ -243,7 +243,7 @@ def _fit(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from control.campaign import (
+    from control.joint_table_fit import (
         CampaignInputError,
         error_stats,
         fit_error_model,
@@ -350,7 +350,7 @@ def _fit(args: argparse.Namespace) -> int:
 def _validate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from control.campaign import (
+    from control.joint_table_fit import (
         CampaignInputError,
         RigidTransform,
         error_stats,
@@ -426,7 +426,7 @@ def _validate(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from control.campaign import CampaignInputError
+    from control.joint_table_fit import CampaignInputError
     from campaign.files import CampaignFileError
     from campaign.report import write_report
 
@@ -499,7 +499,7 @@ class _Applied:
 
 def _register(plan, measured, rows, robot, frame: str, fallback):
     """Registration from the measured registration points (else the fallback set)."""
-    from control.campaign import register_frames
+    from control.joint_table_fit import register_frames
     from campaign.files import measured_set
 
     if frame == "base":
@@ -523,7 +523,7 @@ def _register(plan, measured, rows, robot, frame: str, fallback):
 
 def _approach(plan, set_name: str, plan_rows):
     """Approach directions of the measured rows: the robot visited the whole set in order."""
-    from control.campaign import approach_directions
+    from control.joint_table_fit import approach_directions
 
     set_rows = plan.select(set_name)
     directions = approach_directions(plan.q_deg[set_rows], plan.q_start_deg)
@@ -532,7 +532,7 @@ def _approach(plan, set_name: str, plan_rows):
 
 
 def _model(predict: str, fit: dict, directory: Path, robot):
-    from control.campaign import CalibratedErrorModel, CampaignInputError, calibrated_description
+    from control.joint_table_fit import CalibratedErrorModel, CampaignInputError, calibrated_description
     from control.kriging import Kriging
 
     if predict == "none":

@@ -43,7 +43,7 @@ from typing import Any, Callable, Iterable, Sequence, TextIO
 
 import numpy as np
 
-from control.campaign import (
+from control.joint_table_fit import (
     CalibratedErrorModel,
     approach_directions,
     Registration,

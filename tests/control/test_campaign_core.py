@@ -1,11 +1,11 @@
-"""control.campaign: planning, registration, Kriging fit/validation, LM calibration (numbers)."""
+"""control.joint_table_fit: planning, registration, Kriging fit/validation, LM calibration (numbers)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from control.campaign import (
+from control.joint_table_fit import (
     CalibratedErrorModel,
     CampaignInputError,
     KrigingSettings,
