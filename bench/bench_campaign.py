@@ -41,20 +41,10 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench.common import write_result  # noqa: E402
-from control.joint_table_fit import (  # noqa: E402
-    CalibratedErrorModel,
-    KrigingSettings,
-    RigidTransform,
-    approach_directions,
-    error_stats,
-    fit_error_model,
-    geometric_calibration,
-    kriging_inputs,
-    measurement_errors,
-    plan_poses,
-    register_frames,
-    validate,
-)
+from control.error_model_fit import KrigingSettings, fit_error_model, kriging_inputs, validate
+from control.joint_table_fit import CalibratedErrorModel, geometric_calibration
+from control.pose_plan import approach_directions, plan_poses
+from control.registration import RigidTransform, error_stats, measurement_errors, register_frames
 from control.campaign_synthetic import SyntheticCell  # noqa: E402
 from control.kinematics import Robot  # noqa: E402
 from control.robot_description import KR210_HOME_DEG, kr210_r2700_extra_description, x_normal_tool  # noqa: E402

@@ -179,7 +179,8 @@ def run(args: argparse.Namespace) -> int:
 def _plan(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from control.joint_table_fit import CampaignInputError, plan_poses
+    from control.campaign_input import CampaignInputError
+    from control.pose_plan import plan_poses
     from control.robot_description import KR210_HOME_DEG
     from campaign.files import load_campaign_settings, plan_table, write_krl_points, write_plan_csv
 
@@ -243,14 +244,10 @@ def _fit(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from control.joint_table_fit import (
-        CampaignInputError,
-        error_stats,
-        fit_error_model,
-        geometric_calibration,
-        kriging_inputs,
-        measurement_errors,
-    )
+    from control.campaign_input import CampaignInputError
+    from control.error_model_fit import fit_error_model, kriging_inputs
+    from control.joint_table_fit import geometric_calibration
+    from control.registration import error_stats, measurement_errors
     from campaign.files import load_campaign_settings, match_points, measured_set, read_plan_csv, read_tracker_csv
 
     started = time.perf_counter()
@@ -350,14 +347,9 @@ def _fit(args: argparse.Namespace) -> int:
 def _validate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from control.joint_table_fit import (
-        CampaignInputError,
-        RigidTransform,
-        error_stats,
-        kriging_inputs,
-        measurement_errors,
-        validate,
-    )
+    from control.campaign_input import CampaignInputError
+    from control.error_model_fit import kriging_inputs, validate
+    from control.registration import RigidTransform, error_stats, measurement_errors
     from campaign.files import CampaignFileError, match_points, measured_set, read_plan_csv, read_tracker_csv
 
     fit_path = Path(args.fit)
@@ -426,7 +418,7 @@ def _validate(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from control.joint_table_fit import CampaignInputError
+    from control.campaign_input import CampaignInputError
     from campaign.files import CampaignFileError
     from campaign.report import write_report
 
@@ -499,7 +491,7 @@ class _Applied:
 
 def _register(plan, measured, rows, robot, frame: str, fallback):
     """Registration from the measured registration points (else the fallback set)."""
-    from control.joint_table_fit import register_frames
+    from control.registration import register_frames
     from campaign.files import measured_set
 
     if frame == "base":
@@ -523,7 +515,7 @@ def _register(plan, measured, rows, robot, frame: str, fallback):
 
 def _approach(plan, set_name: str, plan_rows):
     """Approach directions of the measured rows: the robot visited the whole set in order."""
-    from control.joint_table_fit import approach_directions
+    from control.pose_plan import approach_directions
 
     set_rows = plan.select(set_name)
     directions = approach_directions(plan.q_deg[set_rows], plan.q_start_deg)
@@ -532,7 +524,8 @@ def _approach(plan, set_name: str, plan_rows):
 
 
 def _model(predict: str, fit: dict, directory: Path, robot):
-    from control.joint_table_fit import CalibratedErrorModel, CampaignInputError, calibrated_description
+    from control.campaign_input import CampaignInputError
+    from control.joint_table_fit import CalibratedErrorModel, calibrated_description
     from control.kriging import Kriging
 
     if predict == "none":

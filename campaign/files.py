@@ -39,7 +39,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from control.atomic_file import write_text_atomic
-from control.joint_table_fit import CampaignInputError, KrigingSettings, PosePlan
+from control.campaign_input import CampaignInputError
+from control.error_model_fit import KrigingSettings
+from control.pose_plan import PosePlan
 from control.joints import JOINT_NUMBERS, axis_name
 from control.robot_description import KR210_HOME_DEG
 

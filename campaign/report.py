@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from control.atomic_file import write_text_atomic
-from control.joint_table_fit import error_stats
+from control.registration import error_stats
 from campaign.plots import condition_label, plot_error_distribution, plot_errors_per_point, plot_joint_convergence
 
 #: The paper's Table 1 (mm, 100 validation points): (min, max, mean).

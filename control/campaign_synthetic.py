@@ -9,7 +9,7 @@ on purpose (the digital twin in sim_devices/ is the faithful model):
   the upper arm and forearm (cos of their elevation), zero at the mastering pose (HOME),
   amplitude `twist_deg` at the largest lever;
 - lost motion: each joint sits -share * lost/2 * s off its command, s = +1/-1 the direction
-  it arrived from (control.joint_table_fit.approach_directions);
+  it arrived from (control.pose_plan.approach_directions);
 - repeatability: joint noise (deg) before the kinematics and Cartesian noise (mm) after.
 
     cell = SyntheticCell.draw(nominal_description, seed=1)
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from control.joint_table_fit import RigidTransform
+from control.registration import RigidTransform
 from control.kinematics import Robot
 from control.robot_description import (
     KR210_HOME_DEG,

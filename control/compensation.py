@@ -32,9 +32,9 @@ measured minus nominal position.
 Approach inputs (`approach_joints`): lost motion puts a joint on one side of its backlash or
 the other depending on the direction it arrived from, which joint angles alone cannot tell.
 With approach_joints the model's inputs are q followed by the approach direction (+1 / -1)
-of those joints (control.joint_table_fit.kriging_inputs); the Compensator derives it from the
+of those joints (control.error_model_fit.kriging_inputs); the Compensator derives it from the
 commanded poses it sees (`begin` with the session's start pose, then every `start`), as
-control.joint_table_fit.approach_directions does for the fit: a joint that did not move keeps its
+control.pose_plan.approach_directions does for the fit: a joint that did not move keeps its
 last direction, +1 before its first move.
 """
 

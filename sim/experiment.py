@@ -43,18 +43,10 @@ from typing import Any, Callable, Iterable, Sequence, TextIO
 
 import numpy as np
 
-from control.joint_table_fit import (
-    CalibratedErrorModel,
-    approach_directions,
-    Registration,
-    RigidTransform,
-    fit_error_model,
-    geometric_calibration,
-    measurement_errors,
-    plan_poses,
-    register_frames,
-    validate,
-)
+from control.error_model_fit import fit_error_model, validate
+from control.joint_table_fit import CalibratedErrorModel, geometric_calibration
+from control.pose_plan import approach_directions, plan_poses
+from control.registration import Registration, RigidTransform, measurement_errors, register_frames
 from control.grating_cal import calibrate_grating, save_calibrations
 from control.joints import JOINT_NUMBERS, joint_index
 from control.robot_description import KR210_HOME_DEG

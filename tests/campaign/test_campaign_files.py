@@ -10,7 +10,7 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from control.joint_table_fit import plan_poses
+from control.pose_plan import plan_poses
 from control.campaign_synthetic import SyntheticCell
 from control.joint_loop import JointLoop, JointLoopConfig
 from control.joint_plant import JointServoPlant, ServoPlantConfig

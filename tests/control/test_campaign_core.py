@@ -1,30 +1,22 @@
-"""control.joint_table_fit: planning, registration, Kriging fit/validation, LM calibration (numbers)."""
+"""Campaign computation in numbers: pose planning, registration, Kriging fit/validation, LM calibration."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from control.campaign_input import CampaignInputError
+from control.error_model_fit import KrigingSettings, fit_error_model, kriging_inputs, validate
 from control.joint_table_fit import (
     CalibratedErrorModel,
-    CampaignInputError,
-    KrigingSettings,
-    RigidTransform,
-    approach_directions,
-    box_coverage_points,
-    error_stats,
-    fit_error_model,
+    JointTableModel,
     geometric_calibration,
     identifiable_parameters,
-    kriging_inputs,
-    measurement_errors,
     parameter_pool,
     parameters_from_errors,
-    plan_poses,
-    register_frames,
-    validate,
-    JointTableModel,
 )
+from control.pose_plan import approach_directions, box_coverage_points, plan_poses
+from control.registration import RigidTransform, error_stats, measurement_errors, register_frames
 from control.campaign_synthetic import SyntheticCell
 from control.kinematics import Robot
 from control.robot_description import KR210_HOME_DEG, kr210_r2700_extra_description, x_normal_tool

@@ -187,7 +187,8 @@ class _RecordingModel:
 
 
 def test_approach_directions_follow_the_commanded_poses_as_the_fit_computes_them():
-    from control.joint_table_fit import approach_directions, kriging_inputs
+    from control.error_model_fit import kriging_inputs
+    from control.pose_plan import approach_directions
     from control.kinematics import kr210_r2700_extra
 
     model = _RecordingModel()
