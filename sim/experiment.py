@@ -28,18 +28,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import multiprocessing as mp
 import os
-import queue
 import shutil
 import sys
 import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence, TextIO
+from typing import Any, Sequence, TextIO
 
 import numpy as np
 
@@ -51,8 +47,16 @@ from control.grating_cal import calibrate_grating, save_calibrations
 from control.joints import JOINT_NUMBERS, joint_index
 from control.robot_description import KR210_HOME_DEG
 from campaign.files import SHIPPED_BUDGET, load_campaign_settings, plan_table, write_plan_csv
-from campaign.report import PAPER_TABLE, write_report
-from sim.experiment_session import SessionResult, SessionSpec, grating_counts_at, start_session_process
+from campaign.report import write_report
+from sim.experiment_report import most_corrected_pose, print_table, session_summaries
+from sim.experiment_schedule import (
+    ExperimentError,
+    SessionJob,
+    SessionProgress,
+    critical_path_order,
+    run_sessions,
+)
+from sim.experiment_session import SessionResult, SessionSpec, grating_counts_at
 from gateway.trace.read import read_trace
 
 #: Device path of each grating joint: "e201" puts every grating on an E201 over a pty (one
@@ -105,84 +109,6 @@ class ExperimentOptions:
     # A1-A3; the wrists, with full backlash and little load, creep across it at kp e.
     wrist_kp: float = 0.15
     pin: bool = True  # each running session on its own CPU (as far as there are CPUs)
-
-
-@dataclass
-class _Job:
-    spec: SessionSpec
-    after: tuple[str, ...] = ()
-    prepare: Callable[[], SessionSpec] | None = None  # builds the spec once `after` are done
-    process: Any = None
-    done: int = 0
-    result: SessionResult | None = None
-
-
-class ExperimentError(RuntimeError):
-    """A stage of the experiment failed; the message names the session and its log."""
-
-
-class _Progress:
-    """One line per session (redrawn in place on a terminal), plus plain messages; the
-    scheduler and the analysis thread both write through it."""
-
-    def __init__(self, out: TextIO, totals: dict[str, int]) -> None:
-        self._lock = threading.RLock()
-        self.out = out
-        self.totals = dict(totals)
-        self.done = {name: 0 for name in totals}
-        self.state = {name: "waiting" for name in totals}
-        self.tty = out.isatty()
-        self._drawn = 0
-        self._last_plain: dict[str, int] = {}
-        self.started = time.monotonic()
-
-    def update(self, name: str, done: int | None = None, state: str | None = None) -> None:
-        with self._lock:
-            self._update(name, done, state)
-
-    def _update(self, name: str, done: int | None, state: str | None) -> None:
-        if done is not None:
-            self.done[name] = done
-        if state is not None:
-            self.state[name] = state
-        if self.tty:
-            self._redraw()
-        else:
-            tenth = int(10 * self.done[name] / max(1, self.totals[name]))
-            if state is not None or tenth != self._last_plain.get(name):
-                self._last_plain[name] = tenth
-                self.out.write(f"  [{time.monotonic() - self.started:6.1f} s] {self._line(name)}\n")
-                self.out.flush()
-
-    def message(self, text: str) -> None:
-        with self._lock:
-            self._message(text)
-
-    def _message(self, text: str) -> None:
-        if self.tty and self._drawn:
-            self.out.write(f"\x1b[{self._drawn}F\x1b[J")
-            self._drawn = 0
-        self.out.write(f"{text}\n")
-        if self.tty:
-            self._redraw()
-        self.out.flush()
-
-    def _line(self, name: str) -> str:
-        total = max(1, self.totals[name])
-        width = 30
-        filled = int(width * self.done[name] / total)
-        return (
-            f"{name:<14} [{'#' * filled}{'.' * (width - filled)}] {self.done[name]:>4}/{self.totals[name]:<4} "
-            f"{self.state[name]}"
-        )
-
-    def _redraw(self) -> None:
-        if self._drawn:
-            self.out.write(f"\x1b[{self._drawn}F")
-        for name in self.totals:
-            self.out.write(f"\x1b[2K{self._line(name)}\n")
-        self._drawn = len(self.totals)
-        self.out.flush()
 
 
 # --- planning ---------------------------------------------------------------------------------
@@ -314,14 +240,14 @@ class Experiment:
             **kwargs,
         )
 
-    def _jobs(self) -> dict[str, _Job]:
-        jobs: dict[str, _Job] = {}
-        jobs["open"] = _Job(
+    def _jobs(self) -> dict[str, SessionJob]:
+        jobs: dict[str, SessionJob] = {}
+        jobs["open"] = SessionJob(
             self._spec(
                 "open", ("registration", "samples", "validation"), ("sampling", "sampling", "validation"), mode="none"
             )
         )
-        jobs["similarity"] = _Job(
+        jobs["similarity"] = SessionJob(
             self._spec(
                 "similarity", ("validation",), ("validation",), mode="similarity", model_path="(fitted after open)"
             ),
@@ -336,7 +262,7 @@ class Experiment:
         )
         if self.options.approach:
             joints = APPROACH_CONDITIONS["similarity_approach"]
-            jobs["similarity_a"] = _Job(
+            jobs["similarity_a"] = SessionJob(
                 self._spec("similarity_a", ("validation",), ("validation",), mode="similarity"),
                 after=("open",),
                 prepare=lambda: self._spec(
@@ -363,7 +289,7 @@ class Experiment:
             cal_points, cal_names, self._calibration_owners[cal_name] = calibration_points(
                 cal_joints, start, steps, g.calib_step_deg
             )
-            jobs[cal_name] = _Job(
+            jobs[cal_name] = SessionJob(
                 self._make_spec(
                     cal_name,
                     cal_points,
@@ -406,8 +332,8 @@ class Experiment:
                     model_path=model_file,
                 )
 
-            jobs[f"feedback{tag}"] = _Job(feedback_spec(), after=needs[suffix], prepare=feedback_spec)
-            jobs[f"fk{tag}"] = _Job(fk_spec(), after=(f"feedback{tag}",), prepare=fk_spec)
+            jobs[f"feedback{tag}"] = SessionJob(feedback_spec(), after=needs[suffix], prepare=feedback_spec)
+            jobs[f"fk{tag}"] = SessionJob(fk_spec(), after=(f"feedback{tag}",), prepare=fk_spec)
             if self.options.approach and not suffix:
                 joints_a = APPROACH_CONDITIONS["feedback_kriging_approach"]
 
@@ -423,7 +349,7 @@ class Experiment:
                         approach_joints=joints_a,
                     )
 
-                jobs["fk_3a"] = _Job(fka_spec(), after=("feedback_3",), prepare=fka_spec)
+                jobs["fk_3a"] = SessionJob(fka_spec(), after=("feedback_3",), prepare=fka_spec)
         return jobs
 
     def _paths(self, joints: Sequence[int]) -> dict[int, str]:
@@ -448,85 +374,13 @@ class Experiment:
             ),
         )
         jobs = self._jobs()
-        order = _critical_path_order(jobs)
+        order = critical_path_order(jobs)
         self._describe(jobs)
-        progress = _Progress(self.out, {name: len(job.spec.points_deg) for name, job in jobs.items()})
-        events = mp.get_context("spawn").Queue()
-        cpus = _usable_cpus() if self.options.pin else []
-        running: dict[str, _Job] = {}
-        finished: set[str] = set()  # sessions done and analysed: their dependents may start
-        # The analysis after a session (registration, calibration, Kriging fits: seconds)
-        # runs in worker threads, so that sessions whose inputs are ready start meanwhile
-        # instead of waiting behind it, and a long fit does not hold up a short one. Each
-        # analysis writes its own keys of the results; calibrations merge under a lock.
-        analysis = ThreadPoolExecutor(max_workers=2, thread_name_prefix="experiment-analysis")
-        analysing: dict[str, Future] = {}
-        ended: list[Any] = []  # session processes that reported and are exiting
-        try:
-            while len(finished) < len(jobs):
-                for name, future in list(analysing.items()):
-                    if future.done():
-                        del analysing[name]
-                        future.result()  # an ExperimentError of the analysis ends the run here
-                        finished.add(name)
-                for name in order:
-                    job = jobs[name]
-                    if name in running or job.result is not None:
-                        continue
-                    if len(running) >= self.options.jobs:
-                        break
-                    if not all(a in finished for a in job.after):
-                        if all(a in finished or a in analysing for a in job.after):
-                            break  # ready once an analysis ends: no shorter job takes its CPU meanwhile
-                        continue
-                    if job.prepare is not None:
-                        job.spec = job.prepare()
-                    if cpus:
-                        job.spec = replace(job.spec, cpus=(_least_used_cpu(cpus, running.values()),))
-                    job.process = start_session_process(job.spec, events)
-                    running[name] = job
-                    progress.update(name, state="running")
-                try:
-                    kind, name, payload = events.get(timeout=0.1 if analysing else 0.5)
-                except queue.Empty:
-                    for name, job in running.items():
-                        if not job.process.is_alive() and job.process.exitcode not in (0, None):
-                            raise ExperimentError(
-                                f"session {name} died (exit code {job.process.exitcode}); "
-                                f"see {Path(job.spec.out_dir) / 'gateway.log'}"
-                            )
-                    continue
-                job = jobs[name]
-                if kind == "progress":
-                    progress.update(name, done=payload)
-                    continue
-                running.pop(name, None)
-                ended.append(job.process)  # joined at the end: its slot is free already
-                if kind == "failed":
-                    raise ExperimentError(
-                        f"session {name} failed: {payload}; see {Path(job.spec.out_dir) / 'gateway.log'}"
-                    )
-                job.result = SessionResult(**payload)
-                state = f"done in {job.result.wall_s:.1f} s (robot {job.result.robot_time_s:.0f} s)"
-                if not job.result.completed:
-                    raise ExperimentError(
-                        f"session {name} did not complete ({len(job.result.measure_ipoc)} of "
-                        f"{len(job.spec.points_deg)} points, controller stopped: "
-                        f"{job.result.stop_reason}); see {Path(job.spec.out_dir) / 'gateway.log'}"
-                    )
-                progress.update(name, state=state)
-                analysing[name] = analysis.submit(self._after, name, job, progress)
-        finally:
-            analysis.shutdown(wait=True, cancel_futures=True)
-            for job in running.values():
-                if job.process is not None and job.process.is_alive():
-                    job.process.terminate()
-                    job.process.join(10)
-            for process in ended:
-                process.join(30)
+        progress = SessionProgress(self.out, {name: len(job.spec.points_deg) for name, job in jobs.items()})
+        run_sessions(jobs, order, progress, self._after, max_running=self.options.jobs, pin=self.options.pin)
         return self._finish(jobs, time.monotonic() - started, progress)
 
-    def _describe(self, jobs: dict[str, _Job]) -> None:
+    def _describe(self, jobs: dict[str, SessionJob]) -> None:
         o = self.options
         self.out.write(
             f"hilgw sim experiment: the paper's protocol on the KR210 twin (budget {self.budget_path}, seed {o.seed})\n"
@@ -576,7 +430,9 @@ class Experiment:
         q = np.vstack([self.plans["registration"].q_deg, self.plans["samples"].q_deg])
         return approach_directions(q, KR210_HOME_DEG)[len(self.plans["registration"]) :]
 
-    def _fit(self, key: str, errors: np.ndarray, progress: _Progress, approach_joints: tuple[int, ...] = ()) -> Path:
+    def _fit(
+        self, key: str, errors: np.ndarray, progress: SessionProgress, approach_joints: tuple[int, ...] = ()
+    ) -> Path:
         t0 = time.perf_counter()
         settings = replace(self.kriging, approach_joints=approach_joints)
         model = fit_error_model(
@@ -592,7 +448,7 @@ class Experiment:
         progress.message(f"  fitted {path.name}: {len(errors)} samples in {self.fit_notes[key]['fit_s']} s")
         return path
 
-    def _after(self, name: str, job: _Job, progress: _Progress) -> None:
+    def _after(self, name: str, job: SessionJob, progress: SessionProgress) -> None:
         result = job.result
         assert result is not None
         n_reg, n_samples = len(self.plans["registration"]), len(self.plans["samples"])
@@ -649,7 +505,7 @@ class Experiment:
                 self._set_errors(self.frames[frame], self._measured(result), "validation"), axis=1
             )
 
-    def _calibrate(self, name: str, job: _Job) -> list[int]:
+    def _calibrate(self, name: str, job: SessionJob) -> list[int]:
         """Counts per degree and reference of the session's gratings from the traced readings
         at the calibration steps; writes the calibration file of each grating set once all
         of its joints are calibrated. Returns the joints calibrated."""
@@ -704,7 +560,7 @@ class Experiment:
         }
         return sorted(reports_of_session)
 
-    def _baselines(self, sample_base_mm: np.ndarray, validation_errors: np.ndarray, progress: _Progress) -> None:
+    def _baselines(self, sample_base_mm: np.ndarray, validation_errors: np.ndarray, progress: SessionProgress) -> None:
         """Model-based calibration from the same (open-loop) samples, validated offline."""
         q_samples, q_val = self.plans["samples"].q_deg, self.plans["validation"].q_deg
         t0 = time.perf_counter()
@@ -733,43 +589,19 @@ class Experiment:
         )
 
     # -- report ----------------------------------------------------------------------------
-    def _finish(self, jobs: dict[str, _Job], runtime_s: float, progress: _Progress) -> dict[str, Any]:
+    def _finish(self, jobs: dict[str, SessionJob], runtime_s: float, progress: SessionProgress) -> dict[str, Any]:
         order = [k for k in CONDITION_ORDER if k in self.errors]
         errors = {k: self.errors[k] for k in order}
-        sessions = {name: job.result for name, job in jobs.items() if job.result is not None}
-        rsi = {
-            "cycles": sum(r.cycles for r in sessions.values()),
-            "late": sum(r.late for r in sessions.values()),
-            "faulty": sum(r.faulty for r in sessions.values()),
-        }
+        summaries = session_summaries(jobs)
         extra = {
             "budget": self.budget_path,
             "seed": self.options.seed,
             "runtime_s": round(runtime_s, 1),
-            **rsi,
+            "cycles": summaries["cycles"],
+            "late": summaries["late"],
+            "faulty": summaries["faulty"],
             "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(self.options).items()},
-            "sessions": {
-                name: {
-                    "cycles": r.cycles,
-                    "late": r.late,
-                    "faulty": r.faulty,
-                    "stopped": r.stopped,
-                    "stop_reason": r.stop_reason,
-                    "wall_s": round(r.wall_s, 1),
-                    "robot_time_s": round(r.robot_time_s, 1),
-                    "points": len(r.point_names),
-                    "startup_s": round(r.startup_s, 1),
-                    "sensor_sync_timeouts": r.sensor_sync_timeouts,
-                    "fault_resets": r.fault_resets,
-                    "settled": int(sum(r.settled)),
-                    "settle_s_median": _median([s for s in r.settle_s if s is not None]),
-                    "gateway_counters": r.gateway_counters,
-                    "trace_dir": r.trace_dir,
-                    "cycling_s": r.cycling_s,
-                    "cpus": list(jobs[name].spec.cpus),
-                }
-                for name, r in sessions.items()
-            },
+            "sessions": summaries["sessions"],
             "registration": {
                 k: {"rms_mm": r.rms_mm, "max_mm": r.max_mm, "n_points": r.n_points} for k, r in self.frames.items()
             },
@@ -778,10 +610,10 @@ class Experiment:
             "baselines": self.extra_rows,
         }
         trace, pose = None, 0
-        fk = sessions.get("fk_3")
+        fk = jobs["fk_3"].result if "fk_3" in jobs else None
         if fk is not None:
             trace = read_trace(fk.trace_dir)
-            pose = _most_corrected_pose(trace)
+            pose = most_corrected_pose(trace)
             extra["fig4_pose"] = pose + 1
         paths = write_report(
             self.out_dir,
@@ -793,110 +625,8 @@ class Experiment:
             trace_cycle_s=self.options.cycle_ms / 1000.0,
         )
         document = json.loads(paths["results"].read_text(encoding="utf-8"))
-        self._print_table(document, paths, runtime_s, progress)
+        print_table(document, paths, runtime_s, self.grating_sets[""], self.out_dir / "sessions", progress)
         return document
-
-    def _print_table(
-        self, document: dict[str, Any], paths: dict[str, Path], runtime_s: float, progress: _Progress
-    ) -> None:
-        gratings = f"gratings A{',A'.join(map(str, self.grating_sets['']))}"
-        labels = {
-            "none": "no compensation",
-            "similarity": "error similarity (Kriging only)",
-            "similarity_approach": "Kriging + approach A1-A6",
-            "feedback_kriging": f"{gratings} + Kriging",
-            "feedback_kriging_approach": f"{gratings} + Kriging + approach A4-A6",
-            "feedback_kriging_6": "gratings A1-A6 + Kriging",
-            "lm_calibration": "LM calibration (offline)",
-            "lm_kriging": "LM + Kriging (offline)",
-        }
-        shown = {key: label for key, label in labels.items() if key in document}
-        width = max(len(label) for label in shown.values()) if shown else 10
-        lines = [
-            "",
-            "Position error at the validation points (mm): ours beside the paper's Table 1",
-            f"{'condition':<{width}}  {'ours: range':>16} {'mean':>6} {'p95':>6}   {'paper: range':>16} {'mean':>6}",
-        ]
-        for key, label in shown.items():
-            r = document[key]
-            paper = PAPER_TABLE.get(key)
-            paper_text = f"[{paper[0]:.3f}, {paper[1]:.3f}] {paper[2]:6.3f}" if paper else ""
-            lines.append(
-                f"{label:<{width}}  [{r['min_mm']:.3f}, {r['max_mm']:.3f}] {r['mean_mm']:6.3f} "
-                f"{r['p95_mm']:6.3f}   {paper_text}"
-            )
-        resets = sum(s["fault_resets"] for s in document["sessions"].values())
-        unsettled = sum(s["points"] - s["settled"] for s in document["sessions"].values())
-        lines.append(
-            f"RSI: {document['cycles']} cycles, {document['late']} late, {document['faulty']} faulty; "
-            f"points that did not settle in time: {unsettled}; gateway FAULT resets: {resets}; "
-            f"runtime {runtime_s:.1f} s"
-        )
-        lines.append(f"results: {paths['results']}  table: {paths['table']}")
-        lines.append(
-            f"figures: {paths['errors_per_point']}  {paths['error_distribution']}"
-            + (f"  {paths['joint_convergence']}" if "joint_convergence" in paths else "")
-        )
-        lines.append(f"traces and logs: {self.out_dir / 'sessions'}/*/")
-        progress.message("\n".join(lines))
-
-
-def _usable_cpus() -> list[int]:
-    """The CPUs this process may run on, when there are at least two to share out."""
-    try:
-        cpus = sorted(os.sched_getaffinity(0))
-    except AttributeError:  # no sched_getaffinity on this platform: nothing is pinned
-        return []
-    return cpus if len(cpus) >= 2 else []
-
-
-def _least_used_cpu(cpus: Sequence[int], running: Iterable[_Job]) -> int:
-    """The CPU the fewest running sessions are pinned to (the lowest of a tie)."""
-    load = {cpu: 0 for cpu in cpus}
-    for job in running:
-        for cpu in job.spec.cpus:
-            if cpu in load:
-                load[cpu] += 1
-    return min(cpus, key=lambda cpu: (load[cpu], cpu))
-
-
-def _critical_path_order(jobs: dict[str, _Job]) -> list[str]:
-    """Job names, the longest chain of work still behind a job first: with two sessions at
-    a time, the six-grating chain (calibration_w, feedback_6, fk_6) then never waits behind a
-    shorter one. A job's work is estimated as its points, times 1 + gratings / 3 (a grating
-    session settles longer and each cycle costs more)."""
-    dependents: dict[str, list[str]] = {name: [] for name in jobs}
-    for name, job in jobs.items():
-        for before in job.after:
-            dependents[before].append(name)
-    chain: dict[str, float] = {}
-
-    def weight(name: str) -> float:
-        if name not in chain:
-            spec = jobs[name].spec
-            own = len(spec.points_deg) * (1.0 + len(spec.grating_paths) / 3.0)
-            chain[name] = own + max((weight(d) for d in dependents[name]), default=0.0)
-        return chain[name]
-
-    return sorted(jobs, key=lambda name: -weight(name))
-
-
-def _most_corrected_pose(trace: dict[str, np.ndarray]) -> int:
-    """The pose window whose grating joints start farthest from their targets: the one where
-    Fig. 4 shows both the coarse and the fine phase best."""
-    from campaign.plots import grating_joints_in, pose_windows
-
-    windows = pose_windows(trace)
-    joints = grating_joints_in(trace)
-    if not windows or not joints:
-        return 0
-    start_errors = [max(abs(float(trace[f"j{j}.error_deg"][start])) for j in joints) for start, _ in windows]
-    finite = [e if math.isfinite(e) else -1.0 for e in start_errors]
-    return int(np.argmax(finite))
-
-
-def _median(values: Sequence[float]) -> float | None:
-    return round(float(np.median(values)), 3) if values else None
 
 
 # --- CLI ------------------------------------------------------------------------------------------

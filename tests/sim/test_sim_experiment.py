@@ -13,15 +13,9 @@ from control.grating_cal import load_calibrations
 from control.joints import joint_number
 from control.kriging import Kriging
 from cli.main import main as hilgw
-from sim.experiment import (
-    _critical_path_order,
-    Experiment,
-    ExperimentError,
-    ExperimentOptions,
-    _joints,
-    _most_corrected_pose,
-    calibration_points,
-)
+from sim.experiment import Experiment, ExperimentOptions, _joints, calibration_points
+from sim.experiment_report import most_corrected_pose
+from sim.experiment_schedule import ExperimentError, critical_path_order
 from sim.experiment_session import SessionResult, SessionSpec, grating_counts_at
 from sim_devices.cell import CellSpec, EmulatedCell
 
@@ -74,7 +68,7 @@ def test_readings_are_averaged_over_the_last_good_cycles_before_each_measurement
 def test_fig4_shows_the_pose_that_needed_the_largest_correction():
     flags = np.array([0, 2, 2, 0, 2, 2, 2, 0, 2, 2])  # three pose windows (bit 1: arrived)
     error = np.array([0, 0.01, 0.0, 0, 0.05, 0.01, 0.0, 0, -0.02, 0.0])
-    assert _most_corrected_pose({"flags": flags, "j1.error_deg": error}) == 1
+    assert most_corrected_pose({"flags": flags, "j1.error_deg": error}) == 1
 
 
 @pytest.mark.parametrize(
@@ -98,7 +92,7 @@ def test_too_few_samples_for_the_trend_are_refused_before_anything_runs(tmp_path
 
 def test_the_longest_chain_of_sessions_starts_first(tmp_path):
     experiment = Experiment(ExperimentOptions(out=str(tmp_path)))
-    order = _critical_path_order(experiment._jobs())
+    order = critical_path_order(experiment._jobs())
     # calibration(_w) -> feedback_6 -> fk_6 is the longest chain: it starts at once, and
     # after calibration the six-grating feedback goes before the three-grating one.
     assert set(order[:2]) == {"calibration", "calibration_w"}
@@ -121,19 +115,19 @@ def test_each_calibration_session_steps_and_reads_its_own_gratings(tmp_path):
 
 
 def test_sessions_are_pinned_to_the_least_used_cpu():
-    from sim.experiment import _Job, _least_used_cpu
+    from sim.experiment_schedule import SessionJob, least_used_cpu
 
     def job(*cpus):
-        return _Job(
+        return SessionJob(
             SessionSpec(
                 name="x", out_dir="x", budget_path=None, seed=1, points_deg=(), point_names=(), run_kinds=(), cpus=cpus
             )
         )
 
-    assert _least_used_cpu([0, 1], []) == 0
-    assert _least_used_cpu([0, 1], [job(0)]) == 1
-    assert _least_used_cpu([0, 1, 2], [job(0), job(1), job(0)]) == 2
-    assert _least_used_cpu([0, 1], [job(0), job(1)]) == 0
+    assert least_used_cpu([0, 1], []) == 0
+    assert least_used_cpu([0, 1], [job(0)]) == 1
+    assert least_used_cpu([0, 1, 2], [job(0), job(1), job(0)]) == 2
+    assert least_used_cpu([0, 1], [job(0), job(1)]) == 0
 
 
 def test_wrist_gains_go_to_the_sessions_with_wrist_gratings_only(tmp_path):
@@ -315,11 +309,11 @@ class _FinishedAtOnce:
 
 
 def _scheduled(tmp_path, monkeypatch, after):
-    import sim.experiment as experiment_module
+    import sim.experiment_schedule as schedule_module
 
     started = []
     monkeypatch.setattr(
-        experiment_module, "start_session_process", lambda spec, events: _FinishedAtOnce(spec, events, started)
+        schedule_module, "start_session_process", lambda spec, events: _FinishedAtOnce(spec, events, started)
     )
     experiment = Experiment(
         ExperimentOptions(
