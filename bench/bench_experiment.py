@@ -58,7 +58,8 @@ RUNTIME_TARGET_S = 120.0
 
 
 def run_seed(seed: int, out_dir: Path, quick: bool, reuse: bool = False) -> dict:
-    from sim.experiment import Experiment, ExperimentOptions
+    from sim.experiment import Experiment
+    from sim.experiment_plan import ExperimentOptions
 
     existing = out_dir / "results.json"
     if reuse and existing.is_file():

@@ -13,7 +13,8 @@ from control.grating_cal import load_calibrations
 from control.joints import joint_number
 from control.kriging import Kriging
 from cli.main import main as hilgw
-from sim.experiment import Experiment, ExperimentOptions, _joints, calibration_points
+from sim.experiment import Experiment, _joints
+from sim.experiment_plan import ExperimentOptions, calibration_points
 from sim.experiment_report import most_corrected_pose
 from sim.experiment_schedule import ExperimentError, critical_path_order
 from sim.experiment_session import SessionResult, SessionSpec, grating_counts_at
@@ -92,17 +93,17 @@ def test_too_few_samples_for_the_trend_are_refused_before_anything_runs(tmp_path
 
 def test_the_longest_chain_of_sessions_starts_first(tmp_path):
     experiment = Experiment(ExperimentOptions(out=str(tmp_path)))
-    order = critical_path_order(experiment._jobs())
+    order = critical_path_order(experiment.session_plan.jobs())
     # calibration(_w) -> feedback_6 -> fk_6 is the longest chain: it starts at once, and
     # after calibration the six-grating feedback goes before the three-grating one.
     assert set(order[:2]) == {"calibration", "calibration_w"}
     assert order.index("feedback_6") < order.index("feedback_3") < order.index("fk_3")
     assert order.index("open") < order.index("similarity")
-    assert sorted(order) == sorted(experiment._jobs())
+    assert sorted(order) == sorted(experiment.session_plan.jobs())
 
 
 def test_each_calibration_session_steps_and_reads_its_own_gratings(tmp_path):
-    jobs = Experiment(ExperimentOptions(out=str(tmp_path), calib_steps=4))._jobs()
+    jobs = Experiment(ExperimentOptions(out=str(tmp_path), calib_steps=4)).session_plan.jobs()
     for name, joints in (("calibration", (1, 2, 3)), ("calibration_w", (4, 5, 6))):
         spec = jobs[name].spec
         assert tuple(sorted(spec.grating_paths)) == joints and len(spec.points_deg) == 5 * len(joints)
@@ -110,7 +111,7 @@ def test_each_calibration_session_steps_and_reads_its_own_gratings(tmp_path):
         assert moved == set(joints), name
     assert jobs["feedback_3"].after == ("calibration",)
     assert set(jobs["feedback_6"].after) == {"calibration", "calibration_w"}
-    six_only = Experiment(ExperimentOptions(out=str(tmp_path), gratings=(1, 2, 3, 4, 5, 6)))._jobs()
+    six_only = Experiment(ExperimentOptions(out=str(tmp_path), gratings=(1, 2, 3, 4, 5, 6))).session_plan.jobs()
     assert "calibration_w" not in six_only and six_only["feedback_3"].after == ("calibration",)
 
 
@@ -131,7 +132,7 @@ def test_sessions_are_pinned_to_the_least_used_cpu():
 
 
 def test_wrist_gains_go_to_the_sessions_with_wrist_gratings_only(tmp_path):
-    jobs = Experiment(ExperimentOptions(out=str(tmp_path), wrist_kp=0.2))._jobs()
+    jobs = Experiment(ExperimentOptions(out=str(tmp_path), wrist_kp=0.2)).session_plan.jobs()
     assert jobs["feedback_6"].spec.kp == (0.05, 0.05, 0.05, 0.2, 0.2, 0.2)
     assert jobs["fk_6"].prepare().kp == (0.05, 0.05, 0.05, 0.2, 0.2, 0.2)
     assert jobs["feedback_3"].spec.kp == () and jobs["fk_3"].spec.kp == ()  # the paper's loop, unchanged
@@ -328,7 +329,7 @@ def _scheduled(tmp_path, monkeypatch, after):
             pin=False,
         )
     )
-    monkeypatch.setattr(experiment, "_after", after)
+    monkeypatch.setattr(experiment.analysis, "after", after)
     monkeypatch.setattr(experiment, "_finish", lambda jobs, runtime_s, progress: {"late": 0, "faulty": 0})
     return experiment, started
 
