@@ -15,6 +15,13 @@ uses the fit's transform. Exit status: 0 ok, 1 failure, 2 bad input.
 Files written by fit (in --out): kriging.npz (control.kriging format), fit.json (summary:
 registration, settings, theta, sample error statistics, file names), with --calibration
 also calibration.json and kriging_residual.npz. validate writes validation_<condition>.json.
+
+Why one module past 500 lines: it has one job, the `hilgw campaign` command line. Its four
+actions are thin: each reads its files (campaign.files), calls the computation in control/
+(pose_plan, registration, error_model_fit, joint_table_fit) and writes and prints a summary.
+They share what makes them one command: the frame choice (_register), the approach columns,
+the error-model loading (_model) and the fit / validation file formats that validate and
+report read back. The options with their help texts are about 120 of the lines.
 """
 
 from __future__ import annotations

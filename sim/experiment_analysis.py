@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from control.error_model_fit import fit_error_model, validate
+from control.error_model_fit import KrigingSettings, fit_error_model, validate
 from control.grating_cal import calibrate_grating, save_calibrations
 from control.joint_table_fit import CalibratedErrorModel, geometric_calibration
 from control.joints import joint_index
@@ -25,38 +25,28 @@ from sim.experiment_schedule import ExperimentError, SessionJob, SessionProgress
 from sim.experiment_session import SessionResult, grating_counts_at
 
 
+@dataclass
 class SessionAnalysis:
     """`after(name, job, progress)` analyses a finished session (in a worker thread; two may run
     at once, each writing its own keys, calibrations merged under a lock)."""
 
-    def __init__(
-        self,
-        options: ExperimentOptions,
-        robot: Any,
-        twin: Any,
-        budget: Any,
-        kriging: Any,
-        plans: dict[str, Any],
-        grating_sets: dict[str, tuple[int, ...]],
-        out_dir: Path,
-        calibration_owners: dict[str, list[int]],
-    ) -> None:
-        self.options = options
-        self.robot = robot
-        self.twin = twin  # the orchestrator's copy: registration residual only
-        self.budget = budget
-        self.kriging = kriging
-        self.plans = plans
-        self.grating_sets = grating_sets
-        self.out_dir = out_dir
-        self.calibration_owners = calibration_owners  # per calibration session, filled by SessionPlan.jobs()
-        self.frames: dict[str, Registration] = {}
-        self.errors: dict[str, np.ndarray] = {}
-        self.extra_rows: dict[str, dict[str, Any]] = {}
-        self.calibrations: dict[str, Any] = {}
-        self._calibration_reports: dict[int, Any] = {}  # joint -> CalibrationReport
-        self._calibration_lock = threading.Lock()  # two calibration sessions may be analysed at once
-        self.fit_notes: dict[str, dict[str, Any]] = {}
+    options: ExperimentOptions
+    robot: Any  # the nominal control.kinematics.Robot
+    twin: Any  # the orchestrator's copy of the twin: registration residual only
+    budget: Any  # sim_devices.budget.ErrorBudget
+    kriging: KrigingSettings
+    plans: dict[str, Any]  # set name -> PosePlan
+    grating_sets: dict[str, tuple[int, ...]]
+    out_dir: Path
+    calibration_owners: dict[str, list[int]]  # per calibration session, filled by SessionPlan.jobs()
+    frames: dict[str, Registration] = field(default_factory=dict, init=False)
+    errors: dict[str, np.ndarray] = field(default_factory=dict, init=False)
+    extra_rows: dict[str, dict[str, Any]] = field(default_factory=dict, init=False)
+    calibrations: dict[str, Any] = field(default_factory=dict, init=False)
+    fit_notes: dict[str, dict[str, Any]] = field(default_factory=dict, init=False)
+    _calibration_reports: dict[int, Any] = field(default_factory=dict, init=False)  # joint -> CalibrationReport
+    # two calibration sessions may be analysed at once
+    _calibration_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
 
     def _measured(self, result: SessionResult) -> np.ndarray:
         from campaign.files import read_tracker_csv

@@ -3,7 +3,7 @@ calibration steps) that measure them."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -92,29 +92,20 @@ def calibration_points(
     return points, names, owners
 
 
+@dataclass
 class SessionPlan:
     """The sessions of one experiment: `jobs()` builds each session's spec (or how to build it once
     the sessions it needs are done) and fills calibration_owners, the joint each calibration
     point of a calibration session steps."""
 
-    def __init__(
-        self,
-        options: ExperimentOptions,
-        settings: Any,
-        budget: Any,
-        budget_path: str,
-        plans: dict[str, Any],
-        grating_sets: dict[str, tuple[int, ...]],
-        out_dir: Path,
-    ) -> None:
-        self.options = options
-        self.settings = settings
-        self.budget = budget
-        self.budget_path = budget_path
-        self.plans = plans
-        self.grating_sets = grating_sets
-        self.out_dir = out_dir
-        self.calibration_owners: dict[str, list[int]] = {}  # per calibration session
+    options: ExperimentOptions
+    settings: Any  # campaign.files.CampaignSettings
+    budget: Any  # sim_devices.budget.ErrorBudget
+    budget_path: str
+    plans: dict[str, Any]  # set name -> PosePlan
+    grating_sets: dict[str, tuple[int, ...]]
+    out_dir: Path
+    calibration_owners: dict[str, list[int]] = field(default_factory=dict)  # per calibration session
 
     def _spec(self, name: str, sets: Sequence[str], kinds: Sequence[str], **kwargs: Any) -> SessionSpec:
         q = np.vstack([self.plans[s].q_deg for s in sets])
