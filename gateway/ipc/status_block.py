@@ -4,6 +4,10 @@ The loop process writes `LoopStatus` after each reply (one struct.pack_into unde
 no allocation beyond the value tuple); the supervisor, the PLC status server and the metrics
 exporter read it from their own processes. Commands (arm, disarm, reset) go the other way
 through a mailbox the loop polls after each reply, so nothing ever blocks the reply path.
+
+Layout changes are additive (new fields go after the command mailbox, existing offsets never
+move) and bump LAYOUT_VERSION, which the loop writes in the header's version byte: a reader
+of another layout gets a StatusLayoutError instead of misread numbers.
 """
 
 from __future__ import annotations
@@ -42,7 +46,10 @@ COUNTER_NAMES = (
     "after_reply_errors",  # exceptions in trace/status/commands after a reply (counted, logged, survived)
 )
 
-_HEADER = struct.Struct("<QQQBBBBIiI")  # seq, heartbeat, last_ipoc, state, armed, settled, pad, hold, delay, mode
+#: 1: the first layout (version byte 0); 2: adds the service-time sum after the command mailbox.
+LAYOUT_VERSION = 2
+
+_HEADER = struct.Struct("<QQQBBBBIiI")  # seq, heartbeat, last_ipoc, state, armed, settled, version, hold, delay, mode
 _COUNTERS = struct.Struct(f"<{len(COUNTER_NAMES)}Q")
 _JOINT = struct.Struct("<ddqI4x")  # error_deg, correction_deg, sample_age_ns, sample_flags
 _HIST = struct.Struct(f"<{N_BUCKETS}Q")
@@ -50,7 +57,13 @@ _JOINTS_OFFSET = _HEADER.size + _COUNTERS.size
 _HIST_OFFSET = _JOINTS_OFFSET + 6 * _JOINT.size
 _COMMAND = struct.Struct("<QI4x")
 _COMMAND_OFFSET = _HIST_OFFSET + _HIST.size
-SIZE = _COMMAND_OFFSET + _COMMAND.size
+_SERVICE_SUM = struct.Struct("<Q")  # sum of the histogram's service times (ns), as its count only grows
+_SERVICE_SUM_OFFSET = _COMMAND_OFFSET + _COMMAND.size
+SIZE = _SERVICE_SUM_OFFSET + _SERVICE_SUM.size
+
+
+class StatusLayoutError(RuntimeError):
+    """The block was made by a loop of another status-block layout (another hil-gateway version)."""
 
 
 class Command(enum.IntEnum):
@@ -80,6 +93,7 @@ class LoopStatus:
     counters: dict[str, int]
     joints: tuple[JointStatus, ...]
     service_histogram: tuple[int, ...]
+    service_sum_ns: int = 0  # sum of the service times counted in service_histogram
 
 
 def bucket_index(service_ns: int) -> int:
@@ -97,6 +111,12 @@ class StatusBlock(SharedBlock):
     SIZE = SIZE
 
     def __init__(self, shm: shared_memory.SharedMemory, owner: bool) -> None:
+        if shm.size < SIZE:
+            shm.close()
+            raise StatusLayoutError(
+                f"status block {shm.name!r} is {shm.size} bytes, layout {LAYOUT_VERSION} needs {SIZE}: it was made by "
+                "an older hil-gateway; restart the gateway (hilgw run / the hil-gateway service) with this version"
+            )
         super().__init__(shm, owner)
         self._seq = 0
         self._last_command_seq = 0
@@ -114,17 +134,31 @@ class StatusBlock(SharedBlock):
         counters: list[int],
         joint_values: list[tuple[float, float, int, int]],
         histogram: list[int],
+        service_sum_ns: int = 0,
     ) -> None:
-        """Publish the status (single writer: the loop)."""
+        """Publish the status (single writer: the loop). `service_sum_ns`: the sum of the service
+        times counted in `histogram` (ns, only grows)."""
         buf = self._buf
         self._seq += 1
         _HEADER.pack_into(
-            buf, 0, self._seq * 2 - 1, heartbeat, last_ipoc, state, armed, settled, 0, hold_reason, robot_delay, 0
+            buf,
+            0,
+            self._seq * 2 - 1,
+            heartbeat,
+            last_ipoc,
+            state,
+            armed,
+            settled,
+            LAYOUT_VERSION,
+            hold_reason,
+            robot_delay,
+            0,
         )
         _COUNTERS.pack_into(buf, _HEADER.size, *counters)
         for index, values in enumerate(joint_values):
             _JOINT.pack_into(buf, _JOINTS_OFFSET + index * _JOINT.size, *values)
         _HIST.pack_into(buf, _HIST_OFFSET, *histogram)
+        _SERVICE_SUM.pack_into(buf, _SERVICE_SUM_OFFSET, service_sum_ns)
         struct.pack_into("<Q", buf, 0, self._seq * 2)
 
     def take_command(self) -> Command:
@@ -140,6 +174,9 @@ class StatusBlock(SharedBlock):
 
     # --- reader side -------------------------------------------------------------------
     def read(self) -> LoopStatus | None:
+        """The newest consistent status, None before the loop's first write.
+
+        Raises StatusLayoutError when the writer uses another layout version."""
         buf = self._buf
         for attempt in range(2000):
             if attempt and attempt % 50 == 0:
@@ -152,8 +189,14 @@ class StatusBlock(SharedBlock):
             counters = _COUNTERS.unpack_from(buf, _HEADER.size)
             joints = tuple(JointStatus(*_JOINT.unpack_from(buf, _JOINTS_OFFSET + i * _JOINT.size)) for i in range(6))
             histogram = _HIST.unpack_from(buf, _HIST_OFFSET)
+            (service_sum_ns,) = _SERVICE_SUM.unpack_from(buf, _SERVICE_SUM_OFFSET)
             if struct.unpack_from("<Q", buf, 0)[0] == header[0]:
-                _, heartbeat, ipoc, state, armed, settled, _, hold, delay, _ = header
+                _, heartbeat, ipoc, state, armed, settled, version, hold, delay, _ = header
+                if version != LAYOUT_VERSION:
+                    raise StatusLayoutError(
+                        f"status block {self.name!r} has layout {version or 1}, this reader reads layout "
+                        f"{LAYOUT_VERSION}: run the gateway and its readers (hilgw status/metrics) from one version"
+                    )
                 return LoopStatus(
                     heartbeat,
                     ipoc,
@@ -165,6 +208,7 @@ class StatusBlock(SharedBlock):
                     dict(zip(COUNTER_NAMES, counters)),
                     joints,
                     tuple(histogram),
+                    service_sum_ns,
                 )
         return None
 

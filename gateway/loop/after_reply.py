@@ -78,6 +78,8 @@ class AfterReply:
     _trace_record: list[object]
     _trace_slots: TraceSlots
     _trace_seq: int
+    # Not set by CycleLoop: starts at 0 with the loop, as its histogram does (the exporter's _sum).
+    service_sum_ns: int = 0  # sum of the service times counted in histogram
 
     def after_reply(self, recv_ns: int, send_ns: int) -> None:
         """Trace, status, messages, commands: off the reply path, before the next receive.
@@ -127,6 +129,7 @@ class AfterReply:
         self.heartbeat += 1
         self._update_errors()
         self.histogram[bucket_index(service_ns)] += 1
+        self.service_sum_ns += service_ns
         if service_ns > SLOW_SERVICE_NS:
             c[C_SLOW] += 1
         if self.trace is not None and self._trace_record:
@@ -167,6 +170,7 @@ class AfterReply:
             self.counters.values,
             joints,
             self.histogram,
+            self.service_sum_ns,
         )
 
     def _fill_trace(self, recv_ns: int, send_ns: int, service_ns: int) -> list[object]:

@@ -4,8 +4,8 @@ The loop itself never does HTTP or metric bookkeeping (GIL jitter, see realtime.
 counts in its status block, and this process turns a consistent read of that block into
 metric families with a custom collector. The service-time histogram uses the loop's own
 buckets (SERVICE_BUCKETS_US, around the 4 ms deadline), converted to cumulative `le`
-buckets. The block holds no sum of service times, so `_sum`/`_count` are not exported; the
-`+Inf` bucket is the count.
+buckets, with `_count` (the `+Inf` bucket) and `_sum` (the block's service-time sum, in
+seconds), so that rate(_sum) / rate(_count) is the mean service time.
 
 Names follow the Prometheus conventions: base units in the name (`_seconds`; angles stay in
 `_degrees`, the unit of the whole product), `_total` for counters, one family per quantity
@@ -34,7 +34,7 @@ from prometheus_client.registry import Collector
 from control.joints import JOINT_NUMBERS, joint_index
 from gateway.config import MetricsConfig
 from gateway.loop.states import GatewayState
-from gateway.ipc.status_block import SERVICE_BUCKETS_US, LoopStatus, StatusBlock
+from gateway.ipc.status_block import SERVICE_BUCKETS_US, LoopStatus, StatusBlock, StatusLayoutError
 from gateway.ipc.status_reader import attach_status_block
 
 #: RSI datagram outcomes: hilgw_rsi_packets_total{result=...} <- status block counter.
@@ -117,6 +117,7 @@ class StatusCollector(Collector):
             "hilgw_service_time_seconds",
             "receive-to-send time of each RSI reply (the deadline is the cycle, 4 ms)",
             buckets=cumulative_buckets(status.service_histogram),
+            sum_value=status.service_sum_ns / 1e9,
         )
 
     def _state(self, status: LoopStatus) -> Iterator[Metric]:
@@ -236,6 +237,9 @@ def run(args: argparse.Namespace) -> int:
         run_process(args.status_block, config, joints)
     except FileNotFoundError:
         print(f"hilgw metrics: no status block named {args.status_block!r} (is the gateway running?)", file=sys.stderr)
+        return 1
+    except StatusLayoutError as exc:
+        print(f"hilgw metrics: {exc}", file=sys.stderr)
         return 1
     except OSError as exc:
         print(f"hilgw metrics: cannot listen on {config.listen}:{config.port}: {exc}", file=sys.stderr)

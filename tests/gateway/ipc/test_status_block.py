@@ -1,6 +1,22 @@
 """The loop's status block and command mailbox."""
 
-from gateway.ipc.status_block import COUNTER_NAMES, N_BUCKETS, Command, StatusBlock, bucket_index
+import struct
+from multiprocessing import shared_memory
+
+import pytest
+
+from gateway.ipc.shm import attach_untracked
+from gateway.ipc.status_block import (
+    COUNTER_NAMES,
+    N_BUCKETS,
+    SIZE,
+    Command,
+    StatusBlock,
+    StatusLayoutError,
+    bucket_index,
+)
+
+_VERSION_BYTE = struct.calcsize("<QQQBBB")  # seq, heartbeat, last_ipoc, state, armed, settled, then the version
 
 
 def test_write_read_round_trip_and_commands():
@@ -36,3 +52,30 @@ def test_buckets():
     assert bucket_index(50_000) == 0 and bucket_index(51_000) == 1
     assert bucket_index(4_000_000) == 10
     assert bucket_index(10**9) == N_BUCKETS - 1
+
+
+def test_service_sum_round_trip_and_older_layouts_are_refused():
+    block = StatusBlock.create()
+    reader = StatusBlock.attach(block.name)
+    try:
+        hist = [0] * N_BUCKETS
+        hist[bucket_index(180_000)] = 2
+        block.write(1, 7, 0, False, False, 0, 0, [0] * len(COUNTER_NAMES), [(0.0, 0.0, 0, 0)] * 6, hist, 360_000)
+        assert reader.read().service_sum_ns == 360_000
+        raw = attach_untracked(block.name)
+        try:
+            struct.pack_into("<B", raw.buf, _VERSION_BYTE, 0)  # the version byte a layout-1 loop writes
+        finally:
+            raw.close()
+        with pytest.raises(StatusLayoutError, match="layout 1"):
+            reader.read()
+    finally:
+        reader.close()
+        block.close()
+    older = shared_memory.SharedMemory(create=True, size=SIZE - 8)  # a layout-1 block: no sum field
+    try:
+        with pytest.raises(StatusLayoutError, match="older hil-gateway"):
+            StatusBlock.attach(older.name)
+    finally:
+        older.close()
+        older.unlink()

@@ -13,6 +13,9 @@ from gateway.loop.states import GatewayState
 from gateway.ipc.status_block import COUNTER_NAMES, N_BUCKETS, SERVICE_BUCKETS_US, StatusBlock, bucket_index
 
 
+SERVICE_SUM_NS = 900 * 80_000 + 85 * 1_200_000 + 4 * 4_500_000 + 20_000_000  # the replies _publish counts
+
+
 def _publish(block, heartbeat=42):
     counters = {name: 0 for name in COUNTER_NAMES}
     counters.update(
@@ -35,6 +38,7 @@ def _publish(block, heartbeat=42):
         [counters[name] for name in COUNTER_NAMES],
         joints,
         histogram,
+        SERVICE_SUM_NS,
     )
 
 
@@ -100,6 +104,8 @@ def test_scrape_counters_gauges_and_histogram(exporter):
     assert buckets["0.006"] == 989 and buckets["0.012"] == 989
     assert buckets["+Inf"] == 990
     assert len(buckets) == len(SERVICE_BUCKETS_US) + 1
+    assert samples[("hilgw_service_time_seconds_count", ())] == 990
+    assert samples[("hilgw_service_time_seconds_sum", ())] == pytest.approx(SERVICE_SUM_NS / 1e9)
 
 
 def test_stale_heartbeat_is_down():
