@@ -32,6 +32,7 @@ from prometheus_client.core import (
 from prometheus_client.registry import Collector
 
 from control.joints import JOINT_NUMBERS, joint_index
+from drivers.sample import SampleFlags
 from gateway.config import MetricsConfig
 from gateway.loop.states import GatewayState
 from gateway.ipc.status_block import SERVICE_BUCKETS_US, LoopStatus, StatusBlock, StatusLayoutError
@@ -55,6 +56,9 @@ SINGLE_COUNTERS = {
     "hilgw_replies_not_taken": ("not_taken", "cycles whose Delay says the robot did not take the previous reply"),
     "hilgw_after_reply_errors": ("after_reply_errors", "exceptions after a reply, counted and survived"),
 }
+#: Every SampleFlags bit but WARNING (which leaves the position valid) makes a sample unusable; the
+#: loop publishes 0xFFFF for a joint without any sample.
+_UNUSABLE_BITS = ~int(SampleFlags.WARNING)
 _MAPPED = set(PACKET_RESULTS.values()) | set(IPOC_EVENTS.values()) | {c for c, _ in SINGLE_COUNTERS.values()}
 
 
@@ -166,6 +170,12 @@ class StatusCollector(Collector):
         )
         age = GaugeMetricFamily("hilgw_sample_age_seconds", "age of the grating sample the loop used", labels=["joint"])
         flags = GaugeMetricFamily("hilgw_sample_flags", "SampleFlags bits of that sample", labels=["joint"])
+        # PromQL has no bitwise operators: the alert "a grating is flagged" needs the test done here.
+        unusable = GaugeMetricFamily(
+            "hilgw_sample_unusable",
+            "1 when the loop has no usable sample of the joint",
+            labels=["joint"],
+        )
         for joint, slot in self._status_slots:
             values = status.joints[slot]
             label = [str(joint)]
@@ -173,7 +183,8 @@ class StatusCollector(Collector):
             correction.add_metric(label, values.correction_deg)
             age.add_metric(label, values.sample_age_ns / 1e9)
             flags.add_metric(label, values.sample_flags)
-        yield from (error, correction, age, flags)
+            unusable.add_metric(label, float(bool(values.sample_flags & _UNUSABLE_BITS)))
+        yield from (error, correction, age, flags, unusable)
 
 
 def make_registry(block: StatusBlock, joints: Iterable[int] = JOINT_NUMBERS) -> CollectorRegistry:

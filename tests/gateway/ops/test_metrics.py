@@ -95,6 +95,8 @@ def test_scrape_counters_gauges_and_histogram(exporter):
     assert samples[("hilgw_joint_error_degrees", (("joint", "1"),))] == pytest.approx(0.0004)
     assert samples[("hilgw_joint_correction_degrees", (("joint", "2"),))] == pytest.approx(0.03)
     assert ("hilgw_sample_age_seconds", (("joint", "3"),)) not in samples  # only configured joints
+    assert samples[("hilgw_sample_unusable", (("joint", "1"),))] == 0.0
+    assert samples[("hilgw_sample_unusable", (("joint", "2"),))] == 1.0  # flags 4: CRC error
     buckets = {
         labels[0][1]: value for (name, labels), value in samples.items() if name == "hilgw_service_time_seconds_bucket"
     }
