@@ -2,6 +2,7 @@
 
 `StatusBlock.attach` goes through `gateway.ipc.shm.attach_untracked`, so a reader started on its
 own never unlinks the loop's live block when it exits. Kept as the readers' entry point.
+A block of another layout (an older loop) raises gateway.ipc.status_block.StatusLayoutError.
 """
 
 from __future__ import annotations

@@ -18,13 +18,12 @@ from prometheus_client.parser import text_string_to_metric_families
 from control.robot_description import KR210_HOME_DEG, kr210_joint_limits_deg
 from drivers.sample import SampleFlags
 from gateway.ipc.status_block import SERVICE_BUCKETS_US, StatusBlock
-from gateway.loop.cycle import CycleLoop, LoopSettings
+from gateway.loop.cycle import CycleLoop
 from gateway.loop.safety import SafetyLimits, SafetyStage
 from gateway.loop.states import GatewayState
-from rsi.elements import CorrectionMode
 from rsi.rob_layout import RobLayout
 from rsi.robot_side import RobBuilder
-from rsi.sen_reply import SenLayout
+from tests.support.cycle_loops import ROBOT_ADDRESS as ROBOT, loop_settings
 from tests.support.monitoring import free_tcp_port, load_yaml_subset, promql_metric_names
 from tests.support.paths import REPO_ROOT
 from tests.support.waiting import wait_for
@@ -32,7 +31,6 @@ from tests.support.waiting import wait_for
 MONITORING = REPO_ROOT / "deploy" / "monitoring"
 DASHBOARD = MONITORING / "grafana-dashboard.json"
 RULES = MONITORING / "hilgw-alerts.yml"
-ROBOT = ("127.0.0.1", 6008)
 #: Receive-to-send times of the replies the loop counts (ns): fast, around 1 ms, past the deadline.
 SERVICE_TIMES_NS = [80_000] * 30 + [1_200_000] * 15 + [4_500_000] * 5
 #: Series Prometheus makes itself, not the exporter: `up` of the scrape job.
@@ -55,17 +53,8 @@ class _Gratings:
 
 def _run_loop(block: StatusBlock) -> None:
     """A PASSIVE CycleLoop answering real RSI datagrams, publishing into `block` after each reply."""
-    settings = LoopSettings(
-        robot_ip=ROBOT[0],
-        listen="127.0.0.1",
-        port=0,
-        mode=CorrectionMode.ABSOLUTE,
-        cycle_ms=4,
-        sen_layout=SenLayout(sentype="ImFree", stop_tag="Stop", settled_tag="Settled"),
-        grating_joints=(1, 2, 3),
-    )
     loop = CycleLoop(
-        settings,
+        loop_settings(),
         _Gratings(),
         {j: (lambda counts: counts / 1000.0) for j in (1, 2, 3)},
         None,
