@@ -181,6 +181,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("check", "gateway.ops.preflight", "pre-flight: kernel, RT limits, NIC, devices, config vs robot files"),
     ("plc-status", "gateway.ops.plc_status", "Modbus TCP status server for the cell PLC (reads a running loop)"),
     ("metrics", "gateway.ops.metrics", "Prometheus exporter for a running loop"),
+    ("can-log", "gateway.ops.can_log", "record the cell's CAN channel with python-can's loggers (.blf/.asc/.log ...)"),
     ("campaign", "campaign.cli", "measurement campaigns: plan, fit, validate, report"),
 ]
 
