@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import threading
 import time
 import uuid
@@ -15,6 +16,8 @@ from drivers.options import ConfigError
 from gateway.config import load_config
 from gateway.ops.can_log import capture, choose_channel, open_capture_bus, parse_filter
 from sim_devices.canhub import CanHub
+from tests.support.procs import child
+from tests.support.waiting import wait_for
 
 E201 = """
 [[encoders]]
@@ -207,3 +210,28 @@ def test_records_through_the_emulated_can_hub_listen_only(tmp_path: Path) -> Non
     with can.LogReader(out) as reader:
         assert [_key(m) for m in reader] == [_key(m) for m in sent]
     assert result.frames == len(sent)
+
+
+@pytest.mark.slow
+def test_sigterm_closes_the_file_with_every_frame_in_it(tmp_path: Path) -> None:
+    """A BLF writer keeps its frames in memory until a container fills: only a clean stop writes them."""
+    with CanHub() as hub:
+        path = _cell(tmp_path, _can_encoder(4, hub.address, interface="slcan"))
+        out = tmp_path / "terminated.blf"
+        with child("cli", "can-log", "--config", str(path), "--out", str(out), ready_word="recording") as (proc, _):
+            wait_for(lambda: hub.client_count == 1, 10.0, "the capture connected")
+            sender = can.Bus(interface="slcan", channel=hub.address, sleep_after_open=0, bitrate=500_000)
+            try:
+                time.sleep(0.1)  # the hub has processed both opens before the first frame
+                sent = _frames()
+                for msg in sent:
+                    sender.send(msg)
+                time.sleep(1.5)  # at least one progress line
+            finally:
+                sender.shutdown()
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(10.0) == 0
+            output = proc.stdout.read()  # type: ignore[union-attr]
+    with can.LogReader(out) as reader:
+        assert [_key(m) for m in reader] == [_key(m) for m in sent]
+    assert f"{out}: {len(sent)} frames in" in output and "frames/s  error frames 0" in output
