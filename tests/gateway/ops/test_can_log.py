@@ -235,3 +235,24 @@ def test_sigterm_closes_the_file_with_every_frame_in_it(tmp_path: Path) -> None:
     with can.LogReader(out) as reader:
         assert [_key(m) for m in reader] == [_key(m) for m in sent]
     assert f"{out}: {len(sent)} frames in" in output and "frames/s  error frames 0" in output
+
+
+@pytest.mark.slow
+def test_a_lost_link_ends_the_capture_with_what_was_recorded(tmp_path: Path) -> None:
+    with CanHub() as hub:
+        cell = load_config(_cell(tmp_path, _can_encoder(4, hub.address, interface="slcan")))
+        bus = open_capture_bus(choose_channel(cell, None), [])
+        sender = can.Bus(interface="slcan", channel=hub.address, sleep_after_open=0, bitrate=500_000)
+        out = tmp_path / "lost.asc"
+        try:
+            time.sleep(0.1)  # the hub has processed both opens before the first frame
+            sender.send(can.Message(arbitration_id=0x181, data=b"\x05", is_extended_id=False))
+            threading.Timer(0.3, hub.disconnect_clients).start()
+            result = capture(bus, can.Logger(out), seconds=20.0, progress=None)
+        finally:
+            bus.shutdown()
+            sender.shutdown()
+    assert result.problem.startswith("link lost: ") and result.receive_errors > 0, result.problem
+    assert result.seconds < 10.0 and result.frames == 1
+    with can.LogReader(out) as reader:
+        assert [_key(m) for m in reader] == [(0x181, False, b"\x05")]
