@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import signal
 import threading
 import time
@@ -15,7 +16,7 @@ from cli.main import main as hilgw
 from drivers.options import ConfigError
 from gateway.config import load_config
 from gateway.ops.can_log import capture, choose_channel, open_capture_bus, parse_filter
-from sim_devices.canhub import CanHub
+from sim_devices.canhub import CanHub, socketcan_available
 from tests.support.procs import child
 from tests.support.waiting import wait_for
 
@@ -256,3 +257,38 @@ def test_a_lost_link_ends_the_capture_with_what_was_recorded(tmp_path: Path) -> 
     assert result.seconds < 10.0 and result.frames == 1
     with can.LogReader(out) as reader:
         assert [_key(m) for m in reader] == [(0x181, False, b"\x05")]
+
+
+def test_a_suffix_whose_writer_needs_a_missing_package_fails_cleanly(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    if importlib.util.find_spec("asammdf") is not None:
+        pytest.skip("asammdf is installed: .mf4 can be written here")
+    path = _cell(tmp_path, _can_encoder(1, f"canlog-{uuid.uuid4().hex}"))
+    status = hilgw(["can-log", "--config", str(path), "--out", str(tmp_path / "capture.mf4")])
+    err = capsys.readouterr().err
+    assert status == 1 and "cannot write" in err and "asammdf" in err
+
+
+_VCAN_OK, _VCAN_REASON = socketcan_available("vcan0")
+
+
+@pytest.mark.socketcan
+@pytest.mark.skipif(not _VCAN_OK, reason=f"SocketCAN vcan0 not available: {_VCAN_REASON}")
+def test_records_socketcan_vcan0(tmp_path: Path) -> None:
+    cell = load_config(_cell(tmp_path, _can_encoder(2, "vcan0", interface="socketcan")))
+    bus = open_capture_bus(choose_channel(cell, None), [parse_filter("0x181:0x7FC")])
+    sender = can.Bus(interface="socketcan", channel="vcan0")
+    out = tmp_path / "vcan0.log"
+    try:
+        sent = _frames()
+        for msg in sent:
+            sender.send(msg)
+        result = capture(bus, can.Logger(out), seconds=0.3, progress=None)
+    finally:
+        bus.shutdown()
+        sender.shutdown()
+    wanted = [_key(m) for m in sent if not m.is_extended_id and m.arbitration_id & 0x7FC == 0x180]
+    with can.LogReader(out) as reader:
+        assert [_key(m) for m in reader] == wanted
+    assert result.frames == len(wanted)
