@@ -7,7 +7,9 @@ import signal
 import threading
 import time
 import uuid
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import can
 import pytest
@@ -190,22 +192,31 @@ def test_filters_parse_standard_and_extended_ids() -> None:
             parse_filter(bad)
 
 
+@contextmanager
+def _on_hub(hub: CanHub, tmp_path: Path, *, capture_bus: bool = True) -> Iterator[tuple[can.BusABC | None, can.BusABC]]:
+    """(the capture's bus opened from a cell on the hub, or None; a sender), both open at the hub."""
+    cell = load_config(_cell(tmp_path, _can_encoder(4, hub.address, interface="slcan")))
+    bus = open_capture_bus(choose_channel(cell, None), []) if capture_bus else None
+    sender = can.Bus(interface="slcan", channel=hub.address, sleep_after_open=0, bitrate=500_000)
+    try:
+        time.sleep(0.1)  # the hub has processed both opens before the first frame
+        yield bus, sender
+    finally:
+        if bus is not None:
+            bus.shutdown()
+        sender.shutdown()
+
+
 def test_records_through_the_emulated_can_hub_listen_only(tmp_path: Path) -> None:
+    out = tmp_path / "hub.log"
     with CanHub() as hub:
-        cell = load_config(_cell(tmp_path, _can_encoder(4, hub.address, interface="slcan")))
-        bus = open_capture_bus(choose_channel(cell, None), [])
-        sender = can.Bus(interface="slcan", channel=hub.address, sleep_after_open=0, bitrate=500_000)
-        out = tmp_path / "hub.log"
-        try:
-            time.sleep(0.1)  # the hub has processed both opens before the first frame
+        with _on_hub(hub, tmp_path) as (bus, sender):
             sent = _frames()
             for msg in sent:
                 sender.send(msg)
+            assert bus is not None
             result = capture(bus, can.Logger(out), seconds=0.5, progress=None)
             modes = sorted(client.channel.listen_only for client in hub._clients.values())  # noqa: SLF001
-        finally:
-            bus.shutdown()
-            sender.shutdown()
         assert hub.frames_forwarded == len(sent)  # only the sender's frames went on the bus
     assert modes == [False, True]  # the sender opened normally, the capture with `L`
     with can.LogReader(out) as reader:
@@ -221,15 +232,11 @@ def test_sigterm_closes_the_file_with_every_frame_in_it(tmp_path: Path) -> None:
         out = tmp_path / "terminated.blf"
         with child("cli", "can-log", "--config", str(path), "--out", str(out), ready_word="recording") as (proc, _):
             wait_for(lambda: hub.client_count == 1, 10.0, "the capture connected")
-            sender = can.Bus(interface="slcan", channel=hub.address, sleep_after_open=0, bitrate=500_000)
-            try:
-                time.sleep(0.1)  # the hub has processed both opens before the first frame
+            with _on_hub(hub, tmp_path, capture_bus=False) as (_, sender):
                 sent = _frames()
                 for msg in sent:
                     sender.send(msg)
                 time.sleep(1.5)  # at least one progress line
-            finally:
-                sender.shutdown()
             proc.send_signal(signal.SIGTERM)
             assert proc.wait(10.0) == 0
             output = proc.stdout.read()  # type: ignore[union-attr]
@@ -240,19 +247,12 @@ def test_sigterm_closes_the_file_with_every_frame_in_it(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_a_lost_link_ends_the_capture_with_what_was_recorded(tmp_path: Path) -> None:
-    with CanHub() as hub:
-        cell = load_config(_cell(tmp_path, _can_encoder(4, hub.address, interface="slcan")))
-        bus = open_capture_bus(choose_channel(cell, None), [])
-        sender = can.Bus(interface="slcan", channel=hub.address, sleep_after_open=0, bitrate=500_000)
-        out = tmp_path / "lost.asc"
-        try:
-            time.sleep(0.1)  # the hub has processed both opens before the first frame
-            sender.send(can.Message(arbitration_id=0x181, data=b"\x05", is_extended_id=False))
-            threading.Timer(0.3, hub.disconnect_clients).start()
-            result = capture(bus, can.Logger(out), seconds=20.0, progress=None)
-        finally:
-            bus.shutdown()
-            sender.shutdown()
+    out = tmp_path / "lost.asc"
+    with CanHub() as hub, _on_hub(hub, tmp_path) as (bus, sender):
+        sender.send(can.Message(arbitration_id=0x181, data=b"\x05", is_extended_id=False))
+        threading.Timer(0.3, hub.disconnect_clients).start()
+        assert bus is not None
+        result = capture(bus, can.Logger(out), seconds=20.0, progress=None)
     assert result.problem.startswith("link lost: ") and result.receive_errors > 0, result.problem
     assert result.seconds < 10.0 and result.frames == 1
     with can.LogReader(out) as reader:
