@@ -14,6 +14,9 @@ The KR210 facts (HOME, geometry, joint limits, axis speeds) are defined here and
 `ROBOT_MODELS` names the built-in robots a cell file may choose ([robot] model).
 `control.kinematics.Robot(description)` builds the Pinocchio model of a description; this
 module does not import Pinocchio, so code that only needs limits or HOME stays light.
+
+Why one module of about 500 lines: the description, its DH and URDF readers and writer, and the
+perturbation the twin draws all build and read the same JointSpec chain.
 """
 
 from __future__ import annotations
