@@ -181,6 +181,14 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("check", "gateway.ops.preflight", "pre-flight: kernel, RT limits, NIC, devices, config vs robot files"),
     ("plc-status", "gateway.ops.plc_status", "Modbus TCP status server for the cell PLC (reads a running loop)"),
     ("metrics", "gateway.ops.metrics", "Prometheus exporter for a running loop"),
+    (
+        "status",
+        "gateway.ops.status_cli",
+        "show the running gateway of a cell (state, counters, joints; --json, --watch)",
+    ),
+    ("arm", "gateway.ops.command_socket", "arm the running gateway (operators' socket; refused with the reason)"),
+    ("disarm", "gateway.ops.command_socket", "disarm the running gateway (operators' socket)"),
+    ("reset", "gateway.ops.command_socket", "clear a latched FAULT, also the persisted one (operators' socket)"),
     ("campaign", "campaign.cli", "measurement campaigns: plan, fit, validate, report"),
 ]
 

@@ -81,6 +81,8 @@ class Gateway:
     notifier: Notifier | None = None
     watchdog_usec: int | None = None
     ready_timeout_s: float = 60.0
+    #: The instance file and operators' command socket (gateway/ops/command_socket.py).
+    operator_access: Any = None
     _loop_started_at: float = field(default=0.0, init=False, repr=False)
     _consecutive_loop_restarts: int = field(default=0, init=False, repr=False)
     _loop_restart_due: float | None = field(default=None, init=False, repr=False)
@@ -129,6 +131,16 @@ class Gateway:
         self.helpers = side_processes(config, self.status.name)
         for helper in self.helpers:
             helper.start()
+        self._open_operator_access()
+
+    def _open_operator_access(self) -> None:
+        """After the loop serves (its RSI port is this cell's): `hilgw status`, arm, disarm, reset."""
+        from gateway.ops.command_socket import open_operator_access
+
+        try:
+            self.operator_access = open_operator_access(self)
+        except OSError as exc:
+            self.log(f"warning: no instance file, so no `hilgw status` or operator commands: {exc}")
 
     def _start_loop(
         self, arm: bool, initial_total_deg: tuple[float, ...] | None, robot_silent_since_ns: int | None = None
@@ -296,6 +308,9 @@ class Gateway:
 
     def stop(self) -> None:
         """Stop the loop first (it owns the robot link), then the writer, then the drivers."""
+        if self.operator_access is not None:
+            self.operator_access.close()
+            self.operator_access = None
         for helper in self.helpers:
             helper.stop()
         self.helpers.clear()
