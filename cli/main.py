@@ -184,7 +184,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     (
         "status",
         "gateway.ops.status_cli",
-        "show the running gateway of a cell (state, counters, joints; --json, --watch)",
+        "the running gateway of a cell (state, counters, joints; --json, --watch)",
     ),
     ("arm", "gateway.ops.command_socket", "arm the running gateway (operators' socket; refused with the reason)"),
     ("disarm", "gateway.ops.command_socket", "disarm the running gateway (operators' socket)"),
