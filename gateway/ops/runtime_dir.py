@@ -23,7 +23,7 @@ import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Mapping
+from typing import Any, Mapping
 
 from control.atomic_file import write_text_atomic
 
@@ -72,6 +72,11 @@ class Instance:
     command_socket: str  # path; "" when the supervisor could not open one
     started_utc: str
     version: str = ""
+
+
+_FIELD_TYPES: dict[str, type] = {
+    name: int if name in ("pid", "port") else str for name in Instance.__dataclass_fields__
+}
 
 
 @dataclass(frozen=True)
@@ -125,11 +130,13 @@ def read_instance(path: Path) -> Instance:
         raise ValueError(
             f"{path}: format_version {document.get('format_version')!r}, this hilgw reads {FORMAT_VERSION}"
         )
-    fields = {name: document.get(name) for name in Instance.__dataclass_fields__}
-    try:
-        return Instance(**fields)
-    except TypeError as exc:
-        raise ValueError(f"instance file {path}: {exc}") from exc
+    fields: dict[str, Any] = {}
+    for name, kind in _FIELD_TYPES.items():
+        value = document.get(name)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise ValueError(f"instance file {path}: {name} must be {kind.__name__}, got {value!r}")
+        fields[name] = value
+    return Instance(**fields)
 
 
 def list_instances(directory: Path) -> list[InstanceRecord]:

@@ -149,6 +149,7 @@ def status_document(
         published = status.joints[joint_index(joint)]
         sample = samples.read(joint) if samples is not None else None
         driver = driver_counters.read(joint) if driver_counters is not None else None
+        age_ms: float | None
         if sample is not None:
             flags, age_ms = int(sample.flags), (now_ns - sample.time_ns) / 1e6
             convert = (to_angle_deg or {}).get(joint)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from control.robot_description import KR210_HOME_DEG, kr210_joint_limits_deg
 from gateway.ipc.status_block import StatusBlock
+from gateway.loop.counters import C_REPLIES
 from gateway.loop.cycle import CycleLoop, LoopSettings
 from gateway.loop.safety import SafetyLimits, SafetyStage
 from gateway.ops.fault_state import FaultStateFile
@@ -90,6 +91,7 @@ class LiveLoop:
             datagram = _ROB.build(ipoc, rist_mm_deg=[1765, 0, 1784, 0, 90, 0], aipos_deg=home, aspos_deg=home)
             recv_ns = time.monotonic_ns()
             if self.loop.handle(datagram, ROBOT_ADDRESS, recv_ns) is not None:
+                self.loop.counters.values[C_REPLIES] += 1  # serve() counts what it sent
                 self.loop.after_reply(recv_ns, time.monotonic_ns())
             time.sleep(self.period_s)
 
