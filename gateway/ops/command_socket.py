@@ -501,7 +501,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gateway.ops.runtime_dir import NoRunningGateway, find_instance, runtime_dir
+    from gateway.ops.runtime_dir import NoRunningGateway, client_dirs, find_instance
 
     command = args.command
     if command not in COMMANDS:
@@ -510,7 +510,7 @@ def run(args: argparse.Namespace) -> int:
     if not Path(args.config).is_file():
         print(f"hilgw {command}: --config {args.config}: no such file", file=sys.stderr)
         return EXIT_USAGE
-    directory = Path(args.runtime_dir) if args.runtime_dir else runtime_dir()
+    directory = [Path(args.runtime_dir)] if args.runtime_dir else client_dirs()
     try:
         record = find_instance(directory, args.config, args.port)
     except NoRunningGateway as exc:

@@ -23,7 +23,7 @@ import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from control.atomic_file import write_text_atomic
 
@@ -42,6 +42,17 @@ def runtime_dir(environ: Mapping[str, str] | None = None) -> Path:
         return Path(runtime)
     xdg = environ.get("XDG_RUNTIME_DIR", "")
     return Path(xdg) / "hil-gateway" if xdg else Path(f"/tmp/hil-gateway-{os.getuid()}")
+
+
+#: The systemd unit's RuntimeDirectory= (deploy/systemd/hil-gateway.service).
+SERVICE_RUNTIME_DIR = Path("/run/hil-gateway")
+
+
+def client_dirs(environ: Mapping[str, str] | None = None) -> list[Path]:
+    """Where `hilgw status` and the commands look without --runtime-dir: this user's runtime
+    directory, then the service's (an operator's shell has no $RUNTIME_DIRECTORY)."""
+    own = runtime_dir(environ)
+    return [own] if own == SERVICE_RUNTIME_DIR else [own, SERVICE_RUNTIME_DIR]
 
 
 def instance_key(config_path: str | os.PathLike[str], port: int) -> str:
@@ -161,18 +172,24 @@ class NoRunningGateway(LookupError):
 _HINT = "is `hilgw run` running? under systemd see `systemctl status hil-gateway`"
 
 
-def find_instance(directory: Path, config_path: str | None = None, port: int | None = None) -> InstanceRecord:
+def find_instance(
+    directory: Path | Sequence[Path], config_path: str | None = None, port: int | None = None
+) -> InstanceRecord:
     """The live gateway of `config_path` (and `port`, when several run from that file); without a
-    cell file, the only gateway in `directory`. Raises NoRunningGateway saying why."""
+    cell file, the only gateway in `directory` (or in any of several). Raises NoRunningGateway
+    saying why."""
+    directories = [directory] if isinstance(directory, Path) else list(directory)
     wanted = str(Path(config_path).resolve()) if config_path else None
     records = [
         r
-        for r in list_instances(directory)
+        for d in directories
+        for r in list_instances(d)
         if (wanted is None or r.instance.config_path == wanted) and (port is None or r.instance.port == port)
     ]
+    where = " or ".join(str(d) for d in directories)
     what = f"for {config_path}" + (f" on port {port}" if port is not None else "") if config_path else "at all"
     if not records:
-        raise NoRunningGateway(f"no running gateway {what}: no instance file in {directory}; {_HINT}")
+        raise NoRunningGateway(f"no running gateway {what}: no instance file in {where}; {_HINT}")
     live = [r for r in records if r.alive]
     if not live:
         stale = records[0]
@@ -183,5 +200,5 @@ def find_instance(directory: Path, config_path: str | None = None, port: int | N
     if len(live) > 1:
         listing = ", ".join(f"{r.instance.config_path} port {r.instance.port}" for r in live)
         option = "--port" if config_path else "--config (and --port)"
-        raise NoRunningGateway(f"several gateways run in {directory} ({listing}): choose one with {option}")
+        raise NoRunningGateway(f"several gateways run in {where} ({listing}): choose one with {option}")
     return live[0]

@@ -29,7 +29,7 @@ from control.joints import JOINT_NUMBERS, axis_name, joint_index
 from drivers.sample import UNUSABLE, EncoderSample, SampleFlags
 from gateway.ipc.status_block import SERVICE_BUCKETS_US, LoopStatus
 from gateway.loop.states import GatewayState, HoldReason
-from gateway.ops.runtime_dir import Instance, NoRunningGateway, find_instance, runtime_dir
+from gateway.ops.runtime_dir import Instance, NoRunningGateway, client_dirs, find_instance
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -325,7 +325,7 @@ def run(args: argparse.Namespace) -> int:
     if args.watch is not None and args.watch <= 0:
         print(f"hilgw status: --watch {args.watch:g}: the refresh period must be > 0 s", file=sys.stderr)
         return EXIT_USAGE
-    directory = Path(args.runtime_dir) if args.runtime_dir else runtime_dir()
+    directory = [Path(args.runtime_dir)] if args.runtime_dir else client_dirs()
     if args.config and not Path(args.config).is_file():
         print(f"hilgw status: --config {args.config}: no such file", file=sys.stderr)
         return EXIT_USAGE

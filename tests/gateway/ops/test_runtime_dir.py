@@ -144,3 +144,13 @@ def test_an_instance_file_with_a_wrong_field_type_is_named(tmp_path):
     path.write_text(path.read_text().replace(f'"pid": {os.getpid()}', '"pid": "1"'))
     with pytest.raises(ValueError, match="pid must be int, got '1'"):
         read_instance(path)
+
+
+def test_clients_also_look_in_the_services_runtime_directory():
+    from gateway.ops.runtime_dir import client_dirs
+
+    assert client_dirs({"XDG_RUNTIME_DIR": "/run/user/1000"}) == [
+        Path("/run/user/1000/hil-gateway"),
+        Path("/run/hil-gateway"),
+    ]
+    assert client_dirs({"RUNTIME_DIRECTORY": "/run/hil-gateway"}) == [Path("/run/hil-gateway")]
