@@ -26,7 +26,8 @@ Installs hil-gateway from this source tree ($REPO):
   ROOT/etc/udev/rules.d/         99-hil-gateway.rules
   ROOT/etc/nftables.d/           hil-gateway.nft (loaded only with --load-nftables: edit its
                                  variables first)
-and, for a system install only, the system user 'hilgw' (groups dialout), then reloads
+and, for a system install only, the system user 'hilgw' (groups dialout, hilgw-operators)
+and the group 'hilgw-operators' (who may use hilgw arm|disarm|reset), then reloads
 systemd and udev. Nothing is enabled or started: that is a commissioning step.
 
 options:
@@ -74,6 +75,7 @@ ROOT=""
 SYSTEM=1
 PYTHON=python3
 SERVICE_USER=hilgw
+OPERATORS_GROUP=hilgw-operators
 ACTION=install
 PURGE=0
 COMPILE=--compile
@@ -340,6 +342,16 @@ if [ "$SYSTEM" = 1 ]; then
         say "created system user $SERVICE_USER"
     fi
     getent group dialout >/dev/null 2>&1 && usermod -a -G dialout "$SERVICE_USER"
+    # The operators' group: who may arm, disarm and reset through the service's command socket
+    # (hilgw arm|disarm|reset). Its own group, not dialout: an operator gets no device access.
+    # The service user is a member so that it can give its socket to the group.
+    if getent group "$OPERATORS_GROUP" >/dev/null 2>&1; then
+        say "group $OPERATORS_GROUP exists"
+    else
+        groupadd --system "$OPERATORS_GROUP"
+        say "created group $OPERATORS_GROUP (add operators: usermod -a -G $OPERATORS_GROUP NAME)"
+    fi
+    usermod -a -G "$OPERATORS_GROUP" "$SERVICE_USER"
 else
     say "skipping the system user ($SERVICE_USER): relocated or unprivileged install"
 fi
