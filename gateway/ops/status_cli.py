@@ -39,7 +39,8 @@ EXIT_NO_STATUS = 5
 
 #: Counters shown as "late", "faulty" and "rejected" in the text view (all are in the JSON).
 LATE_COUNTERS = ("slow_service", "not_taken", "lost_cycles")
-FAULTY_COUNTERS = ("internal_errors", "after_reply_errors", "unsure", "holds", "clamps")
+FAULTY_COUNTERS = ("internal_errors", "after_reply_errors", "unsure", "trace_dropped")
+TRAFFIC_COUNTERS = ("packets", "replies", "sessions", "holds", "clamps")
 REJECTED_COUNTERS = ("rejected", "wrong_source", "duplicates", "reordered", "gaps", "drained")
 PERCENTILES = (("p50", 0.50), ("p99", 0.99), ("p99.9", 0.999))
 _NO_SAMPLE_FLAGS = 0xFFFF  # what the loop publishes for a joint without any sample
@@ -198,6 +199,7 @@ def status_text(document: Mapping[str, Any]) -> str:
         f"last IPOC {document['last_ipoc']}  robot delay {document['robot_delay']}{stale}"
     )
     counters = document["counters"]
+    lines.append(f"traffic:  {_sum(counters, TRAFFIC_COUNTERS)}")
     lines.append(f"late:     {_sum(counters, LATE_COUNTERS)}")
     lines.append(f"faulty:   {_sum(counters, FAULTY_COUNTERS)}")
     lines.append(f"rejected: {_sum(counters, REJECTED_COUNTERS)}")
@@ -340,6 +342,14 @@ def run(args: argparse.Namespace) -> int:
         while True:
             try:
                 document, source = _read_document(record.instance, source)
+            except PermissionError as exc:
+                print(
+                    f"hilgw status: may not open the gateway's status blocks ({exc}): they belong to its user; "
+                    "members of hilgw-operators get the status through the command socket "
+                    "(sudo usermod -a -G hilgw-operators $USER, then log in again)",
+                    file=sys.stderr,
+                )
+                return EXIT_UNREADABLE
             except (OSError, ValueError) as exc:
                 print(f"hilgw status: cannot read the gateway of {record.path}: {exc}", file=sys.stderr)
                 return EXIT_UNREADABLE

@@ -143,3 +143,33 @@ def test_flag_and_hold_names():
     assert flag_names(int(SampleFlags.TIMEOUT | SampleFlags.WARNING)) == ["WARNING", "TIMEOUT"]
     assert flag_names(0xFFFF) == ["NO_SAMPLE"] and flag_names(0) == []
     assert hold_reason_text(0) == "NONE" and hold_reason_text(1 | 64) == "NOT_ARMED|MOVING"
+
+
+def test_a_user_who_may_not_open_the_blocks_gets_the_status_through_the_socket(running, tmp_path, capsys, monkeypatch):
+    import tempfile
+    from pathlib import Path
+
+    from gateway.ops.command_socket import CommandChannel, CommandServer
+
+    cell, live = running
+
+    def refused(instance):
+        raise PermissionError(13, "Permission denied", "/" + instance.status_block)
+
+    monkeypatch.setattr(status_cli, "StatusSource", refused)
+    with tempfile.TemporaryDirectory(prefix="hgs", dir="/tmp") as short:
+        socket_file = Path(short) / "cmd.sock"
+        document = {"state": "PASSIVE", "armed": False, "stale": False, "joints": []}
+        server = CommandServer(
+            socket_file, CommandChannel(live.status, status_document=lambda: document), log=lambda m: None
+        )
+        server.start()
+        try:
+            path = instance_path(tmp_path, cell, 49152)
+            path.write_text(path.read_text().replace('"command_socket": ""', f'"command_socket": "{socket_file}"'))
+            code, out, _ = run_status(capsys, "--runtime-dir", str(tmp_path), "--json")
+            assert code == 0 and json.loads(out) == document
+        finally:
+            server.stop()
+        code, _, err = run_status(capsys, "--runtime-dir", str(tmp_path), "--json")  # no socket any more
+        assert code == status_cli.EXIT_UNREADABLE and "members of hilgw-operators get the status" in err
