@@ -154,3 +154,71 @@ def test_clients_also_look_in_the_services_runtime_directory():
         Path("/run/hil-gateway"),
     ]
     assert client_dirs({"RUNTIME_DIRECTORY": "/run/hil-gateway"}) == [Path("/run/hil-gateway")]
+
+
+@pytest.mark.slow
+def test_hilgw_arm_and_status_against_a_running_gateway_and_an_emulated_robot(monkeypatch, capsys):
+    import json
+    import socket
+    import threading
+
+    from control.robot_description import KR210_HOME_DEG
+    from gateway.loop.states import GatewayState
+    from gateway.ops import command_socket, status_cli
+    from gateway.ops.supervisor import Gateway
+    from rsi.rob_layout import RobLayout
+    from rsi.robot_side import RobBuilder
+    from tests.support.net import free_udp_port
+    from tests.support.waiting import wait_for
+
+    rob = RobBuilder(RobLayout(elements=("RIst", "AIPos", "ASPos", "Delay")))
+    with tempfile.TemporaryDirectory(prefix="hgr", dir="/tmp") as name:
+        directory = Path(name)
+        monkeypatch.setenv("RUNTIME_DIRECTORY", name)
+        monkeypatch.setenv("STATE_DIRECTORY", name)
+        port = free_udp_port()
+        config = directory / "cell.toml"
+        config.write_text(
+            f'[rsi]\nrobot_ip = "127.0.0.1"\nlisten = "127.0.0.1"\nport = {port}\n\n'
+            '[control]\nmode = "none"\n\n[trace]\nenabled = false\n'
+        )
+        gateway = Gateway(str(config), log=lambda message: None)
+        gateway.start()
+        stop = threading.Event()
+
+        def robot() -> None:  # an RSI client at 4 ms: the loop answers, so it is not LOST
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+                sock.settimeout(0.05)
+                ipoc = 5000
+                home = list(KR210_HOME_DEG)
+                while not stop.is_set():
+                    ipoc += 4
+                    datagram = rob.build(ipoc, rist_mm_deg=[0] * 6, aipos_deg=home, aspos_deg=home)
+                    sock.sendto(datagram, ("127.0.0.1", port))
+                    )
+                    try:
+                        sock.recv(4096)
+                    except OSError:
+                        pass
+                    stop.wait(0.004)
+
+        thread = threading.Thread(target=robot, daemon=True)
+        thread.start()
+        try:
+            common = ["--config", str(config), "--runtime-dir", name]
+            wait_for(lambda: gateway.read_status() and gateway.read_status().counters["replies"] > 5, what="replies")
+            assert command_socket.main(["arm", *common]) == command_socket.EXIT_DONE
+            assert "hilgw arm: done: armed, state ARMED" in capsys.readouterr().out
+            assert status_cli.main([*common, "--json"]) == 0
+            document = json.loads(capsys.readouterr().out)
+            assert document["state"] == "ARMED" and document["armed"] is True and document["last_ipoc"] > 5000
+            stop.set()
+            thread.join(2)
+            wait_for(lambda: gateway.read_status().state == GatewayState.LOST, what="LOST once the robot is silent")
+            assert command_socket.main(["disarm", *common]) == command_socket.EXIT_DONE
+            assert command_socket.main(["arm", *common]) == command_socket.EXIT_REFUSED
+            assert "the robot is silent (LOST)" in capsys.readouterr().out
+        finally:
+            stop.set()
+            gateway.stop()
+        assert status_cli.main(["--config", str(config), "--runtime-dir", name]) == status_cli.EXIT_NOT_RUNNING
