@@ -195,7 +195,6 @@ def test_hilgw_arm_and_status_against_a_running_gateway_and_an_emulated_robot(mo
                     ipoc += 4
                     datagram = rob.build(ipoc, rist_mm_deg=[0] * 6, aipos_deg=home, aspos_deg=home)
                     sock.sendto(datagram, ("127.0.0.1", port))
-                    )
                     try:
                         sock.recv(4096)
                     except OSError:
