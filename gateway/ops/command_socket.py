@@ -410,6 +410,7 @@ def open_operator_access(gateway: Any, directory: Path | None = None) -> Operato
     """For a started `gateway.ops.supervisor.Gateway`: serve the command socket, then write the
     instance file naming it and the shared blocks. A socket that cannot be opened is logged and
     left out (the gateway runs on; `hilgw status` still works for users who may open the blocks)."""
+    from drivers.options import ConfigError
     from gateway import __version__
     from gateway.loop.control_setup import angle_converters
     from gateway.ops.fault_state import FaultStateFile, fault_state_path
@@ -420,7 +421,10 @@ def open_operator_access(gateway: Any, directory: Path | None = None) -> Operato
     directory = runtime_dir() if directory is None else directory
     port = gateway.port_override or config.rsi.port
     joints = sorted(e.joint for e in config.encoders)
-    converters = angle_converters(config)
+    try:
+        converters = angle_converters(config)
+    except ConfigError:  # the loop has loaded them already; without them the status shows no angles
+        converters = {}
     started_utc = utc_now()
     instance_fields = {
         "pid": os.getpid(),
@@ -459,7 +463,12 @@ def open_operator_access(gateway: Any, directory: Path | None = None) -> Operato
         gateway.log(f"warning: no operator command socket ({exc}); arm/disarm/reset only from the PLC")
         server = None
     record = instance_path(directory, config.source, port)
-    write_instance(record, Instance(command_socket=str(path) if server else "", **instance_fields))
+    try:
+        write_instance(record, Instance(command_socket=str(path) if server else "", **instance_fields))
+    except OSError:
+        if server is not None:
+            server.stop()  # nobody could find it
+        raise
     return OperatorAccess(record, server)
 
 

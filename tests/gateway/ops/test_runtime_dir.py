@@ -100,41 +100,49 @@ def test_a_damaged_instance_file_is_named(tmp_path):
         find_instance(tmp_path)  # skipped when listing
 
 
-@pytest.mark.slow
-def test_a_running_gateway_publishes_its_instance_and_socket_and_removes_them_at_stop(monkeypatch):
-    from gateway.ipc.status_block import StatusBlock
-    from gateway.ops.supervisor import Gateway
+@pytest.fixture
+def gateway_cell(monkeypatch):
+    """(runtime directory, cell file, RSI port) of a gateway without gratings, on loopback. The
+    directory is short: AF_UNIX socket paths hold 107 bytes, pytest's tmp_path may be longer."""
     from tests.support.net import free_udp_port
-    from tests.support.waiting import wait_for
 
     with tempfile.TemporaryDirectory(prefix="hgr", dir="/tmp") as name:
-        directory = Path(name)
         monkeypatch.setenv("RUNTIME_DIRECTORY", name)
         monkeypatch.setenv("STATE_DIRECTORY", name)
         port = free_udp_port()
-        config = directory / "cell.toml"
+        config = Path(name) / "cell.toml"
         config.write_text(
             f'[rsi]\nrobot_ip = "127.0.0.1"\nlisten = "127.0.0.1"\nport = {port}\n\n'
             '[control]\nmode = "none"\n\n[trace]\nenabled = false\n'
         )
-        messages: list[str] = []
-        gateway = Gateway(str(config), log=messages.append)
-        gateway.start()
+        yield Path(name), config, port
+
+
+@pytest.mark.slow
+def test_a_running_gateway_publishes_its_instance_and_socket_and_removes_them_at_stop(gateway_cell):
+    from gateway.ipc.status_block import StatusBlock
+    from gateway.ops.supervisor import Gateway
+    from tests.support.waiting import wait_for
+
+    directory, config, port = gateway_cell
+    messages: list[str] = []
+    gateway = Gateway(str(config), log=messages.append)
+    gateway.start()
+    try:
+        record = find_instance(directory, str(config))
+        instance = record.instance
+        assert instance.pid == os.getpid() and instance.port == port
+        assert instance.config_path == str(config.resolve())
+        assert instance.command_socket == str(socket_path(directory, config, port))
+        assert Path(instance.command_socket).is_socket()
+        reader = StatusBlock.attach(instance.status_block)
         try:
-            record = find_instance(directory, str(config))
-            instance = record.instance
-            assert instance.pid == os.getpid() and instance.port == port
-            assert instance.config_path == str(config.resolve())
-            assert instance.command_socket == str(socket_path(directory, config, port))
-            assert Path(instance.command_socket).is_socket()
-            reader = StatusBlock.attach(instance.status_block)
-            try:
-                assert wait_for(reader.read, what="the loop's status").heartbeat > 0
-            finally:
-                reader.close()
+            assert wait_for(reader.read, what="the loop's status").heartbeat > 0
         finally:
-            gateway.stop()
-        assert not record.path.exists() and not Path(instance.command_socket).exists()
+            reader.close()
+    finally:
+        gateway.stop()
+    assert not record.path.exists() and not Path(instance.command_socket).exists()
 
 
 def test_an_instance_file_with_a_wrong_field_type_is_named(tmp_path):
@@ -157,7 +165,7 @@ def test_clients_also_look_in_the_services_runtime_directory():
 
 
 @pytest.mark.slow
-def test_hilgw_arm_and_status_against_a_running_gateway_and_an_emulated_robot(monkeypatch, capsys):
+def test_hilgw_arm_and_status_against_a_running_gateway_and_an_emulated_robot(gateway_cell, capsys):
     import json
     import socket
     import threading
@@ -168,56 +176,47 @@ def test_hilgw_arm_and_status_against_a_running_gateway_and_an_emulated_robot(mo
     from gateway.ops.supervisor import Gateway
     from rsi.rob_layout import RobLayout
     from rsi.robot_side import RobBuilder
-    from tests.support.net import free_udp_port
     from tests.support.waiting import wait_for
 
     rob = RobBuilder(RobLayout(elements=("RIst", "AIPos", "ASPos", "Delay")))
-    with tempfile.TemporaryDirectory(prefix="hgr", dir="/tmp") as name:
-        directory = Path(name)
-        monkeypatch.setenv("RUNTIME_DIRECTORY", name)
-        monkeypatch.setenv("STATE_DIRECTORY", name)
-        port = free_udp_port()
-        config = directory / "cell.toml"
-        config.write_text(
-            f'[rsi]\nrobot_ip = "127.0.0.1"\nlisten = "127.0.0.1"\nport = {port}\n\n'
-            '[control]\nmode = "none"\n\n[trace]\nenabled = false\n'
-        )
-        gateway = Gateway(str(config), log=lambda message: None)
-        gateway.start()
-        stop = threading.Event()
+    directory, config, port = gateway_cell
+    name = str(directory)
+    gateway = Gateway(str(config), log=lambda message: None)
+    gateway.start()
+    stop = threading.Event()
 
-        def robot() -> None:  # an RSI client at 4 ms: the loop answers, so it is not LOST
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-                sock.settimeout(0.05)
-                ipoc = 5000
-                home = list(KR210_HOME_DEG)
-                while not stop.is_set():
-                    ipoc += 4
-                    datagram = rob.build(ipoc, rist_mm_deg=[0] * 6, aipos_deg=home, aspos_deg=home)
-                    sock.sendto(datagram, ("127.0.0.1", port))
-                    try:
-                        sock.recv(4096)
-                    except OSError:
-                        pass
-                    stop.wait(0.004)
+    def robot() -> None:  # an RSI client at 4 ms: the loop answers, so it is not LOST
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.settimeout(0.05)
+            ipoc = 5000
+            home = list(KR210_HOME_DEG)
+            while not stop.is_set():
+                ipoc += 4
+                datagram = rob.build(ipoc, rist_mm_deg=[0] * 6, aipos_deg=home, aspos_deg=home)
+                sock.sendto(datagram, ("127.0.0.1", port))
+                try:
+                    sock.recv(4096)
+                except OSError:
+                    pass
+                stop.wait(0.004)
 
-        thread = threading.Thread(target=robot, daemon=True)
-        thread.start()
-        try:
-            common = ["--config", str(config), "--runtime-dir", name]
-            wait_for(lambda: gateway.read_status() and gateway.read_status().counters["replies"] > 5, what="replies")
-            assert command_socket.main(["arm", *common]) == command_socket.EXIT_DONE
-            assert "hilgw arm: done: armed, state ARMED" in capsys.readouterr().out
-            assert status_cli.main([*common, "--json"]) == 0
-            document = json.loads(capsys.readouterr().out)
-            assert document["state"] == "ARMED" and document["armed"] is True and document["last_ipoc"] > 5000
-            stop.set()
-            thread.join(2)
-            wait_for(lambda: gateway.read_status().state == GatewayState.LOST, what="LOST once the robot is silent")
-            assert command_socket.main(["disarm", *common]) == command_socket.EXIT_DONE
-            assert command_socket.main(["arm", *common]) == command_socket.EXIT_REFUSED
-            assert "the robot is silent (LOST)" in capsys.readouterr().out
-        finally:
-            stop.set()
-            gateway.stop()
-        assert status_cli.main(["--config", str(config), "--runtime-dir", name]) == status_cli.EXIT_NOT_RUNNING
+    thread = threading.Thread(target=robot, daemon=True)
+    thread.start()
+    try:
+        common = ["--config", str(config), "--runtime-dir", name]
+        wait_for(lambda: gateway.read_status() and gateway.read_status().counters["replies"] > 5, what="replies")
+        assert command_socket.main(["arm", *common]) == command_socket.EXIT_DONE
+        assert "hilgw arm: done: armed, state ARMED" in capsys.readouterr().out
+        assert status_cli.main([*common, "--json"]) == 0
+        document = json.loads(capsys.readouterr().out)
+        assert document["state"] == "ARMED" and document["armed"] is True and document["last_ipoc"] > 5000
+        stop.set()
+        thread.join(2)
+        wait_for(lambda: gateway.read_status().state == GatewayState.LOST, what="LOST once the robot is silent")
+        assert command_socket.main(["disarm", *common]) == command_socket.EXIT_DONE
+        assert command_socket.main(["arm", *common]) == command_socket.EXIT_REFUSED
+        assert "the robot is silent (LOST)" in capsys.readouterr().out
+    finally:
+        stop.set()
+        gateway.stop()
+    assert status_cli.main(["--config", str(config), "--runtime-dir", name]) == status_cli.EXIT_NOT_RUNNING
