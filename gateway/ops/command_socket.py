@@ -343,12 +343,20 @@ class CommandServer:
         peer = self.credentials(connection)
         assert self.policy is not None
         refusal = self.policy.refusal(peer)
+        # The request is read (bounded) even from a refused peer: closing with it unread would
+        # reset the connection before the peer reads why it was refused.
+        try:
+            line: bytes | Exception = _receive_line(connection)
+        except (OSError, ValueError) as exc:
+            line = exc
         if refusal is not None:
             self.log(f"operator channel refused uid {peer.uid} (pid {peer.pid}) at {utc_now()}: {refusal}")
             _send(connection, {"ok": False, "command": None, "message": f"not allowed: {refusal}"})
             return
         try:
-            request = json.loads(_receive_line(connection))
+            if isinstance(line, Exception):
+                raise line
+            request = json.loads(line)
         except (OSError, ValueError) as exc:
             _send(connection, {"ok": False, "command": None, "message": f"bad request: {exc}"})
             return

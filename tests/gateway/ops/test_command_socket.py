@@ -35,6 +35,25 @@ def short_dir():
         yield Path(directory)
 
 
+class SlowClear:
+    """The loop's fault store, removing the file 0.2 s after it is told to."""
+
+    def __init__(self, store):
+        self.store = store
+
+    def load(self):
+        return self.store.load()
+
+    def save(self, reason):
+        self.store.save(reason)
+
+    def clear(self):
+        import time
+
+        time.sleep(0.2)
+        self.store.clear()
+
+
 def channel_for(live: LiveLoop, messages: list[str]) -> CommandChannel:
     return CommandChannel(live.status, fault_store=live.fault_file, log=messages.append)
 
@@ -108,7 +127,9 @@ def test_arm_is_refused_in_a_latched_fault_with_its_reason_and_reset_clears_the_
     fault_path = tmp_path / "fault.json"
     LiveLoop(fault_path).fault_file.save("joint limit breached on A2")  # a fault from before this start
     messages: list[str] = []
-    with LiveLoop(fault_path) as live:
+    live = LiveLoop(fault_path)
+    live.loop.fault_store = SlowClear(live.fault_file)  # the answer must wait for the file, not only the state
+    with live:
         assert live.loop.state is GatewayState.FAULT
         channel = channel_for(live, messages)
         wait_for(lambda: live.status.read().heartbeat > 2, what="the loop's first beats")
