@@ -25,7 +25,7 @@ def test_resource_limits_restart_policy_and_directories():
     assert service["RestartPreventExitStatus"] == ["2"]  # `hilgw run`: 2 = config / start-up error
     assert service["MemoryMax"] == ["2G"] and int(service["TasksMax"][0]) >= 64
     assert service["RuntimeDirectory"] == ["hil-gateway"] and service["StateDirectory"] == ["hil-gateway"]
-    assert service["RuntimeDirectoryMode"] == ["0750"]
+    assert service["RuntimeDirectoryMode"] == ["0755"]
     assert "ProcSubset" not in service  # /proc/net/udp names the holder of a busy RSI port
 
 
