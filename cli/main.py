@@ -33,26 +33,33 @@ every command has its own --help.
 
 
 def _config_check(args: argparse.Namespace) -> int:
-    from drivers.options import ConfigError
-    from gateway.config import load_config
+    """Every problem of the cell file at once (the checks `hilgw run` makes), then what it derived.
+    Exit 2 on any error; warnings alone are printed and exit 0."""
+    from gateway.loop.startup import validate_cell
 
-    from gateway.loop.startup import check_cell_for_run
-
-    try:
-        config = load_config(args.file)
-        check_cell_for_run(config)  # the same checks `hilgw run` makes before it starts
-    except ConfigError as exc:
-        print(f"config error: {exc}", file=sys.stderr)
+    report = validate_cell(args.file)  # the same checks `hilgw run` and `hilgw check` make
+    for problem in report.problems:
+        print(f"config {problem}", file=sys.stderr)
+    config = report.config
+    checks = f"{len(report.checks)} checks"
+    if report.errors or config is None:
+        print(
+            f"{args.file}: {len(report.errors)} error(s), {len(report.warnings)} warning(s) ({checks})", file=sys.stderr
+        )
         return 2
     from gateway.ops.driver_host import group_by_link
 
+    for derived in report.derived:
+        print(f"from the robot: {derived.text()}")
     joints = ", ".join(f"J{e.joint} {e.type}" for e in config.encoders) or "none"
     groups = group_by_link([e.options for e in config.encoders])
     hosts = ", ".join(f"{name} ({' '.join('J' + str(o['joint']) for o in group)})" for name, group in groups.items())
+    warned = f", {len(report.warnings)} warning(s)" if report.warnings else ""
     print(
-        f"{args.file}: ok (rsi {config.rsi.mode} {config.rsi.cycle_ms} ms on port {config.rsi.port}, "
+        f"{args.file}: ok{warned} (rsi {config.rsi.mode} {config.rsi.cycle_ms} ms on {config.rsi.listen} "
+        f"port {config.rsi.port}, SENTYPE {config.rsi.sentype}, {config.rsi.correction_tag}, "
         f"robot {config.rsi.robot_ip}; gratings: {joints}; driver processes: {hosts or 'none'}; "
-        f"sha256 {config.sha256[:12]})"
+        f"{checks}; sha256 {config.sha256[:12]})"
     )
     return 0
 
@@ -119,7 +126,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     check = config_commands.add_parser(
         "check",
         help="validate a cell file and exit (status 2 on errors)",
-        description="Validate a cell TOML file: every error names the key, the value and what was expected.",
+        description="Validate a cell TOML file with the checks `hilgw run` makes: every problem at once, "
+        "each naming the key, the value and what was expected; then the values taken from the robot's "
+        "files. Exit status 2 on any error; warnings alone are printed and exit 0.",
     )
     check.add_argument("file", help="the cell file, e.g. deploy/examples/cell.toml")
     check.set_defaults(handler=_config_check)

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from control.joints import JOINT_NUMBERS
-from drivers.options import ConfigError, Option, in_range, parse_options
+from drivers.options import REQUIRED, ConfigError, Option, in_range, parse_options
 from drivers.registry import validate_encoder
 from rsi.elements import JOINT_CORRECTION_ELEMENTS, RSI_LONG_MAX
 
@@ -33,6 +33,34 @@ MAX_TOOL_OFFSET_MM = 5_000.0
 MAX_CPU_INDEX = 1023  # CPU_SETSIZE of glibc
 MAX_ENCODER_MS = 10_000.0  # ages, timeouts and periods of encoder drivers (x 1e6 stays far inside int64 ns)
 MAX_ENCODER_S = 3_600.0
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One problem of a cell file: the key, the value found, what was expected; an error stops
+    `hilgw run`, a warning says what is lost (`hint`: how to change or silence it)."""
+
+    key: str
+    value: object
+    expectation: str
+    severity: str = "error"  # "error" or "warning"
+    hint: str = ""
+
+    @classmethod
+    def from_error(cls, error: ConfigError, severity: str = "error", hint: str = "") -> Problem:
+        return cls(error.key, error.value, error.expected, severity, hint)
+
+    @property
+    def is_error(self) -> bool:
+        return self.severity == "error"
+
+    def text(self) -> str:
+        """key = value: expected ... (the ConfigError wording), and the hint."""
+        core = str(ConfigError(self.key, self.value, self.expectation))
+        return f"{core}; {self.hint}" if self.hint else core
+
+    def __str__(self) -> str:
+        return f"{self.severity}: {self.text()}"
 
 
 def finite_in(low: float, high: float, *, unit: str = "", low_open: bool = False) -> Callable[[Any], str | None]:
@@ -75,6 +103,7 @@ def _joint_correction_tag(value: str) -> str | None:
 
 RSI_OPTIONS: dict[str, Option] = {
     "ethernet_config": Option(str, "", "path of the robot's RSI_EthernetConfig.xml (relative to this file)"),
+    "context": Option(str, "", "path of the robot's RSI context, .rsix or .rsi.xml (relative to this file)"),
     "listen": Option(str, "0.0.0.0", "address to bind the RSI port on", check=_ipv4_or_host),
     "port": Option(int, 59152, "UDP port the robot sends to", check=in_range(1, 65535)),
     "robot_ip": Option(str, help="the only source address accepted", check=_ipv4_or_host),
@@ -267,15 +296,17 @@ TRACE_OPTIONS: dict[str, Option] = {
 }
 
 
-def _trace_config(document: Mapping[str, Any]) -> TraceConfig:
-    values = _section(document, "trace", TRACE_OPTIONS)
+def _trace_config(document: Mapping[str, Any], errors: list[ConfigError]) -> TraceConfig:
+    values = _section(document, "trace", TRACE_OPTIONS, errors)
     keep_gb, segment_mb = values["keep_gb"], values["segment_mb"]
     if keep_gb is not None and keep_gb * 1000.0 < segment_mb:
-        raise ConfigError(
-            "trace.keep_gb",
-            keep_gb,
-            f"at least one segment (trace.segment_mb = {segment_mb:g} MB = {segment_mb / 1000.0:g} GB): "
-            "a smaller budget would delete every segment at its rotation",
+        errors.append(
+            ConfigError(
+                "trace.keep_gb",
+                keep_gb,
+                f"at least one segment (trace.segment_mb = {segment_mb:g} MB = {segment_mb / 1000.0:g} GB): "
+                "a smaller budget would delete every segment at its rotation",
+            )
         )
     return TraceConfig(**values)
 
@@ -329,6 +360,7 @@ class RsiConfig:
     aspos_includes_correction: bool
     stop_on_fault: bool
     applied_correction_element: str = ""
+    context: str = ""
 
 
 @dataclass(frozen=True)
@@ -349,6 +381,10 @@ class LimitsConfig:
     axiscorrmon_deg: float
     frozen_motion_deg: float
     degraded_fault_cycles: int
+    # Per axis A1..A6 from the robot's RSI context (rsi.context), None without one.
+    axiscorr_lower_deg: tuple[float, ...] | None = None
+    axiscorr_upper_deg: tuple[float, ...] | None = None
+    axiscorrmon_max_deg: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -473,6 +509,11 @@ class CellConfig:
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
 
+    def sets(self, section: str, key: str) -> bool:
+        """The cell file gives `section.key` itself (a default gives way to the robot's files)."""
+        table = self.raw.get(section, {})
+        return isinstance(table, Mapping) and key in table
+
     def resolve(self, relative: str) -> Path:
         """A path from the file, taken relative to the file's own directory."""
         path = Path(relative)
@@ -484,82 +525,92 @@ class CellConfig:
         return next((e for e in self.encoders if e.joint == joint), None)
 
 
-def _section(document: Mapping[str, Any], name: str, spec: dict[str, Option]) -> dict[str, Any]:
-    return parse_options(name, spec, document.get(name, {}))
+def _placeholder(option: Option) -> Any:
+    """A value of the right type for a key that failed (its default, or an empty one), so the
+    rest of the file is still parsed and checked; the CellConfig it lands in is never used."""
+    if option.default is not REQUIRED:
+        return option.default
+    kind = option.kind[0] if isinstance(option.kind, tuple) else option.kind
+    return kind()
+
+
+def _section(
+    document: Mapping[str, Any], name: str, spec: dict[str, Option], errors: list[ConfigError]
+) -> dict[str, Any]:
+    """The section's values, every key checked on its own: a bad key is recorded in `errors`
+    (and takes a placeholder) and the next key is still checked."""
+    table = document.get(name, {})
+    if not isinstance(table, Mapping):
+        errors.append(ConfigError(name, table, "a table of keys"))
+        table = {}
+    for key in table:
+        if key not in spec:
+            errors.append(ConfigError(f"{name}.{key}", table[key], "no such key; known: " + ", ".join(sorted(spec))))
+    values: dict[str, Any] = {}
+    for key, option in spec.items():
+        try:
+            values.update(parse_options(name, {key: option}, {key: table[key]} if key in table else {}))
+        except ConfigError as exc:
+            errors.append(exc)
+            values[key] = _placeholder(option)
+    return values
 
 
 def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256: str = "") -> CellConfig:
-    """Validate a parsed TOML document into a CellConfig (raises ConfigError)."""
+    """Validate a parsed TOML document into a CellConfig (raises the first ConfigError;
+    `parse_config_problems` returns every one)."""
+    config, errors = parse_config_problems(document, source, sha256)
+    if errors:
+        raise errors[0]
+    return config
+
+
+def parse_config_problems(
+    document: Mapping[str, Any], source: Path | None = None, sha256: str = ""
+) -> tuple[CellConfig, list[ConfigError]]:
+    """Every section and cross-section check of the file in one pass: (config, errors).
+
+    A failed key does not stop the others; with errors the config holds placeholders and is
+    only good for deciding which later checks still have their inputs (`Problem` keys).
+    """
+    errors: list[ConfigError] = []
     for key in document:
         if key not in SECTIONS:
-            raise ConfigError(key, document[key], "a section: one of " + ", ".join(SECTIONS))
+            errors.append(ConfigError(key, document[key], "a section: one of " + ", ".join(SECTIONS)))
     if "rsi" not in document:
-        raise ConfigError("rsi", None, "an [rsi] section (robot_ip at least)")
-    rsi = RsiConfig(**_section(document, "rsi", RSI_OPTIONS))
+        errors.append(ConfigError("rsi", None, "an [rsi] section (robot_ip at least)"))
+    rsi = RsiConfig(**_section(document, "rsi", RSI_OPTIONS, errors))
     if rsi.stop_on_fault and not rsi.stop_tag:
-        raise ConfigError(
-            "rsi.stop_on_fault",
-            True,
-            "false, or a Stop channel: rsi.stop_tag names the text element "
-            "the robot's RECEIVE list wires to its Stop object",
+        errors.append(
+            ConfigError(
+                "rsi.stop_on_fault",
+                True,
+                "false, or a Stop channel: rsi.stop_tag names the text element "
+                "the robot's RECEIVE list wires to its Stop object",
+            )
         )
-    robot = _robot(document)
-    limits = LimitsConfig(**_section(document, "limits", LIMITS_OPTIONS))
-    control_values = _section(document, "control", CONTROL_OPTIONS)
-    tool = control_values["tool_xyz_mm"]
-    if len(tool) != 3 or not all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) and isfinite(v) and abs(v) <= MAX_TOOL_OFFSET_MM
-        for v in tool
-    ):
-        raise ConfigError(
-            "control.tool_xyz_mm", tool, f"three finite numbers [x, y, z] in mm, each within +-{MAX_TOOL_OFFSET_MM:g}"
-        )
-    control_values["tool_xyz_mm"] = tuple(float(v) for v in tool)
-    for key in ("correction_joints", "approach_joints"):
-        joints = control_values[key]
-        numbers = all(type(j) is int and j in JOINT_NUMBERS for j in joints)  # True (a bool) is not A1
-        if not (numbers and len(set(joints)) == len(joints)):
-            raise ConfigError(f"control.{key}", joints, "distinct joint numbers 1..6 (1 = A1)")
-        control_values[key] = tuple(joints)
-    for gain in ("kp", "kd"):
-        if isinstance(control_values[gain], list):
-            control_values[gain] = tuple(float(v) for v in control_values[gain])
-    control = ControlConfig(**control_values)
-    trace = _trace_config(document)
-    rt_values = _section(document, "rt", RT_OPTIONS)
+    robot = _robot(document, errors)
+    limits = LimitsConfig(**_section(document, "limits", LIMITS_OPTIONS, errors))
+    control = _control(document, errors)
+    trace = _trace_config(document, errors)
+    rt_values = _section(document, "rt", RT_OPTIONS, errors)
     cpus = rt_values["cpu_affinity"]
     if not all(isinstance(c, int) and not isinstance(c, bool) and 0 <= c <= MAX_CPU_INDEX for c in cpus):
-        raise ConfigError("rt.cpu_affinity", cpus, f"a list of CPU numbers 0..{MAX_CPU_INDEX}")
+        errors.append(ConfigError("rt.cpu_affinity", cpus, f"a list of CPU numbers 0..{MAX_CPU_INDEX}"))
+        cpus = []
     rt_values["cpu_affinity"] = tuple(cpus)
     rt = RtConfig(**rt_values)
-
-    raw_encoders = document.get("encoders", [])
-    if not isinstance(raw_encoders, list):
-        raise ConfigError("encoders", raw_encoders, "an array of tables: [[encoders]]")
-    encoders = []
-    seen_joints: dict[int, int] = {}
-    for index, entry in enumerate(raw_encoders):
-        where = f"encoders[{index}]"
-        values = validate_encoder(entry, where)
-        _check_encoder_bounds(values, where)
-        joint = values["joint"]
-        if joint in seen_joints:
-            raise ConfigError(
-                f"{where}.joint", joint, f"a joint without a grating yet (encoders[{seen_joints[joint]}] has it)"
-            )
-        seen_joints[joint] = index
-        encoders.append(EncoderConfig(joint=joint, type=values["type"], options=values))
-    _check_hosts([e.options for e in encoders])
-
-    _check_limits(limits)
-    status = StatusConfig(**_section(document, "status", STATUS_OPTIONS))
-    metrics = MetricsConfig(**_section(document, "metrics", METRICS_OPTIONS))
+    encoders = _encoders(document, errors)
+    if not any(e.key.startswith("limits.") for e in errors):  # else a placeholder would be compared
+        errors.extend(_limits_errors(limits))
+    status = StatusConfig(**_section(document, "status", STATUS_OPTIONS, errors))
+    metrics = MetricsConfig(**_section(document, "metrics", METRICS_OPTIONS, errors))
     if status.enabled and metrics.enabled and status.port == metrics.port and status.listen == metrics.listen:
-        raise ConfigError("metrics.port", metrics.port, f"a port other than status.port ({status.port})")
-    return CellConfig(
+        errors.append(ConfigError("metrics.port", metrics.port, f"a port other than status.port ({status.port})"))
+    config = CellConfig(
         rsi,
         limits,
-        tuple(encoders),
+        encoders,
         control,
         trace,
         rt,
@@ -570,18 +621,84 @@ def parse_config(document: Mapping[str, Any], source: Path | None = None, sha256
         metrics=metrics,
         robot=robot,
     )
+    return config, errors
 
 
-def _robot(document: Mapping[str, Any]) -> RobotConfig:
+def _control(document: Mapping[str, Any], errors: list[ConfigError]) -> ControlConfig:
+    control_values = _section(document, "control", CONTROL_OPTIONS, errors)
+    tool = control_values["tool_xyz_mm"]
+    if len(tool) != 3 or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and isfinite(v) and abs(v) <= MAX_TOOL_OFFSET_MM
+        for v in tool
+    ):
+        errors.append(
+            ConfigError(
+                "control.tool_xyz_mm",
+                tool,
+                f"three finite numbers [x, y, z] in mm, each within +-{MAX_TOOL_OFFSET_MM:g}",
+            )
+        )
+        tool = [0.0, 0.0, 0.0]
+    control_values["tool_xyz_mm"] = tuple(float(v) for v in tool)
+    for key in ("correction_joints", "approach_joints"):
+        joints = control_values[key]
+        numbers = all(type(j) is int and j in JOINT_NUMBERS for j in joints)  # True (a bool) is not A1
+        if not (numbers and len(set(joints)) == len(joints)):
+            errors.append(ConfigError(f"control.{key}", joints, "distinct joint numbers 1..6 (1 = A1)"))
+            joints = []
+        control_values[key] = tuple(joints)
+    for gain in ("kp", "kd"):
+        if isinstance(control_values[gain], list):
+            control_values[gain] = tuple(float(v) for v in control_values[gain])
+    return ControlConfig(**control_values)
+
+
+def _encoders(document: Mapping[str, Any], errors: list[ConfigError]) -> tuple[EncoderConfig, ...]:
+    """[[encoders]]: each entry checked on its own (a bad one is recorded and left out)."""
+    raw_encoders = document.get("encoders", [])
+    if not isinstance(raw_encoders, list):
+        errors.append(ConfigError("encoders", raw_encoders, "an array of tables: [[encoders]]"))
+        return ()
+    encoders = []
+    seen_joints: dict[int, int] = {}
+    for index, entry in enumerate(raw_encoders):
+        where = f"encoders[{index}]"
+        try:
+            values = validate_encoder(entry, where)
+            _check_encoder_bounds(values, where)
+        except ConfigError as exc:
+            errors.append(exc)
+            continue
+        joint = values["joint"]
+        if joint in seen_joints:
+            errors.append(
+                ConfigError(
+                    f"{where}.joint", joint, f"a joint without a grating yet (encoders[{seen_joints[joint]}] has it)"
+                )
+            )
+            continue
+        seen_joints[joint] = index
+        encoders.append(EncoderConfig(joint=joint, type=values["type"], options=values))
+    try:
+        _check_hosts([e.options for e in encoders])
+    except ConfigError as exc:
+        errors.append(exc)
+    return tuple(encoders)
+
+
+def _robot(document: Mapping[str, Any], errors: list[ConfigError]) -> RobotConfig:
     """[robot]: one robot model, a built-in one (model) or a URDF file (urdf, tip_link)."""
-    values = _section(document, "robot", ROBOT_OPTIONS)
+    values = _section(document, "robot", ROBOT_OPTIONS, errors)
     given = document.get("robot", {})
+    given = given if isinstance(given, Mapping) else {}
     if values["urdf"] and "model" in given:
-        raise ConfigError(
-            "robot.model", values["model"], f"no model next to robot.urdf ({values['urdf']!r}): one of them"
+        errors.append(
+            ConfigError("robot.model", values["model"], f"no model next to robot.urdf ({values['urdf']!r}): one of them")
         )
     if not values["urdf"] and "tip_link" in given:
-        raise ConfigError("robot.tip_link", values["tip_link"], "no tip_link without robot.urdf (it names a URDF link)")
+        errors.append(
+            ConfigError("robot.tip_link", values["tip_link"], "no tip_link without robot.urdf (it names a URDF link)")
+        )
     return RobotConfig(**values)
 
 
@@ -661,26 +778,34 @@ def _check_encoder_bounds(values: Mapping[str, Any], where: str) -> None:
             )
 
 
-def _check_limits(limits: LimitsConfig) -> None:
+def _limits_errors(limits: LimitsConfig) -> list[ConfigError]:
     # The gateway's limits must sit inside the robot's, so the robot never has to clamp or stop.
+    errors = []
     if limits.total_deg >= limits.axiscorr_deg:
-        raise ConfigError(
-            "limits.total_deg",
-            limits.total_deg,
-            f"less than limits.axiscorr_deg ({limits.axiscorr_deg}), the robot's own clamp",
+        errors.append(
+            ConfigError(
+                "limits.total_deg",
+                limits.total_deg,
+                f"less than limits.axiscorr_deg ({limits.axiscorr_deg}), the robot's own clamp",
+            )
         )
     if limits.axiscorr_deg > limits.axiscorrmon_deg:
-        raise ConfigError(
-            "limits.axiscorr_deg",
-            limits.axiscorr_deg,
-            f"at most limits.axiscorrmon_deg ({limits.axiscorrmon_deg}), where the robot stops",
+        errors.append(
+            ConfigError(
+                "limits.axiscorr_deg",
+                limits.axiscorr_deg,
+                f"at most limits.axiscorrmon_deg ({limits.axiscorrmon_deg}), where the robot stops",
+            )
         )
     if limits.step_deg > limits.total_deg:
-        raise ConfigError("limits.step_deg", limits.step_deg, f"at most limits.total_deg ({limits.total_deg})")
+        errors.append(
+            ConfigError("limits.step_deg", limits.step_deg, f"at most limits.total_deg ({limits.total_deg})")
+        )
+    return errors
 
 
-def load_config(path: str | Path) -> CellConfig:
-    """Read and validate a cell file. Raises ConfigError (also for a missing file or bad TOML)."""
+def read_cell_document(path: str | Path) -> tuple[dict[str, Any], Path, str]:
+    """(TOML document, resolved path, sha256) of a cell file; ConfigError for a missing file or bad TOML."""
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -690,4 +815,10 @@ def load_config(path: str | Path) -> CellConfig:
         document = tomllib.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(str(path), "(file)", f"valid TOML: {exc}") from exc
-    return parse_config(document, source=path.resolve(), sha256=hashlib.sha256(data).hexdigest())
+    return document, path.resolve(), hashlib.sha256(data).hexdigest()
+
+
+def load_config(path: str | Path) -> CellConfig:
+    """Read and validate a cell file. Raises ConfigError (also for a missing file or bad TOML)."""
+    document, source, sha256 = read_cell_document(path)
+    return parse_config(document, source=source, sha256=sha256)

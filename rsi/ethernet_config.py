@@ -391,10 +391,10 @@ def _holdon_problems(mode: CorrectionMode, element: ConfigElement) -> list[str]:
 
 
 @dataclass
-class _Node:
+class XmlNode:
     name: str
     attributes: dict[str, str]
-    children: list["_Node"] = field(default_factory=list)
+    children: list["XmlNode"] = field(default_factory=list)
     text_parts: list[str] = field(default_factory=list)
 
     @property
@@ -402,22 +402,24 @@ class _Node:
         return "".join(self.text_parts).strip()
 
 
-def _read_tree(data: bytes, source: str) -> _Node:
+def read_safe_tree(data: bytes, source: str, error: type[ValueError] = EthernetConfigError) -> XmlNode:
+    """The element tree of an RSI XML file (Ethernet config or context) read with expat: a DTD,
+    entities and processing instructions are refused, the size is capped; `error` is raised."""
     if len(data) > MAX_CONFIG_BYTES:
-        raise EthernetConfigError(f"{source}: {len(data)} bytes exceeds {MAX_CONFIG_BYTES}")
+        raise error(f"{source}: {len(data)} bytes exceeds {MAX_CONFIG_BYTES}")
     parser = xml.parsers.expat.ParserCreate()
     parser.SetParamEntityParsing(xml.parsers.expat.XML_PARAM_ENTITY_PARSING_NEVER)
-    stack: list[_Node] = []
-    roots: list[_Node] = []
+    stack: list[XmlNode] = []
+    roots: list[XmlNode] = []
 
     def refuse(what: str) -> Callable[..., NoReturn]:
         def handler(*_args: object) -> NoReturn:
-            raise EthernetConfigError(f"{source}: {what} is not allowed in an RSI config file")
+            raise error(f"{source}: {what} is not allowed in an RSI config file")
 
         return handler
 
     def start(name: str, attributes: dict[str, str]) -> None:
-        node = _Node(name, attributes)
+        node = XmlNode(name, attributes)
         (stack[-1].children if stack else roots).append(node)
         stack.append(node)
 
@@ -437,19 +439,19 @@ def _read_tree(data: bytes, source: str) -> _Node:
     parser.CharacterDataHandler = text
     try:
         parser.Parse(data, True)
-    except xml.parsers.expat.ExpatError as error:
-        raise EthernetConfigError(f"{source}: not well-formed XML: {error}") from None
+    except xml.parsers.expat.ExpatError as exc:
+        raise error(f"{source}: not well-formed XML: {exc}") from None
     return roots[0]
 
 
-def _child(node: _Node, name: str, source: str) -> _Node:
+def _child(node: XmlNode, name: str, source: str) -> XmlNode:
     found = [c for c in node.children if c.name == name]
     if len(found) != 1:
         raise EthernetConfigError(f"{source}: <{node.name}> must contain exactly one <{name}>, found {len(found)}")
     return found[0]
 
 
-def _elements(root: _Node, section: str, source: str) -> tuple[ConfigElement, ...]:
+def _elements(root: XmlNode, section: str, source: str) -> tuple[ConfigElement, ...]:
     holder = _child(_child(root, section, source), "ELEMENTS", source)
     result: list[ConfigElement] = []
     seen_tags: set[str] = set()
@@ -506,7 +508,7 @@ def _elements(root: _Node, section: str, source: str) -> tuple[ConfigElement, ..
 
 def parse_ethernet_config(data: bytes, source: str = "<memory>") -> EthernetConfig:
     """Parse the bytes of an RSI_EthernetConfig.xml; raises EthernetConfigError naming the key."""
-    root = _read_tree(data, source)
+    root = read_safe_tree(data, source)
     if root.name != "ROOT":
         raise EthernetConfigError(f"{source}: root element is <{root.name}>, expected <ROOT>")
     config = _child(root, "CONFIG", source)

@@ -1,14 +1,23 @@
-"""LoopSettings from the cell file, checked against the robot's own RSI_EthernetConfig.xml.
+"""LoopSettings from the cell file and the robot's own files, which are the truth.
 
-Reading the file the robot loads keeps both ends consistent: SENTYPE, port, the correction
-element (joint corrections only, filled by axis name), its HOLDON against the mode, the
-Stop/Settled channels, DEF_Delay for ABSOLUTE mode and the applied-correction echo.
+The robot's RSI_EthernetConfig.xml decides SENTYPE, port, the correction element, the
+Stop/Settled channels and the address to listen on; its RSI context (.rsix / .rsi.xml) the
+ETHERNET Timeout and the AXISCORR/AXISCORRMON limits per axis (`robot_truth`). A cell key left
+at its default takes the robot's value; one the cell sets and the robot's file contradicts is
+an error naming both. The file's own fit (joint corrections only, HOLDON against the mode,
+DEF_Delay for ABSOLUTE mode, the applied-correction echo) is checked on the result.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from control.joints import axis_name
 from drivers.options import ConfigError
-from gateway.config import CellConfig
+from gateway.config import CellConfig, Problem
+from rsi.context import RsiContext, RsiContextError, load_rsi_context
+from rsi.elements import AXIS_ATTRIBUTES
 from rsi.ethernet_config import EthernetConfig, EthernetConfigError, EthernetConfigMismatch, load_ethernet_config
 from gateway.loop.cycle import LoopSettings
 from rsi.elements import DEFAULT_APPLIED_CORRECTION_ELEMENT, CorrectionMode
@@ -32,8 +41,260 @@ def robot_ethernet_config(config: CellConfig) -> EthernetConfig | None:
         raise ConfigError("rsi.ethernet_config", str(path), f"a readable RSI Ethernet config ({exc})") from exc
 
 
+def robot_context(config: CellConfig) -> RsiContext | None:
+    """The robot's RSI context named by rsi.context, None when the cell names none."""
+    if not config.rsi.context:
+        return None
+    path = config.resolve(config.rsi.context)
+    try:
+        return load_rsi_context(path)
+    except RsiContextError as exc:
+        raise ConfigError("rsi.context", str(path), f"a readable RSI context, .rsix or .rsi.xml ({exc})") from exc
+
+
+@dataclass(frozen=True)
+class Derived:
+    """A cell key whose value came from the robot's files: what it is now and where from."""
+
+    key: str
+    value: object
+    source: str
+
+    def text(self) -> str:
+        return f"{self.key} = {self.value!r} (from {self.source})"
+
+
+@dataclass(frozen=True)
+class RobotTruth:
+    """The cell file with the robot's files applied: `config` is what the gateway runs with."""
+
+    config: CellConfig
+    ethernet: EthernetConfig | None
+    context: RsiContext | None
+    problems: tuple[Problem, ...]
+    derived: tuple[Derived, ...]
+
+
+_WILDCARD_ADDRESSES = ("0.0.0.0", "::", "")
+
+#: What a missing optional channel costs, for the warning.
+_CHANNEL_LOSS = {
+    "stop_tag": "the gateway cannot end the robot's RSI motion with <Stop>1</Stop> (rsi.stop_on_fault has no channel)",
+    "settled_tag": "the robot program gets no Settled signal (it cannot wait for the correction to settle)",
+}
+
+
+class _Truth:
+    """Collects the robot's values for the cell keys: an explicit cell value that disagrees is an
+    error naming both, a default gives way (recorded as Derived)."""
+
+    def __init__(self, config: CellConfig, skip: frozenset[str]) -> None:
+        self.config, self.skip = config, skip
+        self.problems: list[Problem] = []
+        self.derived: list[Derived] = []
+        self.rsi: dict[str, object] = {}
+        self.limits: dict[str, object] = {}
+
+    def take(self, key: str, robot_value: object, source: str, what: str, *, agrees: bool | None = None) -> None:
+        """rsi.`key` (or limits.`key`) is `robot_value` in the robot's `source` (`what` names it there)."""
+        section, name = key.split(".")
+        if key in self.skip:  # the cell's own value is already an error
+            return
+        cell_value = getattr(getattr(self.config, section), name)
+        if self.config.sets(section, name):
+            same = (cell_value == robot_value) if agrees is None else agrees
+            if not same:
+                self.problems.append(
+                    Problem(
+                        key,
+                        cell_value,
+                        f"{robot_value!r}, the robot's {what} ({source})",
+                        hint=f"make the two agree, or leave {key} out of the cell file to take the robot's value",
+                    )
+                )
+                # The later checks (the file's own fit) read the robot's value, so they do not
+                # repeat this one; a cell with an error never runs.
+                (self.rsi if section == "rsi" else self.limits)[name] = robot_value
+            return
+        if cell_value != robot_value:
+            (self.rsi if section == "rsi" else self.limits)[name] = robot_value
+            self.derived.append(Derived(key, robot_value, f"{what}, {source}"))
+
+
+def robot_truth(config: CellConfig, skip: frozenset[str] = frozenset()) -> RobotTruth:
+    """Apply the robot's Ethernet config and RSI context to the cell keys they decide.
+
+    From the Ethernet config: SENTYPE, PORT, the correction element, the Stop/Settled channels
+    and `listen` (IP_NUMBER); from the context: the ETHERNET Timeout and the AXISCORR /
+    AXISCORRMON limits per axis. `skip`: keys whose cell value already failed to parse.
+    """
+    problems: list[Problem] = []
+    ethernet = context = None
+    try:
+        ethernet = robot_ethernet_config(config)
+    except ConfigError as exc:
+        problems.append(Problem.from_error(exc, hint="rsi.ethernet_config names the file the robot loads"))
+    try:
+        context = robot_context(config)
+    except ConfigError as exc:
+        problems.append(Problem.from_error(exc, hint="rsi.context names the RSI context the robot program opens"))
+    if not config.rsi.ethernet_config and "rsi.ethernet_config" not in skip:
+        problems.append(
+            Problem(
+                "rsi.ethernet_config",
+                "",
+                "the robot's RSI_EthernetConfig.xml: without it SENTYPE, port, tags and HOLDON are the cell's "
+                "own, not checked against the robot",
+                severity="warning",
+                hint="set rsi.ethernet_config to the file copied to the controller",
+            )
+        )
+    truth = _Truth(config, skip)
+    if ethernet is not None:
+        _take_ethernet(truth, ethernet)
+    if context is not None:
+        _take_context(truth, context, ethernet)
+    rsi = replace(config.rsi, **truth.rsi)  # type: ignore[arg-type]
+    limits = replace(config.limits, **truth.limits)  # type: ignore[arg-type]
+    problems += truth.problems
+    if rsi.stop_on_fault and not rsi.stop_tag and "rsi.stop_on_fault" not in skip:
+        problems.append(
+            Problem(
+                "rsi.stop_on_fault",
+                True,
+                f"false, or a Stop text channel in the robot's RECEIVE list ({ethernet.source if ethernet else ''})",
+            )
+        )
+    effective = replace(config, rsi=rsi, limits=limits)
+    return RobotTruth(effective, ethernet, context, tuple(problems), tuple(truth.derived))
+
+
+def _take_ethernet(truth: _Truth, ethernet: EthernetConfig) -> None:
+    source = ethernet.source
+    truth.take("rsi.sentype", ethernet.sentype, source, "SENTYPE")
+    truth.take("rsi.port", ethernet.port, source, "PORT")
+    listen = truth.config.rsi.listen
+    truth.take(
+        "rsi.listen", ethernet.ip_number, source, "IP_NUMBER", agrees=listen in (ethernet.ip_number, *_WILDCARD_ADDRESSES)
+    )
+    corrections = list(ethernet.correction_elements())
+    if len(corrections) == 1:  # several: the cell must name one (check_against says so)
+        truth.take("rsi.correction_tag", corrections[0], source, "RECEIVE correction element")
+    texts = {e.tag for e in ethernet.receive_text_elements()}
+    for name in ("stop_tag", "settled_tag"):
+        key, tag = f"rsi.{name}", getattr(truth.config.rsi, name)
+        if key in truth.skip or not tag or tag in texts:
+            continue
+        if truth.config.sets("rsi", name):
+            truth.problems.append(
+                Problem(
+                    key,
+                    tag,
+                    f"a text channel of the robot's RECEIVE list ({source}; text channels there: "
+                    f"{', '.join(sorted(texts)) or 'none'})",
+                    hint=f'add <ELEMENT TAG="{tag}" ...> to it, or set {key} = "" for none',
+                )
+            )
+            truth.rsi[name] = ""  # reported here; the layout check would repeat it
+            continue
+        truth.rsi[name] = ""
+        truth.problems.append(
+            Problem(
+                key,
+                tag,
+                f"a <{tag}> text channel in the robot's RECEIVE list ({source}): without it {_CHANNEL_LOSS[name]}",
+                severity="warning",
+                hint=f'set {key} = "" to say the cell has none (silences this)',
+            )
+        )
+
+
+def _take_context(truth: _Truth, context: RsiContext, ethernet: EthernetConfig | None) -> None:
+    source = context.source
+    if context.ethernet_timeout is not None:
+        if context.ethernet_timeout < 1:
+            truth.problems.append(
+                Problem(
+                    "rsi.context",
+                    source,
+                    f"an ETHERNET Timeout of at least 1 (it is {context.ethernet_timeout}): "
+                    "the gateway's session timeout counts late replies",
+                )
+            )
+        else:
+            truth.take("rsi.timeout_packets", context.ethernet_timeout, source, "ETHERNET Timeout")
+    if ethernet is not None and context.ethernet_config_file:
+        loaded, named = context.ethernet_config_file, Path(ethernet.source).name
+        if loaded.replace("\\", "/").rsplit("/", 1)[-1] != named:
+            truth.problems.append(
+                Problem(
+                    "rsi.ethernet_config",
+                    ethernet.source,
+                    f"the file the context's ETHERNET object loads ({loaded!r}, {source})",
+                    severity="warning",
+                    hint="the checks read another file than the robot loads: copy it under that name",
+                )
+            )
+    axes = AXIS_ATTRIBUTES
+    if ethernet is not None:
+        try:
+            axes = tuple(axis_name(j) for j in ethernet.corrected_joints(truth.config.rsi.correction_tag or None))
+        except EthernetConfigError:
+            pass  # the reply-layout check names the problem
+    band, monitor = context.axiscorr_deg, context.axiscorrmon_deg
+    if band is not None:
+        lowers = tuple(band[a][0] for a in AXIS_ATTRIBUTES)
+        uppers = tuple(band[a][1] for a in AXIS_ATTRIBUTES)
+        symmetric = {-low for low in lowers} | set(uppers)
+        narrowest = min(min(-band[a][0], band[a][1]) for a in axes)
+        cell = truth.config.limits.axiscorr_deg
+        truth.take(
+            "limits.axiscorr_deg",
+            next(iter(symmetric)) if len(symmetric) == 1 else narrowest,
+            source,
+            "AXISCORR LowerLim/UpperLim" + ("" if len(symmetric) == 1 else f" (narrowest of {' '.join(axes)})"),
+            agrees=symmetric == {cell},
+        )
+        truth.limits["axiscorr_lower_deg"], truth.limits["axiscorr_upper_deg"] = lowers, uppers
+    if monitor is not None:
+        values = tuple(monitor[a] for a in AXIS_ATTRIBUTES)
+        truth.take(
+            "limits.axiscorrmon_deg",
+            values[0] if len(set(values)) == 1 else min(monitor[a] for a in axes),
+            source,
+            "AXISCORRMON MaxA1..A6" if len(set(values)) == 1 else f"AXISCORRMON Max (narrowest of {' '.join(axes)})",
+            agrees=set(values) == {truth.config.limits.axiscorrmon_deg},
+        )
+        truth.limits["axiscorrmon_max_deg"] = values
+    if "limits.total_deg" in truth.skip:
+        return
+    total = truth.config.limits.total_deg
+    for axis in axes:
+        if band is not None and not (band[axis][0] < -total and total < band[axis][1]):
+            truth.problems.append(
+                Problem(
+                    "limits.total_deg",
+                    total,
+                    f"inside the robot's AXISCORR band of {axis}, {band[axis][0]:g} .. {band[axis][1]:g} deg ({source})",
+                )
+            )
+        if band is not None and monitor is not None and max(-band[axis][0], band[axis][1]) > monitor[axis]:
+            truth.problems.append(
+                Problem(
+                    "rsi.context",
+                    source,
+                    f"AXISCORR {axis} band ({band[axis][0]:g} .. {band[axis][1]:g} deg) inside AXISCORRMON "
+                    f"Max{axis} ({monitor[axis]:g} deg): the robot would stop before it clamps",
+                )
+            )
+
+
 def sen_layout(config: CellConfig, ethernet: EthernetConfig | None = None) -> SenLayout:
-    """The reply shape: from the Ethernet config when the cell names one, else from [rsi]."""
+    """The reply shape: from the Ethernet config when the cell names one, else from [rsi].
+
+    `config` is the cell with the robot's files applied (robot_truth), so SENTYPE, port and
+    the tags already are the file's; what is left to refuse is the file's own fit.
+    """
     rsi = config.rsi
     mode = CorrectionMode(rsi.mode)
     stop_tag = rsi.stop_tag or None
@@ -59,8 +320,18 @@ def sen_layout(config: CellConfig, ethernet: EthernetConfig | None = None) -> Se
             correction_tag=rsi.correction_tag,
             send_other_text_elements=False,
         )
-    except (EthernetConfigMismatch, EthernetConfigError) as exc:  # e.g. a RECEIVE list that is no joint correction
-        raise ConfigError("rsi.ethernet_config", ethernet.source, f"a file that fits the cell: {exc}") from exc
+    except EthernetConfigMismatch as exc:
+        raise ReplyLayoutMismatch(ethernet.source, exc.problems) from exc
+    except EthernetConfigError as exc:  # e.g. a RECEIVE list that is no joint correction
+        raise ReplyLayoutMismatch(ethernet.source, [str(exc)]) from exc
+
+
+class ReplyLayoutMismatch(ConfigError):
+    """The robot's Ethernet config does not fit the cell; `problems` has one text per problem."""
+
+    def __init__(self, source: str, problems: list[str]) -> None:
+        super().__init__("rsi.ethernet_config", source, "a file that fits the cell: " + "; ".join(problems))
+        self.problems = problems
 
 
 def applied_correction_element(config: CellConfig, ethernet: EthernetConfig | None) -> str | None:
@@ -81,9 +352,22 @@ def applied_correction_element(config: CellConfig, ethernet: EthernetConfig | No
     return (named or DEFAULT_APPLIED_CORRECTION_ELEMENT) if attributes is not None else None
 
 
-def loop_settings(config: CellConfig) -> LoopSettings:
+def effective_config(config: CellConfig) -> tuple[CellConfig, EthernetConfig | None]:
+    """The cell with the robot's files applied; raises the first error (warnings pass)."""
+    truth = robot_truth(config)
+    errors = [p for p in truth.problems if p.is_error]
+    if errors:
+        raise ConfigError(errors[0].key, errors[0].value, errors[0].expectation)
+    return truth.config, truth.ethernet
+
+
+def loop_settings(config: CellConfig, truth: RobotTruth | None = None) -> LoopSettings:
+    """The loop's settings from the cell with the robot's files applied (raises ConfigError)."""
+    if truth is None:
+        config, ethernet = effective_config(config)
+    else:
+        config, ethernet = truth.config, truth.ethernet
     rsi, control = config.rsi, config.control
-    ethernet = robot_ethernet_config(config)
     layout = sen_layout(config, ethernet)  # also refuses ABSOLUTE corrections without DEF_Delay
     # No file: nothing to check against, assumed (the loop still sees whether <Delay> comes).
     delay_in_rob = True if ethernet is None else ethernet.sends_delay

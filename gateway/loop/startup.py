@@ -1,21 +1,156 @@
-"""The cell-file checks `hilgw run` makes before anything starts, in one place.
+"""The cell-file checks `hilgw run` makes before anything starts, in one place: `validate`.
 
-`hilgw config check`, the supervisor and the loop process all go through `check_cell_for_run`,
-so a file that `config check` passes is one `run` accepts: the robot's Ethernet config and
-reply layout, the robot model and its joint limits, the grating calibration, and the Kriging
-model against the mode and the grating joints. Each failure is a ConfigError naming the key.
+`hilgw config check`, `hilgw check` and the supervisor (`hilgw run`) all call `validate_cell`,
+so a file one of them passes is one the others pass: every section of the file, the robot's
+Ethernet config and RSI context (the truth for the keys they decide, gateway.loop.settings),
+the reply layout, the robot model and its joint limits, the grating calibration, and the
+Kriging model against the mode and the grating joints. One pass collects every problem: a
+section with an error does not stop the next one, and a derived check runs when the keys it
+reads parsed. Errors refuse the start; warnings say what is lost and how to silence them.
 """
 
 from __future__ import annotations
 
-from gateway.config import CellConfig
-from gateway.loop.control_setup import angle_converters, build_compensator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+from drivers.options import ConfigError
+from gateway.config import CellConfig, Problem, parse_config_problems, read_cell_document
 from gateway.loop.cycle import LoopSettings
-from gateway.loop.settings import loop_settings, safety_limits
+from gateway.loop.settings import Derived, ReplyLayoutMismatch, RobotTruth, loop_settings, robot_truth, safety_limits
+
+#: Every check `validate_cell` makes, in order; a check whose inputs failed is left out of `checks`.
+CELL_CHECKS: tuple[str, ...] = (
+    "cell file",  # readable, valid TOML
+    "sections",  # every key of every section, and the cross-section checks (hosts, limits)
+    "robot files",  # the Ethernet config and RSI context: read, and the truth for their keys
+    "reply layout",  # the Ethernet config's fit: joint correction, HOLDON vs mode, DEF_Delay, echo
+    "robot model",  # joint limits of [robot]
+    "calibration",  # control.calibration against the grating joints
+    "compensator",  # control.model against the mode, approach joints and gratings
+)
+
+#: Key prefixes each derived check reads: it runs only when none of them failed to parse.
+_INPUTS: dict[str, tuple[str, ...]] = {
+    "robot files": ("rsi.ethernet_config", "rsi.context"),  # a key that failed is left uncompared
+    "reply layout": ("rsi", "control.mode"),
+    "robot model": ("robot",),
+    "calibration": ("control.calibration", "encoders"),
+    "compensator": ("control", "encoders", "robot", "rsi.cycle_ms"),
+}
+
+
+@dataclass
+class CellReport:
+    """What validate_cell found: every problem, the checks that ran and what it derived."""
+
+    problems: list[Problem] = field(default_factory=list)
+    checks: list[str] = field(default_factory=list)
+    #: The cell with the robot's files applied (None when the file did not parse at all).
+    config: CellConfig | None = None
+    derived: tuple[Derived, ...] = ()
+    settings: LoopSettings | None = None
+    #: Every section parsed without an error (the config holds no placeholder).
+    sections_ok: bool = False
+
+    @property
+    def errors(self) -> list[Problem]:
+        return [p for p in self.problems if p.is_error]
+
+    @property
+    def warnings(self) -> list[Problem]:
+        return [p for p in self.problems if not p.is_error]
+
+
+class CellFileRefused(ConfigError):
+    """A cell file `hilgw run` refuses; the message lists every error (`problems` has them all)."""
+
+    def __init__(self, source: str, problems: list[Problem]) -> None:
+        errors = [p for p in problems if p.is_error]
+        listing = "\n  - ".join(p.text() for p in errors)
+        super().__init__(source, "(file)", f"a cell file without errors; {len(errors)} found:\n  - {listing}")
+        self.problems = problems
+
+
+def _failed(prefixes: tuple[str, ...], failed_keys: set[str]) -> bool:
+    return any(key == p or key.startswith(p + ".") or key.startswith(p + "[") for key in failed_keys for p in prefixes)
+
+
+def validate_cell(source: str | Path | Mapping[str, Any]) -> CellReport:
+    """Every check of a cell file (a path, or a parsed TOML document) in one pass."""
+    report = CellReport()
+    report.checks.append("cell file")
+    if isinstance(source, Mapping):
+        document, path, sha256 = dict(source), None, ""
+    else:
+        try:
+            document, path, sha256 = read_cell_document(source)
+        except ConfigError as exc:
+            report.problems.append(Problem.from_error(exc))
+            return report
+    report.checks.append("sections")
+    config, errors = parse_config_problems(document, path, sha256)
+    report.problems += [Problem.from_error(e) for e in errors]
+    failed_keys = {e.key for e in errors}
+    report.sections_ok = not errors
+
+    def run(name: str, check: Callable[[], None]) -> None:
+        if _failed(_INPUTS[name], failed_keys):
+            return
+        report.checks.append(name)
+        try:
+            check()
+        except ReplyLayoutMismatch as exc:
+            report.problems += [Problem(exc.key, exc.value, f"a file that fits the cell: {text}") for text in exc.problems]
+            failed_keys.add(name)
+        except ConfigError as exc:
+            report.problems.append(Problem.from_error(exc))
+            failed_keys.add(name)
+
+    truth: RobotTruth | None = None
+    if not _failed(_INPUTS["robot files"], failed_keys):
+        report.checks.append("robot files")
+        truth = robot_truth(config, frozenset(failed_keys))
+        report.problems += truth.problems
+        report.derived = truth.derived
+        config = truth.config  # a disagreeing key holds the robot's value: the layout check does not repeat it
+    report.config = config
+
+    def layout() -> None:
+        report.settings = loop_settings(config, truth)
+
+    run("reply layout", layout)
+    run("robot model", lambda: _discard(safety_limits(config)))
+    from gateway.loop.control_setup import angle_converters, build_compensator  # numpy: only past the sections
+
+    run("calibration", lambda: _discard(angle_converters(config)))
+    run("compensator", lambda: _discard(build_compensator(config)))
+    return report
+
+
+def _discard(_built: object) -> None:
+    """Built to check it can be; the loop process builds its own."""
+
+
+def validate(source: str | Path | Mapping[str, Any]) -> list[Problem]:
+    """Every problem of a cell file (errors and warnings), in one pass."""
+    return validate_cell(source).problems
+
+
+def config_for_run(path: str | Path) -> CellConfig:
+    """The cell `hilgw run` starts with (the robot's files applied); raises CellFileRefused
+    listing every error when there is any."""
+    report = validate_cell(path)
+    if report.errors or report.config is None:
+        raise CellFileRefused(str(path), report.problems)
+    return report.config
 
 
 def check_cell_for_run(config: CellConfig) -> LoopSettings:
-    """Everything `hilgw run` derives from the cell file, built once and thrown away but the settings."""
+    """Everything `hilgw run` derives from a loaded cell, built once and thrown away but the settings."""
+    from gateway.loop.control_setup import angle_converters, build_compensator
+
     settings = loop_settings(config)
     safety_limits(config)
     angle_converters(config)

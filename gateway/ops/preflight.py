@@ -590,57 +590,31 @@ def check_devices(
     return results
 
 
-# ---- consistency with the robot -----------------------------------------------------------
+# ---- the cell file ---------------------------------------------------------------------------
 
 
-def check_ethernet_config(config: CellConfig) -> CheckResult:
-    """Port, SENTYPE, correction element, HOLDON vs mode, IP: the robot's file vs the cell file."""
-    from rsi.ethernet_config import EthernetConfigError, EthernetConfigMismatch, load_ethernet_config
-    from rsi.elements import CorrectionMode
-    from gateway.loop.settings import CORRECTING_CONTROL_MODES
+def cell_file_rows(path: str) -> tuple[list[CheckResult], CellConfig | None]:
+    """One row per problem of the cell file, from the checks `hilgw run` makes
+    (gateway.loop.startup.validate_cell), and the cell for the other checks (None when a
+    section has an error: the rest of the table would read placeholders)."""
+    from gateway.loop.startup import validate_cell
 
-    name = "RSI Ethernet config"
-    if not config.rsi.ethernet_config:
-        return CheckResult(
-            name,
-            Level.WARN,
-            "rsi.ethernet_config not set: the robot's file is not cross-checked",
-            "set rsi.ethernet_config to the RSI_EthernetConfig.xml copied to the controller",
+    report = validate_cell(path)
+    rows = [
+        CheckResult(
+            f"cell file {problem.key}",
+            Level.FAIL if problem.is_error else Level.WARN,
+            problem.text(),
+            problem.hint or "hilgw config check FILE lists the same",
         )
-    path = config.resolve(config.rsi.ethernet_config)
-    try:
-        ethernet = load_ethernet_config(path)
-    except EthernetConfigError as exc:
-        return CheckResult(name, Level.FAIL, str(exc), "fix the file (it must be the one the robot loads)")
-    problems = []
-    try:
-        mode = CorrectionMode(config.rsi.mode)
-        ethernet.check_against(
-            mode,
-            sentype=config.rsi.sentype,
-            port=config.rsi.port,
-            correction_tag=config.rsi.correction_tag,
-            require_delay=mode is CorrectionMode.ABSOLUTE and config.control.mode in CORRECTING_CONTROL_MODES,
-        )
-    except EthernetConfigMismatch as exc:
-        problems.extend(exc.problems)
-    if config.rsi.listen not in ("0.0.0.0", "::", "") and config.rsi.listen != ethernet.ip_number:
-        problems.append(
-            f"IP_NUMBER: the robot sends to {ethernet.ip_number}, the gateway listens on {config.rsi.listen}"
-        )
-    if problems:
-        return CheckResult(
-            name,
-            Level.FAIL,
-            f"{path}: " + "; ".join(problems),
-            "make the cell file and the robot's XML agree (then copy the XML to the controller)",
-        )
-    return CheckResult(
-        name,
-        Level.PASS,
-        f"{path.name}: port {ethernet.port}, SENTYPE {ethernet.sentype}, "
-        f"{config.rsi.correction_tag} HOLDON fits {config.rsi.mode}",
-    )
+        for problem in report.problems
+    ]
+    config = report.config if report.sections_ok else None
+    if not report.errors:
+        derived = "; ".join(d.text() for d in report.derived) or "nothing taken from the robot's files"
+        sha = f"sha256 {config.sha256[:12]}, " if config is not None else ""
+        rows.insert(0, CheckResult("cell file", Level.PASS, f"{path} ({sha}{len(report.checks)} checks; {derived})"))
+    return rows, config
 
 
 # ---- trace disk -----------------------------------------------------------------------------
@@ -761,7 +735,6 @@ def run_checks(config: CellConfig | None, env: Environment | None = None) -> lis
         results += check_service_listen(config, addresses)
         results.append(check_rsi_port(config, env.paths))
         results += check_devices(config, env.paths, env.probe_sockets)
-        results.append(check_ethernet_config(config))
         results.append(check_trace_space(config, env.disk_usage))
         results.append(check_service_unit(env.unit_path, config.rt))
     return results
@@ -788,7 +761,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """`hilgw check` options."""
     parser.description = (
         "Pre-flight checks of this PC (kernel, CPUs, limits, NIC) and, with --config, of "
-        "the cell (robot NIC, devices, RSI Ethernet config, trace disk). Exit status: "
+        "the cell (the cell file with the checks `hilgw run` makes, one row per problem; robot NIC, "
+        "devices, trace disk). Exit status: "
         "0 all pass, 1 warnings, 2 failures."
     )
     parser.add_argument("--config", help="cell file (e.g. /etc/hil-gateway/cell.toml); without it only the PC")
@@ -803,17 +777,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the checks and print the table; returns the worst level (0, 1, 2)."""
-    from drivers.options import ConfigError
-    from gateway.config import load_config
-
     config = None
     results: list[CheckResult] = []
     if args.config:
-        try:
-            config = load_config(args.config)
-            results.append(CheckResult("cell file", Level.PASS, f"{args.config} (sha256 {config.sha256[:12]})"))
-        except ConfigError as exc:
-            results.append(CheckResult("cell file", Level.FAIL, str(exc), "hilgw config check FILE explains it"))
+        results, config = cell_file_rows(args.config)
     env = Environment(
         probe_sockets=not getattr(args, "no_probe", False),
         unit_path=Path(getattr(args, "unit", None) or "/etc/systemd/system/hil-gateway.service"),

@@ -27,8 +27,8 @@ from typing import Any, Callable
 
 from drivers.options import ConfigError
 from gateway import __version__
-from gateway.config import CellConfig, load_config
-from gateway.loop.startup import check_cell_for_run
+from gateway.config import CellConfig
+from gateway.loop.startup import config_for_run
 from gateway.ops.driver_host import DriverHost, group_by_link, start_host, start_hosts, stop_hosts
 from gateway.ops.fault_state import FaultStateFile, fault_state_path
 from gateway.loop.process import EXIT_STARTUP_ERROR, loop_main
@@ -90,8 +90,8 @@ class Gateway:
     def start(self, ready_timeout_s: float | None = None) -> None:
         if ready_timeout_s is not None:
             self.ready_timeout_s = ready_timeout_s
-        config = load_config(self.config_path)
-        check_cell_for_run(config)  # the robot's files, limits, calibration, model and mode
+        # Every check of `hilgw config check` at once (gateway.loop.startup): refused with all of them listed.
+        config = config_for_run(self.config_path)
         self.config = config
         self.board, self.counters, self.status = SampleBoard.create(), CounterBoard.create(), StatusBlock.create()
         # Every host runs before the loop starts: a robot already sending would otherwise meet

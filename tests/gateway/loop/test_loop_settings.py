@@ -85,7 +85,8 @@ def test_stop_on_fault_needs_the_stop_channel_of_the_robots_file(tmp_path: Path)
     assert loop_settings(cell(tmp_path, ethernet_xml(), rsi={"stop_on_fault": True})).stop_on_fault
     with pytest.raises(ConfigError) as caught:
         loop_settings(cell(tmp_path, ethernet_xml(stop=False), rsi={"stop_on_fault": True}))
-    assert caught.value.key == "rsi.ethernet_config" and "stop element <Stop>" in str(caught.value)
+    # The cell's default stop_tag gives way to a file without the channel; stop_on_fault then has none.
+    assert caught.value.key == "rsi.stop_on_fault" and "Stop text channel" in str(caught.value)
 
 
 def test_timeout_packets_becomes_the_session_timeout(tmp_path: Path) -> None:

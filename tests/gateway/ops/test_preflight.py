@@ -220,16 +220,33 @@ def test_devices(paths, cell, tmp_path):
     assert "hil-gateway-can7.service" in results[5].fix
 
 
-def test_ethernet_config_consistency(cell):
-    assert preflight.check_ethernet_config(cell).level is Level.PASS
-    relative = dataclasses.replace(cell, rsi=dataclasses.replace(cell.rsi, mode="relative", port=49152))
-    result = preflight.check_ethernet_config(relative)
-    assert result.level is Level.FAIL
-    assert "HOLDON=1 with RELATIVE" in result.detail and "PORT: gateway listens on 49152" in result.detail
-    elsewhere = dataclasses.replace(cell, rsi=dataclasses.replace(cell.rsi, listen="192.168.1.20"))
-    assert "IP_NUMBER: the robot sends to 192.168.1.10" in preflight.check_ethernet_config(elsewhere).detail
-    unset = dataclasses.replace(cell, rsi=dataclasses.replace(cell.rsi, ethernet_config=""))
-    assert preflight.check_ethernet_config(unset).level is Level.WARN
+def _example_cell(tmp_path: Path, **rsi_lines: str) -> str:
+    """The example cell file with its robot file's absolute path and [rsi] keys replaced."""
+    text = EXAMPLE.read_text().replace(
+        '"../krl/RSI_EthernetConfig.xml"', f'"{REPO_ROOT / "deploy" / "krl" / "RSI_EthernetConfig.xml"}"', 1
+    )
+    lines = text.splitlines()
+    for key, value in rsi_lines.items():
+        index = next(i for i, line in enumerate(lines) if line.split("=")[0].strip() == key)
+        lines[index] = f"{key} = {value}"
+    path = tmp_path / "cell.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return str(path)
+
+
+def test_cell_file_rows_are_the_problems_of_validate(tmp_path):
+    rows, config = preflight.cell_file_rows(_example_cell(tmp_path))
+    assert [r.level for r in rows] == [Level.PASS] and config is not None and "7 checks" in rows[0].detail
+    rows, _ = preflight.cell_file_rows(_example_cell(tmp_path, mode='"relative"', port="49152"))
+    assert all(r.level is Level.FAIL for r in rows)
+    details = " | ".join(r.detail for r in rows)
+    assert "rsi.port = 49152: expected 59152, the robot's PORT" in details
+    assert "HOLDON=1 with RELATIVE" in details
+    rows, _ = preflight.cell_file_rows(_example_cell(tmp_path, listen='"192.168.1.20"'))
+    assert "expected '192.168.1.10', the robot's IP_NUMBER" in rows[0].detail
+    rows, config = preflight.cell_file_rows(_example_cell(tmp_path, ethernet_config='""'))
+    assert [r.level for r in rows] == [Level.PASS, Level.WARN] and config is not None  # warned, runs
+    assert rows[1].name == "cell file rsi.ethernet_config" and "not checked against the robot" in rows[1].detail
 
 
 def test_trace_space_in_hours(cell):
@@ -278,6 +295,8 @@ joint = 1
 url = "socket://127.0.0.1:{port}"
 position_bits = 26
 radius_mm = 450.0
+[control]
+mode = "feedback"
 [trace]
 dir = "{tmp_path / "traces"}"
 segment_mb = 1.0
@@ -297,7 +316,7 @@ segment_mb = 1.0
         "RLIMIT_RTPRIO",
         "robot NIC",
         "J1 e201 device",
-        "RSI Ethernet config",
+        "cell file",
         "trace disk space",
         "service unit limits",
     ):
@@ -312,4 +331,4 @@ def test_bad_cell_file_is_a_failure(capsys, tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[rsi]\nrobot_ip = "192.168.1.1"\nport = 0\n')
     assert preflight.main(["--config", str(bad), "--json"]) == 2
-    assert '"check": "cell file"' in capsys.readouterr().out
+    assert '"check": "cell file rsi.port"' in capsys.readouterr().out
