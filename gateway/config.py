@@ -48,7 +48,8 @@ class Problem:
 
     @classmethod
     def from_error(cls, error: ConfigError, severity: str = "error", hint: str = "") -> Problem:
-        return cls(error.key, error.value, error.expected, severity, hint)
+        value = None if error.value is REQUIRED else error.value  # a missing key has no value
+        return cls(error.key, value, error.expected, severity, hint)
 
     @property
     def is_error(self) -> bool:
@@ -693,7 +694,9 @@ def _robot(document: Mapping[str, Any], errors: list[ConfigError]) -> RobotConfi
     given = given if isinstance(given, Mapping) else {}
     if values["urdf"] and "model" in given:
         errors.append(
-            ConfigError("robot.model", values["model"], f"no model next to robot.urdf ({values['urdf']!r}): one of them")
+            ConfigError(
+                "robot.model", values["model"], f"no model next to robot.urdf ({values['urdf']!r}): one of them"
+            )
         )
     if not values["urdf"] and "tip_link" in given:
         errors.append(
@@ -798,9 +801,7 @@ def _limits_errors(limits: LimitsConfig) -> list[ConfigError]:
             )
         )
     if limits.step_deg > limits.total_deg:
-        errors.append(
-            ConfigError("limits.step_deg", limits.step_deg, f"at most limits.total_deg ({limits.total_deg})")
-        )
+        errors.append(ConfigError("limits.step_deg", limits.step_deg, f"at most limits.total_deg ({limits.total_deg})"))
     return errors
 
 

@@ -175,7 +175,11 @@ def _take_ethernet(truth: _Truth, ethernet: EthernetConfig) -> None:
     truth.take("rsi.port", ethernet.port, source, "PORT")
     listen = truth.config.rsi.listen
     truth.take(
-        "rsi.listen", ethernet.ip_number, source, "IP_NUMBER", agrees=listen in (ethernet.ip_number, *_WILDCARD_ADDRESSES)
+        "rsi.listen",
+        ethernet.ip_number,
+        source,
+        "IP_NUMBER",
+        agrees=listen in (ethernet.ip_number, *_WILDCARD_ADDRESSES),
     )
     corrections = list(ethernet.correction_elements())
     if len(corrections) == 1:  # several: the cell must name one (check_against says so)
@@ -269,22 +273,28 @@ def _take_context(truth: _Truth, context: RsiContext, ethernet: EthernetConfig |
     if "limits.total_deg" in truth.skip:
         return
     total = truth.config.limits.total_deg
-    for axis in axes:
-        if band is not None and not (band[axis][0] < -total and total < band[axis][1]):
+    if band is not None:
+        outside = [
+            f"{a} {band[a][0]:g} .. {band[a][1]:g}" for a in axes if not band[a][0] < -total < total < band[a][1]
+        ]
+        if outside:
             truth.problems.append(
                 Problem(
                     "limits.total_deg",
                     total,
-                    f"inside the robot's AXISCORR band of {axis}, {band[axis][0]:g} .. {band[axis][1]:g} deg ({source})",
+                    f"inside the robot's AXISCORR band of each corrected axis; it is not inside "
+                    f"{', '.join(outside)} deg ({source})",
                 )
             )
-        if band is not None and monitor is not None and max(-band[axis][0], band[axis][1]) > monitor[axis]:
+    if band is not None and monitor is not None:
+        beyond = [a for a in axes if max(-band[a][0], band[a][1]) > monitor[a]]
+        if beyond:
             truth.problems.append(
                 Problem(
                     "rsi.context",
                     source,
-                    f"AXISCORR {axis} band ({band[axis][0]:g} .. {band[axis][1]:g} deg) inside AXISCORRMON "
-                    f"Max{axis} ({monitor[axis]:g} deg): the robot would stop before it clamps",
+                    "AXISCORR bands inside AXISCORRMON Max (the robot would stop before it clamps): "
+                    + ", ".join(f"{a} {band[a][0]:g} .. {band[a][1]:g} vs Max{a} {monitor[a]:g} deg" for a in beyond),
                 )
             )
 

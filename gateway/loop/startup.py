@@ -66,11 +66,16 @@ class CellReport:
 class CellFileRefused(ConfigError):
     """A cell file `hilgw run` refuses; the message lists every error (`problems` has them all)."""
 
-    def __init__(self, source: str, problems: list[Problem]) -> None:
-        errors = [p for p in problems if p.is_error]
+    def __init__(self, source: str, report: CellReport) -> None:
+        errors = report.errors
         listing = "\n  - ".join(p.text() for p in errors)
-        super().__init__(source, "(file)", f"a cell file without errors; {len(errors)} found:\n  - {listing}")
-        self.problems = problems
+        super().__init__(
+            source,
+            "(file)",
+            f"a cell file without errors; {len(errors)} found by {len(report.checks)} checks:\n  - {listing}",
+        )
+        self.problems = report.problems
+        self.checks = tuple(report.checks)
 
 
 def _failed(prefixes: tuple[str, ...], failed_keys: set[str]) -> bool:
@@ -102,7 +107,9 @@ def validate_cell(source: str | Path | Mapping[str, Any]) -> CellReport:
         try:
             check()
         except ReplyLayoutMismatch as exc:
-            report.problems += [Problem(exc.key, exc.value, f"a file that fits the cell: {text}") for text in exc.problems]
+            report.problems += [
+                Problem(exc.key, exc.value, f"a file that fits the cell: {text}") for text in exc.problems
+            ]
             failed_keys.add(name)
         except ConfigError as exc:
             report.problems.append(Problem.from_error(exc))
@@ -143,7 +150,7 @@ def config_for_run(path: str | Path) -> CellConfig:
     listing every error when there is any."""
     report = validate_cell(path)
     if report.errors or report.config is None:
-        raise CellFileRefused(str(path), report.problems)
+        raise CellFileRefused(str(path), report)
     return report.config
 
 

@@ -610,10 +610,11 @@ def cell_file_rows(path: str) -> tuple[list[CheckResult], CellConfig | None]:
         for problem in report.problems
     ]
     config = report.config if report.sections_ok else None
-    if not report.errors:
-        derived = "; ".join(d.text() for d in report.derived) or "nothing taken from the robot's files"
-        sha = f"sha256 {config.sha256[:12]}, " if config is not None else ""
-        rows.insert(0, CheckResult("cell file", Level.PASS, f"{path} ({sha}{len(report.checks)} checks; {derived})"))
+    derived = "; ".join(d.text() for d in report.derived) or "nothing taken from the robot's files"
+    sha = f"sha256 {config.sha256[:12]}, " if config is not None else ""
+    summary = f"{path} ({sha}{len(report.checks)} checks, {len(report.errors)} errors, {len(report.warnings)} warnings"
+    level = Level.FAIL if report.errors else Level.WARN if report.warnings else Level.PASS
+    rows.insert(0, CheckResult("cell file", level, f"{summary}; {derived})", "the cell file rows below"))
     return rows, config
 
 

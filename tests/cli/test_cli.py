@@ -159,3 +159,19 @@ def test_config_check_refuses_what_run_refuses(tmp_path):
     result = run("config", "check", str(cell))
     assert result.returncode == 2
     assert "control.model" in result.stderr and "feedback+kriging" in result.stderr
+
+
+@pytest.mark.slow
+def test_config_check_lists_every_problem_and_passes_warnings(tmp_path):
+    bad = tmp_path / "cell.toml"
+    bad.write_text('[rsi]\nport = "fifty"\nmode = "absolut"\n[[encoders]]\ntype = "e201"\njoint = 7\nurl = "/dev/x"\n')
+    result = run("config", "check", str(bad))
+    assert result.returncode == 2
+    for line in ("rsi.port = 'fifty'", "rsi.mode = 'absolut'", "encoders[0].joint = 7", "rsi.robot_ip = (missing)"):
+        assert f"config error: {line}" in result.stderr
+    robot = REPO_ROOT / "tests" / "data" / "ros2_fzi_shape_ethernet.xml"
+    only_warnings = tmp_path / "fzi.toml"
+    only_warnings.write_text(f'[rsi]\nethernet_config = "{robot}"\nrobot_ip = "127.0.0.1"\n[control]\nmode = "none"\n')
+    result = run("config", "check", str(only_warnings))
+    assert result.returncode == 0, result.stderr
+    assert result.stderr.count("config warning: ") == 2 and "rsi.correction_tag = 'AK' (from" in result.stdout

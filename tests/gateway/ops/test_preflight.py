@@ -238,14 +238,14 @@ def test_cell_file_rows_are_the_problems_of_validate(tmp_path):
     rows, config = preflight.cell_file_rows(_example_cell(tmp_path))
     assert [r.level for r in rows] == [Level.PASS] and config is not None and "7 checks" in rows[0].detail
     rows, _ = preflight.cell_file_rows(_example_cell(tmp_path, mode='"relative"', port="49152"))
-    assert all(r.level is Level.FAIL for r in rows)
+    assert all(r.level is Level.FAIL for r in rows) and "7 errors" in rows[0].detail  # PORT, and HOLDON of six channels
     details = " | ".join(r.detail for r in rows)
     assert "rsi.port = 49152: expected 59152, the robot's PORT" in details
     assert "HOLDON=1 with RELATIVE" in details
     rows, _ = preflight.cell_file_rows(_example_cell(tmp_path, listen='"192.168.1.20"'))
-    assert "expected '192.168.1.10', the robot's IP_NUMBER" in rows[0].detail
+    assert "expected '192.168.1.10', the robot's IP_NUMBER" in rows[1].detail
     rows, config = preflight.cell_file_rows(_example_cell(tmp_path, ethernet_config='""'))
-    assert [r.level for r in rows] == [Level.PASS, Level.WARN] and config is not None  # warned, runs
+    assert [r.level for r in rows] == [Level.WARN, Level.WARN] and config is not None  # warned, runs
     assert rows[1].name == "cell file rsi.ethernet_config" and "not checked against the robot" in rows[1].detail
 
 
