@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Mapping
 
 from rsi.elements import AXIS_ATTRIBUTES, RSI_LONG_MAX
-from rsi.ethernet_config import XmlNode, read_safe_tree
+from rsi.ethernet_config import XmlNode, read_robot_file, read_safe_tree
 
 __all__ = ["RsiContext", "RsiContextError", "load_rsi_context", "parse_rsi_context"]
 
@@ -126,8 +126,4 @@ def parse_rsi_context(data: bytes, source: str = "<memory>") -> RsiContext:
 def load_rsi_context(path: str | Path) -> RsiContext:
     """Read and parse a `.rsix` / `.rsi.xml` file."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as error:
-        raise RsiContextError(f"{path}: cannot read: {error.strerror}") from None
-    return parse_rsi_context(data, str(path))
+    return parse_rsi_context(read_robot_file(path, RsiContextError), str(path))

@@ -537,11 +537,15 @@ def parse_ethernet_config(data: bytes, source: str = "<memory>") -> EthernetConf
     )
 
 
+def read_robot_file(path: Path, error: type[ValueError] = EthernetConfigError) -> bytes:
+    """The bytes of one of the robot's files; `error` names the path when it cannot be read."""
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise error(f"{path}: cannot read: {exc}") from None
+
+
 def load_ethernet_config(path: str | Path) -> EthernetConfig:
     """Read and parse an RSI_EthernetConfig.xml file."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as error:
-        raise EthernetConfigError(f"{path}: cannot read: {error}") from None
-    return parse_ethernet_config(data, str(path))
+    return parse_ethernet_config(read_robot_file(path), str(path))

@@ -152,14 +152,3 @@ def config_for_run(path: str | Path) -> CellConfig:
     if report.errors or report.config is None:
         raise CellFileRefused(str(path), report)
     return report.config
-
-
-def check_cell_for_run(config: CellConfig) -> LoopSettings:
-    """Everything `hilgw run` derives from a loaded cell, built once and thrown away but the settings."""
-    from gateway.loop.control_setup import angle_converters, build_compensator
-
-    settings = loop_settings(config)
-    safety_limits(config)
-    angle_converters(config)
-    build_compensator(config)
-    return settings

@@ -56,10 +56,13 @@ def test_config_check_shows_encoders_sharing_a_driver_host(tmp_path):
 @pytest.mark.slow
 def test_config_check_bad_file_exits_2_and_names_the_key(tmp_path):
     bad = tmp_path / "cell.toml"
-    bad.write_text('[rsi]\nrobot_ip = "10.0.0.2"\ncycle_ms = 8\n')
+    # Every mistake at once, not only the first.
+    bad.write_text('[rsi]\nport = "fifty"\nmode = "absolut"\ncycle_ms = 8\n[[encoders]]\ntype = "e201"\njoint = 7\n')
     result = run("config", "check", str(bad))
     assert result.returncode == 2
     assert "rsi.cycle_ms = 8: expected one of 4, 12" in result.stderr
+    for line in ("rsi.port = 'fifty'", "rsi.mode = 'absolut'", "encoders[0].joint = 7", "rsi.robot_ip = (missing)"):
+        assert f"config error: {line}" in result.stderr
 
 
 def test_emulate_rejects_bad_listen_address():
@@ -162,13 +165,7 @@ def test_config_check_refuses_what_run_refuses(tmp_path):
 
 
 @pytest.mark.slow
-def test_config_check_lists_every_problem_and_passes_warnings(tmp_path):
-    bad = tmp_path / "cell.toml"
-    bad.write_text('[rsi]\nport = "fifty"\nmode = "absolut"\n[[encoders]]\ntype = "e201"\njoint = 7\nurl = "/dev/x"\n')
-    result = run("config", "check", str(bad))
-    assert result.returncode == 2
-    for line in ("rsi.port = 'fifty'", "rsi.mode = 'absolut'", "encoders[0].joint = 7", "rsi.robot_ip = (missing)"):
-        assert f"config error: {line}" in result.stderr
+def test_config_check_passes_a_file_with_warnings_only(tmp_path):
     robot = REPO_ROOT / "tests" / "data" / "ros2_fzi_shape_ethernet.xml"
     only_warnings = tmp_path / "fzi.toml"
     only_warnings.write_text(f'[rsi]\nethernet_config = "{robot}"\nrobot_ip = "127.0.0.1"\n[control]\nmode = "none"\n')
