@@ -40,6 +40,8 @@ def _config_check(args: argparse.Namespace) -> int:
     report = validate_cell(args.file)  # the same checks `hilgw run` and `hilgw check` make
     for problem in report.problems:
         print(f"config {problem}", file=sys.stderr)
+    for derived in report.derived:
+        print(f"from the robot: {derived.text()}")
     config = report.config
     checks = f"{len(report.checks)} checks"
     if report.errors or config is None:
@@ -49,8 +51,6 @@ def _config_check(args: argparse.Namespace) -> int:
         return 2
     from gateway.ops.driver_host import group_by_link
 
-    for derived in report.derived:
-        print(f"from the robot: {derived.text()}")
     joints = ", ".join(f"J{e.joint} {e.type}" for e in config.encoders) or "none"
     groups = group_by_link([e.options for e in config.encoders])
     hosts = ", ".join(f"{name} ({' '.join('J' + str(o['joint']) for o in group)})" for name, group in groups.items())

@@ -603,7 +603,8 @@ def parse_config_problems(
     rt = RtConfig(**rt_values)
     encoders = _encoders(document, errors)
     if not any(e.key.startswith("limits.") for e in errors):  # else a placeholder would be compared
-        errors.extend(_limits_errors(limits))
+        # With an RSI context the robot's AXISCORR/AXISCORRMON decide (per axis, gateway.loop.settings).
+        errors.extend(_limits_errors(limits, against_robot=not rsi.context))
     status = StatusConfig(**_section(document, "status", STATUS_OPTIONS, errors))
     metrics = MetricsConfig(**_section(document, "metrics", METRICS_OPTIONS, errors))
     if status.enabled and metrics.enabled and status.port == metrics.port and status.listen == metrics.listen:
@@ -781,10 +782,10 @@ def _check_encoder_bounds(values: Mapping[str, Any], where: str) -> None:
             )
 
 
-def _limits_errors(limits: LimitsConfig) -> list[ConfigError]:
+def _limits_errors(limits: LimitsConfig, against_robot: bool = True) -> list[ConfigError]:
     # The gateway's limits must sit inside the robot's, so the robot never has to clamp or stop.
     errors = []
-    if limits.total_deg >= limits.axiscorr_deg:
+    if against_robot and limits.total_deg >= limits.axiscorr_deg:
         errors.append(
             ConfigError(
                 "limits.total_deg",
@@ -792,7 +793,7 @@ def _limits_errors(limits: LimitsConfig) -> list[ConfigError]:
                 f"less than limits.axiscorr_deg ({limits.axiscorr_deg}), the robot's own clamp",
             )
         )
-    if limits.axiscorr_deg > limits.axiscorrmon_deg:
+    if against_robot and limits.axiscorr_deg > limits.axiscorrmon_deg:
         errors.append(
             ConfigError(
                 "limits.axiscorr_deg",

@@ -270,33 +270,36 @@ def _take_context(truth: _Truth, context: RsiContext, ethernet: EthernetConfig |
             agrees=set(values) == {truth.config.limits.axiscorrmon_deg},
         )
         truth.limits["axiscorrmon_max_deg"] = values
-    if "limits.total_deg" in truth.skip:
-        return
-    total = truth.config.limits.total_deg
-    if band is not None:
-        outside = [
-            f"{a} {band[a][0]:g} .. {band[a][1]:g}" for a in axes if not band[a][0] < -total < total < band[a][1]
-        ]
-        if outside:
-            truth.problems.append(
-                Problem(
-                    "limits.total_deg",
-                    total,
-                    f"inside the robot's AXISCORR band of each corrected axis; it is not inside "
-                    f"{', '.join(outside)} deg ({source})",
-                )
+    if any(key.startswith("limits.") for key in truth.skip):
+        return  # a limit of the cell file is already an error
+    # The context's objects where it has them, else the cell's own numbers, per axis.
+    cell_limits = truth.config.limits
+    band_from = source if band is not None else "limits.axiscorr_deg"
+    band = band or {a: (-cell_limits.axiscorr_deg, cell_limits.axiscorr_deg) for a in AXIS_ATTRIBUTES}
+    monitor_from = source if monitor is not None else "limits.axiscorrmon_deg"
+    monitor = monitor or dict.fromkeys(AXIS_ATTRIBUTES, cell_limits.axiscorrmon_deg)
+    total = cell_limits.total_deg
+    outside = [f"{a} {band[a][0]:g} .. {band[a][1]:g}" for a in axes if not band[a][0] < -total < total < band[a][1]]
+    if outside:
+        truth.problems.append(
+            Problem(
+                "limits.total_deg",
+                total,
+                f"inside the robot's AXISCORR band of each corrected axis; it is not inside "
+                f"{', '.join(outside)} deg ({band_from})",
             )
-    if band is not None and monitor is not None:
-        beyond = [a for a in axes if max(-band[a][0], band[a][1]) > monitor[a]]
-        if beyond:
-            truth.problems.append(
-                Problem(
-                    "rsi.context",
-                    source,
-                    "AXISCORR bands inside AXISCORRMON Max (the robot would stop before it clamps): "
-                    + ", ".join(f"{a} {band[a][0]:g} .. {band[a][1]:g} vs Max{a} {monitor[a]:g} deg" for a in beyond),
-                )
+        )
+    beyond = [a for a in axes if max(-band[a][0], band[a][1]) > monitor[a]]
+    if beyond:
+        truth.problems.append(
+            Problem(
+                "rsi.context" if band_from == monitor_from else "limits.axiscorr_deg",
+                source if band_from == monitor_from else cell_limits.axiscorr_deg,
+                f"AXISCORR bands ({band_from}) inside AXISCORRMON Max ({monitor_from}): the robot would stop "
+                "before it clamps: "
+                + ", ".join(f"{a} {band[a][0]:g} .. {band[a][1]:g} vs Max{a} {monitor[a]:g} deg" for a in beyond),
             )
+        )
 
 
 def sen_layout(config: CellConfig, ethernet: EthernetConfig | None = None) -> SenLayout:

@@ -169,7 +169,7 @@ def test_an_asymmetric_axiscorr_band_bounds_the_total_per_axis(tmp_path: Path) -
     assert report.problems == [] and report.config.rsi.timeout_packets == 40
     assert report.config.limits.axiscorr_lower_deg[2] == -4.0 and report.config.limits.axiscorr_upper_deg[2] == 3.0
     problems = validate(cell_file(tmp_path, rsi, '[limits]\ntotal_deg = 3.5\n[control]\nmode = "none"\n'))
-    assert [(p.key, p.value) for p in problems] == [("limits.total_deg", 3.5)]  # inside the cell's 5 deg default
+    assert [(p.key, p.value) for p in problems] == [("limits.total_deg", 3.5)]
     assert "it is not inside A3 -4 .. 3 deg" in problems[0].expectation
 
 
@@ -180,9 +180,21 @@ def test_a_context_loading_another_ethernet_config_is_a_warning(tmp_path: Path) 
     assert "ros2_fzi_shape_ethernet.xml" in warnings[0].expectation
 
 
-def test_count_the_checks_by_hand() -> None:
-    """Printed for the report: each path's count of checks (make it fail to see the numbers)."""
+def test_a_clean_file_reports_all_seven_checks_on_each_path() -> None:
     path = str(REPO_ROOT / "deploy" / "examples" / "cell.toml")
     _, _, text = _config_check(path)
     rows, _ = preflight.cell_file_rows(path)
     assert re.search(r"\b7 checks\b", text) and "7 checks" in rows[0].detail and len(CELL_CHECKS) == 7
+
+
+def test_the_cells_default_axiscorr_gives_way_to_the_context(tmp_path: Path) -> None:
+    wide = FZI_CONTEXT.read_text().replace('"-5.0"', '"-90.0"').replace('"5.0"', '"90.0"')
+    wide = wide.replace('"-4.0"', '"-90.0"').replace('"3.0"', '"90.0"').replace('"6.0"', '"90.0"')
+    (tmp_path / "wide.rsi.xml").write_text(wide)
+    rsi = f'ethernet_config = "{FZI_ETHERNET}"\ncontext = "wide.rsi.xml"\nrobot_ip = "x"\nstop_tag = ""\n'
+    rest = '[limits]\ntotal_deg = 6.0\n[control]\nmode = "none"\n'  # past the cell's 5 deg default
+    report = validate_cell(cell_file(tmp_path, rsi + 'settled_tag = ""', rest))
+    assert report.problems == [] and report.config.limits.axiscorr_deg == 90.0
+    # Without the context the cell's own 5 deg bound it.
+    no_context = cell_file(tmp_path, f'ethernet_config = "{FZI_ETHERNET}"\nrobot_ip = "x"', rest)
+    assert "limits.total_deg" in {p.key for p in validate(no_context)}
