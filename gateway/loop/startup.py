@@ -145,10 +145,12 @@ def validate(source: str | Path | Mapping[str, Any]) -> list[Problem]:
     return validate_cell(source).problems
 
 
-def config_for_run(path: str | Path) -> CellConfig:
+def config_for_run(path: str | Path, log: Callable[[str], None] | None = None) -> CellConfig:
     """The cell `hilgw run` starts with (the robot's files applied); raises CellFileRefused
-    listing every error when there is any."""
+    listing every error when there is any. Warnings go to `log`, the run goes on."""
     report = validate_cell(path)
     if report.errors or report.config is None:
         raise CellFileRefused(str(path), report)
+    for problem in report.warnings if log is not None else ():
+        log(f"config {problem}")
     return report.config

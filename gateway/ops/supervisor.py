@@ -91,7 +91,7 @@ class Gateway:
         if ready_timeout_s is not None:
             self.ready_timeout_s = ready_timeout_s
         # Every check of `hilgw config check` at once (gateway.loop.startup): refused with all of them listed.
-        config = config_for_run(self.config_path)
+        config = config_for_run(self.config_path, self.log)
         self.config = config
         self.board, self.counters, self.status = SampleBoard.create(), CounterBoard.create(), StatusBlock.create()
         # Every host runs before the loop starts: a robot already sending would otherwise meet

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from cli.main import main as hilgw
-from gateway.loop.startup import CELL_CHECKS, CellFileRefused, validate, validate_cell
+from gateway.loop.startup import CELL_CHECKS, CellFileRefused, config_for_run, validate, validate_cell
 from gateway.ops import preflight
 from gateway.ops.supervisor import Gateway
 from tests.support.paths import REPO_ROOT
@@ -198,3 +198,10 @@ def test_the_cells_default_axiscorr_gives_way_to_the_context(tmp_path: Path) -> 
     # Without the context the cell's own 5 deg bound it.
     no_context = cell_file(tmp_path, f'ethernet_config = "{FZI_ETHERNET}"\nrobot_ip = "x"', rest)
     assert "limits.total_deg" in {p.key for p in validate(no_context)}
+
+
+def test_run_starts_with_warnings_and_logs_them(tmp_path: Path) -> None:
+    logged: list[str] = []
+    config = config_for_run(cell_file(tmp_path, f'ethernet_config = "{FZI_ETHERNET}"\nrobot_ip = "x"'), logged.append)
+    assert config.rsi.sentype == "KukaRsiDriver" and config.rsi.port == 49152
+    assert [line.split(":")[0] for line in logged] == ["config warning", "config warning"]
