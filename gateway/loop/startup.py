@@ -151,6 +151,7 @@ def config_for_run(path: str | Path, log: Callable[[str], None] | None = None) -
     report = validate_cell(path)
     if report.errors or report.config is None:
         raise CellFileRefused(str(path), report)
-    for problem in report.warnings if log is not None else ():
-        log(f"config {problem}")
+    if log is not None:
+        for problem in report.warnings:
+            log(f"config {problem}")
     return report.config
