@@ -45,7 +45,7 @@ class DriverUnavailable(RuntimeError):
 
 
 def driver_class(type_name: str, *, key: str = "type") -> type[EncoderDriver]:
-    if type_name not in BACKENDS:
+    if not isinstance(type_name, str) or type_name not in BACKENDS:  # a TOML list or table is no type name
         raise ConfigError(key, type_name, "a driver type: one of " + ", ".join(sorted(BACKENDS)))
     module_name, class_name = BACKENDS[type_name]
     try:
