@@ -10,8 +10,11 @@ Exit status: 0 success, 1 runtime failure, 2 bad input (configuration, arguments
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import sys
 
+from cli.help import HelpFormatter, apply_conventions
 from gateway import __version__
 
 DESCRIPTION = """\
@@ -22,14 +25,21 @@ cell file and `hilgw stream` its gratings before going live.
 """
 
 EPILOG = """\
-examples:
-  hilgw demo                                  emulated adapters streaming through the real drivers
-  hilgw config check deploy/examples/cell.toml
-  hilgw stream --config cell.toml --seconds 10
-  hilgw emulate e201 --listen tcp://127.0.0.1:5201 --amplitude-deg 3
-
-every command has its own --help.
+conventions: joints (--joints 1,2, --joint 1) and poses (--pose 1) count from 1, as A1..A6;
+durations are --seconds; an address a command listens on or sends to is HOST:PORT, a device
+is the driver's URL (socket://HOST:PORT, /dev/ttyUSB0, tcp://HOST:PORT for Modbus TCP).
+Information goes to stdout, warnings and errors to stderr; -q keeps only warnings and
+errors, -v adds debug lines. Every command has its own --help.
 """
+
+#: Old spellings still accepted, per command: each use prints a one-line warning to stderr.
+RENAMED_OPTIONS: dict[tuple[str, ...], dict[str, str]] = {
+    ("run",): {"--duration-s": "--seconds"},
+    ("emulate", "e201"): {"--duration-s": "--seconds"},
+}
+
+#: -q / (none) / -v: the level of the `hilgw` logger (gateway.console reads it, children via the environment).
+LOG_LEVELS = {-1: logging.WARNING, 0: logging.INFO, 1: logging.DEBUG}
 
 
 def _config_check(args: argparse.Namespace) -> int:
@@ -71,8 +81,7 @@ def _stream(args: argparse.Namespace) -> int:
 
     try:
         config = load_config(args.config)
-        joints = [int(j) for j in args.joints.split(",")] if args.joints else None
-        drivers = stream(config, seconds=args.seconds, joints=joints)
+        drivers = stream(config, seconds=args.seconds, joints=list(args.joints) or None)
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
@@ -92,6 +101,27 @@ def _demo(args: argparse.Namespace) -> int:
     return run_cell_demo(args.out)
 
 
+def _joint_numbers(text: str) -> tuple[int, ...]:
+    """argparse type of a joint list typed by a user: "1,2" -> (1, 2); 0 and 7 refused (A1..A6)."""
+    from control.joints import checked_joint_number
+
+    try:
+        return tuple(checked_joint_number(int(part)) for part in text.split(",") if part.strip())
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: {exc}") from None
+
+
+def _completion(args: argparse.Namespace) -> int:
+    """The shell completion script of every command, generated from the parser by shtab."""
+    try:
+        import shtab
+    except ImportError:
+        print("hilgw completion: needs the shtab package (pip install shtab)", file=sys.stderr)
+        return 1
+    print(shtab.complete(build_parser(), shell=args.shell), end="")
+    return 0
+
+
 def _wanted(argv: list[str]) -> tuple[str, ...]:
     """The command words in `argv` (e.g. ("run",) or ("trace", "info")), options skipped."""
     return tuple(word for word in argv if not word.startswith("-"))[:2]
@@ -102,9 +132,16 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     Without (None) every command's module is imported (documentation, completion)."""
     wanted = _wanted(argv) if argv is not None else None
     parser = argparse.ArgumentParser(
-        prog="hilgw", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="hilgw", description=DESCRIPTION, epilog=EPILOG, formatter_class=HelpFormatter
     )
     parser.add_argument("--version", action="version", version=f"hil-gateway {__version__}")
+    loudness = parser.add_mutually_exclusive_group()
+    loudness.add_argument(
+        "-v", "--verbose", action="store_const", dest="verbosity", const=1, default=0, help="also debug lines"
+    )
+    loudness.add_argument(
+        "-q", "--quiet", action="store_const", dest="verbosity", const=-1, help="only warnings and errors"
+    )
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     demo = commands.add_parser(
@@ -141,7 +178,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     )
     stream.add_argument("--config", required=True, help="cell file")
     stream.add_argument("--seconds", type=float, default=0.0, help="stop after this long (0 = on Ctrl-C)")
-    stream.add_argument("--joints", default="", help="only these joints, e.g. 1,2")
+    stream.add_argument("--joints", type=_joint_numbers, default=(), help="only these joints, e.g. 1,2 (A1, A2)")
     stream.set_defaults(handler=_stream)
 
     _add_module_commands(commands, COMMANDS, wanted, ())
@@ -157,6 +194,16 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     emulate = commands.add_parser("emulate", help="run an emulated device (no hardware needed)")
     devices = emulate.add_subparsers(dest="device", metavar="DEVICE", required=True)
     _add_module_commands(devices, EMULATORS, wanted, ("emulate",))
+
+    completion = commands.add_parser(
+        "completion",
+        help="print the shell completion script (bash, zsh)",
+        description="Print a completion script for every command and option, generated from this parser "
+        "(shtab). Install it once; README.md, Command line, says where.",
+    )
+    completion.add_argument("shell", choices=("bash", "zsh"), help="the shell the script is for")
+    completion.set_defaults(handler=_completion)
+    apply_conventions(parser)
     return parser
 
 
@@ -222,10 +269,33 @@ def _add_module_commands(
             sub.set_defaults(handler=module.run)
 
 
+def _renamed(argv: list[str]) -> list[str]:
+    """`argv` with the old spelling of a renamed option replaced by the new one, with a warning."""
+    words = _wanted(argv)
+    renamed = next((names for path, names in RENAMED_OPTIONS.items() if words[: len(path)] == path), {})
+    result = []
+    for word in argv:
+        name, equals, value = word.partition("=")
+        if name in renamed:
+            print(f"hilgw: {name} is deprecated, use {renamed[name]} (same meaning)", file=sys.stderr)
+            word = renamed[name] + equals + value
+        result.append(word)
+    return result
+
+
+def _set_log_level(verbosity: int) -> None:
+    """-v/-q: the `hilgw` logger's level, also for the processes this one starts (environment)."""
+    level = LOG_LEVELS[verbosity]
+    logging.basicConfig(level=level, stream=sys.stderr, format="%(name)s: %(levelname)s: %(message)s")
+    logging.getLogger("hilgw").setLevel(level)
+    os.environ["HILGW_LOG_LEVEL"] = logging.getLevelName(level)
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    argv = _renamed(sys.argv[1:] if argv is None else argv)
     parser = build_parser(argv)
     args = parser.parse_args(argv)
+    _set_log_level(args.verbosity)
     if not getattr(args, "handler", None):
         parser.print_help()
         return 2

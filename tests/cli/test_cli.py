@@ -67,13 +67,13 @@ def test_config_check_bad_file_exits_2_and_names_the_key(tmp_path):
 
 def test_emulate_rejects_bad_listen_address():
     result = run("emulate", "e201", "--listen", "udp://x")
-    assert result.returncode == 2 and "tcp://HOST:PORT" in result.stderr
+    assert result.returncode == 2 and "expected HOST:PORT" in result.stderr and result.stdout == ""
 
 
 @pytest.fixture
 def emulator_process():
     process = subprocess.Popen(
-        [*HILGW, "emulate", "e201", "--listen", "tcp://127.0.0.1:0", "--angle-deg", "3.0", "--radius-mm", "400"],
+        [*HILGW, "emulate", "e201", "--listen", "127.0.0.1:0", "--angle-deg", "3.0", "--radius-mm", "400"],
         stdout=subprocess.PIPE,
         text=True,
     )
@@ -138,7 +138,7 @@ def test_a_command_imports_only_its_own_module():
     code = (
         "import sys\nfrom cli.main import build_parser\nbuild_parser(['run', '--config', 'x.toml'])\n"
         "print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in "
-        "('sim', 'sim_devices', 'campaign', 'matplotlib'))))"
+        "('sim', 'sim_devices', 'campaign', 'matplotlib', 'shtab'))))"
     )
     loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert loaded == [], loaded
