@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from drivers.options import ConfigError
-from gateway import __version__
+from gateway import __version__, console
 from gateway.config import CellConfig
 from gateway.loop.startup import config_for_run
 from gateway.ops.driver_host import DriverHost, group_by_link, start_host, start_hosts, stop_hosts
@@ -356,13 +356,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--arm", action="store_true", help="apply corrections from the start")
     parser.add_argument("--port", type=int, default=None, help="override rsi.port (tests, benches)")
     parser.add_argument("--status-interval-s", type=float, default=1.0, help="status line period (0 = none)")
-    parser.add_argument("--duration-s", type=float, default=0.0, help="stop after this long (0 = on signal)")
+    parser.add_argument("--seconds", type=float, default=0.0, help="stop after this long (0 = on signal)")
+
+
+#: Supervisor lines that are warnings (printed on stderr, also with -q): the cell file's
+#: warnings, a missing instance file, a child process that died.
+WARNING_MARKS = ("config warning", "warning:", " died")
+
+
+def operator_log(message: str) -> None:
+    """The supervisor's log at the terminal: warnings on stderr always, the rest as information
+    on stdout (hidden by `hilgw -q`)."""
+    if any(mark in message for mark in WARNING_MARKS):
+        print(f"hilgw: {message}", file=sys.stderr, flush=True)
+    else:
+        console.info(f"hilgw: {message}")
 
 
 def run(args: argparse.Namespace) -> int:
-    gateway = Gateway(
-        args.config, arm=args.arm, port_override=args.port, log=lambda m: print(f"hilgw: {m}", flush=True)
-    )
+    gateway = Gateway(args.config, arm=args.arm, port_override=args.port, log=operator_log)
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
@@ -378,11 +390,13 @@ def run(args: argparse.Namespace) -> int:
         notifier.close()
         print(f"hilgw run: {exc}", file=sys.stderr)
         return 2 if isinstance(exc, StartupError) else 1
-    print(
+    console.info(
         f"hilgw: running (RSI on {gateway.config.rsi.listen}:{args.port or gateway.config.rsi.port}, "
-        f"{'ARMED' if args.arm else 'PASSIVE'}; loop pid {gateway.loop_process.pid})",
-        flush=True,
+        f"{'ARMED' if args.arm else 'PASSIVE'}; loop pid {gateway.loop_process.pid})"
     )
+    children = [(host.name, host.process) for host in gateway.hosts] + [("trace writer", gateway.writer)]
+    children += [(helper.name, helper.process) for helper in gateway.helpers]
+    console.debug("hilgw: processes: " + ", ".join(f"{name} pid {p.pid}" for name, p in children if p is not None))
     # systemd: READY once sockets are bound and drivers configured; the watchdog is fed only
     # while the loop's heartbeat advances, so a hung loop gets the service restarted.
     notifier.ready(f"RSI on port {args.port or gateway.config.rsi.port}")
@@ -390,7 +404,7 @@ def run(args: argparse.Namespace) -> int:
     watchdog_s = watchdog_poll_interval_s()
     feeder_stop = threading.Event()
     feeder_thread = feeder.start_thread(watchdog_s, feeder_stop) if watchdog_s is not None else None
-    deadline = time.monotonic() + args.duration_s if args.duration_s > 0 else float("inf")
+    deadline = time.monotonic() + args.seconds if args.seconds > 0 else float("inf")
     next_line = time.monotonic()
     reason = None
     code = 0
@@ -410,7 +424,7 @@ def run(args: argparse.Namespace) -> int:
                 next_line += args.status_interval_s
                 line = status_line(gateway.read_status())
                 notifier.status(line)
-                print(line, flush=True)
+                console.info(line)
     finally:
         feeder_stop.set()
         if feeder_thread is not None:
@@ -419,5 +433,5 @@ def run(args: argparse.Namespace) -> int:
         final = gateway.read_status()
         gateway.stop()
         notifier.close()
-    print("hilgw: stopped; " + status_line(final), flush=True)
+    console.info("hilgw: stopped; " + status_line(final))
     return code
