@@ -122,7 +122,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for link, emulate_args in (
             ("pty", ["--pty", "--pty-link", str(Path(tmp) / "tty")]),
-            ("tcp", ["--listen", "tcp://127.0.0.1:0"]),
+            ("tcp", ["--listen", "127.0.0.1:0"]),
         ):
             process, url = spawn_emulator(["e201", *emulate_args])
             try:

@@ -60,7 +60,7 @@ def _spawn(joint: DemoJoint, workdir: Path, with_faults: bool) -> subprocess.Pop
         str(joint.joint),
     ]
     if joint.link == "tcp":
-        command += ["--listen", "tcp://127.0.0.1:0"]
+        command += ["--listen", "127.0.0.1:0"]
     else:
         command += ["--pty", "--pty-link", str(workdir / f"ttyE201-a{joint.joint}")]
     if with_faults:

@@ -12,14 +12,6 @@ from sim_devices.fault_script import parse_fault_script, run_fault_script
 from sim_devices.cli_options import add_readhead_arguments, readhead_from_args
 
 EPILOG = """\
-examples:
-  hilgw emulate e201 --listen tcp://127.0.0.1:5201 --angle-deg 10
-      then open it with a driver url of socket://127.0.0.1:5201
-  hilgw emulate e201 --pty-link /tmp/ttyE201 --amplitude-deg 5 --period-s 20
-      a pty behind a stable name; the link moves to the new pty after an unplug
-  hilgw emulate e201 --listen tcp://127.0.0.1:5201 \\
-        --fault-script "5 crc_error_rate=0.5; 8 clear; 10 unplug; 12 replug"
-
 fault actions: crc_error_rate=P no_reply_rate=P garbage_rate=P slow_reply_ms=MS echo=1 crlf=1
                silent=1 error=1 (nE) warning=1 (nW) frozen=1 clear unplug replug
 """
@@ -30,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = EPILOG
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     where = parser.add_mutually_exclusive_group()
-    where.add_argument("--listen", metavar="tcp://HOST:PORT", help="serve on TCP (drivers use socket://HOST:PORT)")
+    where.add_argument("--listen", metavar="HOST:PORT", help="serve on TCP (drivers use socket://HOST:PORT)")
     where.add_argument("--pty", action="store_true", help="serve on a new pty (the default)")
     parser.add_argument("--pty-link", metavar="PATH", help="with --pty: keep a symlink to the pty at PATH")
     add_readhead_arguments(parser)
@@ -44,14 +36,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     faults.add_argument("--error", action="store_true", help="readhead reports nE (position invalid)")
     faults.add_argument("--warning", action="store_true", help="readhead reports nW (clean the scale)")
     faults.add_argument("--fault-script", default="", metavar="'T ACTION; ...'", help="timed faults (see below)")
-    parser.add_argument("--duration-s", type=float, default=0.0, help="stop after this long (0 = on Ctrl-C)")
+    parser.add_argument("--seconds", type=float, default=0.0, help="stop after this long (0 = on Ctrl-C)")
 
 
 def parse_listen(text: str) -> tuple[str, int]:
-    """`tcp://HOST:PORT` -> (host, port); ValueError naming the input otherwise."""
-    if not text.startswith("tcp://") or ":" not in text[6:]:
-        raise ValueError(f"--listen {text!r}: expected tcp://HOST:PORT")
-    host, _, port = text[6:].rpartition(":")
+    """`HOST:PORT` -> (host, port); ValueError naming the input otherwise. The old spelling
+    tcp://HOST:PORT is still taken, with a warning on stderr."""
+    if text.startswith("tcp://"):
+        print(f"hilgw emulate e201: --listen {text}: tcp:// is deprecated, give HOST:PORT", file=sys.stderr)
+        text = text[len("tcp://") :]
+    host, colon, port = text.rpartition(":")
+    if not colon or not host or "/" in text:
+        raise ValueError(f"--listen {text!r}: expected HOST:PORT, e.g. 127.0.0.1:5201")
     if not port.isdigit() or not 0 <= int(port) <= 65535:
         raise ValueError(f"--listen {text!r}: port must be 0..65535")
     return host, int(port)
@@ -88,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"e201 emulator ({kind}) at {emulator.address}", flush=True)
     if steps:
         run_fault_script(emulator, steps, stop, log=lambda text: print(text, flush=True))
-    stop.wait(args.duration_s if args.duration_s > 0 else None)
+    stop.wait(args.seconds if args.seconds > 0 else None)
     emulator.close()
     print(f"e201 emulator stopped after {emulator.device.replies} replies", flush=True)
     return 0
