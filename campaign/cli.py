@@ -151,7 +151,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="validation JSON (repeat per condition); KEY overrides its condition key",
     )
     rep.add_argument("--trace", help="cycle trace CSV or directory (hilgw trace format) for the convergence figure")
-    rep.add_argument("--pose", type=int, default=0, help="pose window of the trace to plot (0-based, default 0)")
+    rep.add_argument(
+        "--pose", type=_pose_number, default=1, metavar="K", help="K-th pose window of the trace to plot (1: first)"
+    )
     rep.add_argument(
         "--tolerance-deg", type=float, default=0.0005, help="settle tolerance drawn in the convergence figure"
     )
@@ -462,7 +464,7 @@ def _report(args: argparse.Namespace) -> int:
         errors,
         point_names=names if same_length else None,
         trace=trace,
-        trace_pose=args.pose,
+        trace_pose=args.pose - 1,  # typed 1-based (first pose = 1); write_report takes the window index
         tolerance_deg=args.tolerance_deg,
         coarse_threshold_deg=args.coarse_threshold_deg,
     )
@@ -581,6 +583,17 @@ def _joint_list(text: str) -> tuple[int, ...]:
     if any(j not in JOINT_NUMBERS for j in joints) or len(set(joints)) != len(joints):
         raise argparse.ArgumentTypeError(f"{text!r}: joints must be distinct numbers 1..6")
     return joints
+
+
+def _pose_number(text: str) -> int:
+    """argparse type of a pose typed by a user: 1 is the first; 0 is refused."""
+    try:
+        pose = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a pose number, 1 for the first") from None
+    if pose < 1:
+        raise argparse.ArgumentTypeError(f"{pose}: poses count from 1 (1 = the first pose window)")
+    return pose
 
 
 def _renamed(new_option: str):

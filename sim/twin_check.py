@@ -27,7 +27,7 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from control.joints import joint_index
+from control.joints import checked_joint_number, joint_index
 from control.robot_description import KR210_HOME_DEG
 from sim_devices.budget import ErrorBudget, load_budget
 from sim_devices.tracker import EmulatedTracker
@@ -204,8 +204,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    try:  # typed 1-based (A1..A6): 0 or 7 is refused, not shifted to a neighbouring axis
+        joints = tuple(checked_joint_number(int(j)) for j in args.gratings.split(",") if j.strip())
+    except ValueError as exc:
+        print(f"hilgw sim twin-check: --gratings {args.gratings!r}: {exc}", file=sys.stderr)
+        return 2
     budget = load_budget(args.budget)
-    joints = tuple(int(j) for j in args.gratings.split(",") if j.strip())
     start = time.monotonic()
     if args.kriging:
         rows = [

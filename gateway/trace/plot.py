@@ -31,7 +31,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
-from control.joints import JOINT_NUMBERS
+from control.joints import JOINT_NUMBERS, checked_joint_number
 from gateway.loop.safety import Clamp
 from gateway.loop.states import GatewayState
 from gateway.trace.read import TraceReadError, read_sidecar, segment_files
@@ -447,7 +447,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--joint",
-        type=int,
+        type=_joint_number,
         nargs="+",
         action="extend",
         default=None,
@@ -484,6 +484,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--step-deg", type=float, default=None, help="per-cycle step limit (default: the trace's cell file, else 0.005)"
     )
     parser.add_argument("--dpi", type=int, default=DPI, help="resolution (default: %(default)s)")
+
+
+def _joint_number(text: str) -> int:
+    """argparse type of --joint: a joint number 1..6 (A1..A6); 0 is refused, not read as A1."""
+    try:
+        return checked_joint_number(int(text))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _trace_name(directory: str) -> str:
