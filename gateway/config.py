@@ -22,7 +22,9 @@ from drivers.options import REQUIRED, ConfigError, Option, in_range, parse_optio
 from drivers.registry import validate_encoder
 from rsi.elements import JOINT_CORRECTION_ELEMENTS, RSI_LONG_MAX
 
-SECTIONS = ("rsi", "robot", "limits", "encoders", "control", "trace", "rt", "status", "metrics")
+SECTIONS = ("rsi", "robot", "limits", "encoders", "control", "trace", "rt", "plc", "metrics")
+#: Old section names still read (with a warning Problem): old name -> new name.
+RENAMED_SECTIONS = {"status": "plc"}
 
 # Physical bounds of the cell file's numbers (each refusal names its key).
 MAX_STEP_DEG = 0.05  # per cycle: 12.5 deg/s of correction at 4 ms
@@ -324,7 +326,7 @@ RT_OPTIONS: dict[str, Option] = {
     ),
 }
 
-STATUS_OPTIONS: dict[str, Option] = {
+PLC_OPTIONS: dict[str, Option] = {
     "enabled": Option(bool, False, "run the Modbus TCP status server for the cell PLC"),
     "listen": Option(
         str, "127.0.0.1", "address to bind on: the management NIC's, never the robot NIC's", check=_ipv4_or_host
@@ -475,8 +477,8 @@ class RtConfig:
 
 
 @dataclass(frozen=True)
-class StatusConfig:
-    """[status]: the Modbus TCP status server for the cell PLC (gateway/ops/plc_status.py)."""
+class PlcConfig:
+    """[plc] (formerly [status]): the Modbus TCP status server for the cell PLC (gateway/ops/plc_status.py)."""
 
     enabled: bool = False
     listen: str = "127.0.0.1"
@@ -484,6 +486,11 @@ class StatusConfig:
     device_id: int = 1
     allow_commands: bool = False
     poll_ms: float = 50.0
+
+
+#: Old names (the section was [status]); new code uses PlcConfig and PLC_OPTIONS.
+StatusConfig = PlcConfig
+STATUS_OPTIONS = PLC_OPTIONS
 
 
 @dataclass(frozen=True)
@@ -506,9 +513,16 @@ class CellConfig:
     source: Path | None = None
     sha256: str = ""
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False)
-    status: StatusConfig = field(default_factory=StatusConfig)
+    plc: PlcConfig = field(default_factory=PlcConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
+    #: Warnings found while parsing (an old section name): validate_cell reports them.
+    warnings: tuple[Problem, ...] = ()
+
+    @property
+    def status(self) -> PlcConfig:
+        """The old name of `plc` (the [status] section became [plc])."""
+        return self.plc
 
     def sets(self, section: str, key: str) -> bool:
         """The cell file gives `section.key` itself (a default gives way to the robot's files)."""
@@ -576,7 +590,7 @@ def parse_config_problems(
     """
     errors: list[ConfigError] = []
     for key in document:
-        if key not in SECTIONS:
+        if key not in SECTIONS and key not in RENAMED_SECTIONS:
             errors.append(ConfigError(key, document[key], "a section: one of " + ", ".join(SECTIONS)))
     if "rsi" not in document:
         errors.append(ConfigError("rsi", None, "an [rsi] section (robot_ip at least)"))
@@ -605,10 +619,11 @@ def parse_config_problems(
     if not any(e.key.startswith("limits.") for e in errors):  # else a placeholder would be compared
         # With an RSI context the robot's AXISCORR/AXISCORRMON decide (per axis, gateway.loop.settings).
         errors.extend(_limits_errors(limits, against_robot=not rsi.context))
-    status = StatusConfig(**_section(document, "status", STATUS_OPTIONS, errors))
+    plc_section, warnings = _plc_section_name(document, errors)
+    plc = PlcConfig(**_section(document, plc_section, PLC_OPTIONS, errors))
     metrics = MetricsConfig(**_section(document, "metrics", METRICS_OPTIONS, errors))
-    if status.enabled and metrics.enabled and status.port == metrics.port and status.listen == metrics.listen:
-        errors.append(ConfigError("metrics.port", metrics.port, f"a port other than status.port ({status.port})"))
+    if plc.enabled and metrics.enabled and plc.port == metrics.port and plc.listen == metrics.listen:
+        errors.append(ConfigError("metrics.port", metrics.port, f"a port other than {plc_section}.port ({plc.port})"))
     config = CellConfig(
         rsi,
         limits,
@@ -619,11 +634,30 @@ def parse_config_problems(
         source,
         sha256,
         dict(document),
-        status=status,
+        plc=plc,
         metrics=metrics,
         robot=robot,
+        warnings=tuple(warnings),
     )
     return config, errors
+
+
+def _plc_section_name(document: Mapping[str, Any], errors: list[ConfigError]) -> tuple[str, list[Problem]]:
+    """The section that holds the PLC status server: [plc], or the old [status] with a warning;
+    both at once is an error (which one would count?)."""
+    if "status" not in document:
+        return "plc", []
+    if "plc" in document:
+        errors.append(ConfigError("status", document["status"], "no [status] beside [plc]: [status] is its old name"))
+        return "plc", []
+    warning = Problem(
+        "status",
+        "[status]",
+        "[plc], the new name of the PLC status server's section",
+        severity="warning",
+        hint="rename [status] to [plc] (same keys); [status] is still read for now",
+    )
+    return "status", [warning]
 
 
 def _control(document: Mapping[str, Any], errors: list[ConfigError]) -> ControlConfig:

@@ -1,9 +1,9 @@
 """Modbus TCP status server for the cell PLC, in its own process.
 
-It copies the loop's `StatusBlock` into Modbus registers every `[status] poll_ms` (50 ms)
+It copies the loop's `StatusBlock` into Modbus registers every `[plc] poll_ms` (50 ms)
 and answers the PLC from those copies, so a slow or misbehaving PLC never touches the loop.
 Coils 0..2 post ARM / DISARM / RESET to the loop's command mailbox, but only with
-`[status] allow_commands = true`; otherwise a write is answered with Modbus exception 01
+`[plc] allow_commands = true`; otherwise a write is answered with Modbus exception 01
 (illegal function). The register map is documented in deploy/README.md and defined once
 here (`build_registers`), so the two cannot drift apart silently (a test compares them).
 
@@ -27,7 +27,7 @@ from pymodbus.constants import ExcCodes
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
-from gateway.config import StatusConfig
+from gateway.config import PlcConfig
 from gateway.loop.states import GatewayState
 from gateway.ipc.status_block import COUNTER_NAMES, Command, LoopStatus, StatusBlock
 from gateway.ipc.status_reader import attach_status_block
@@ -163,7 +163,7 @@ class CommandStats:
 class PlcStatusServer:
     """The Modbus TCP server over one StatusBlock (reader side)."""
 
-    def __init__(self, block: StatusBlock, config: StatusConfig, stale_after_s: float = 1.0) -> None:
+    def __init__(self, block: StatusBlock, config: PlcConfig, stale_after_s: float = 1.0) -> None:
         self.block = block
         self.config = config
         self.stale_after_s = stale_after_s
@@ -201,7 +201,7 @@ class PlcStatusServer:
             return ExcCodes.ILLEGAL_FUNCTION
         if not self.config.allow_commands:
             self.commands.refused += 1
-            log.warning("refused coil write at %d (status.allow_commands is false)", address)
+            log.warning("refused coil write at %d (plc.allow_commands is false)", address)
             return ExcCodes.ILLEGAL_FUNCTION
         if address + count > len(COIL_COMMANDS):
             return ExcCodes.ILLEGAL_ADDRESS
@@ -257,7 +257,7 @@ class PlcStatusServer:
         await self.server.shutdown()
 
 
-async def serve(block_name: str, config: StatusConfig, ready: "asyncio.Event | None" = None) -> None:
+async def serve(block_name: str, config: PlcConfig, ready: "asyncio.Event | None" = None) -> None:
     """Run the server until cancelled or SIGTERM/SIGINT."""
     block = attach_status_block(block_name)
     server = PlcStatusServer(block, config)
@@ -285,7 +285,7 @@ async def serve(block_name: str, config: StatusConfig, ready: "asyncio.Event | N
         block.close()
 
 
-def run_process(block_name: str, config: StatusConfig) -> None:
+def run_process(block_name: str, config: PlcConfig) -> None:
     """Entry point for the supervisor's multiprocessing.Process(target=run_process, ...)."""
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     asyncio.run(serve(block_name, config))
@@ -294,10 +294,10 @@ def run_process(block_name: str, config: StatusConfig) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """`hilgw plc-status` options (normally started by the supervisor, not by hand)."""
     parser.description = "Serve the loop's status to the cell PLC over Modbus TCP (register map: deploy/README.md)."
-    parser.add_argument("--config", required=True, help="cell file ([status] section)")
+    parser.add_argument("--config", required=True, help="cell file ([plc] section)")
     parser.add_argument("--status-block", required=True, help="shared-memory name of the loop's status block")
-    parser.add_argument("--listen", help="override [status] listen")
-    parser.add_argument("--port", type=int, help="override [status] port")
+    parser.add_argument("--listen", help="override [plc] listen")
+    parser.add_argument("--port", type=int, help="override [plc] port")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -307,7 +307,7 @@ def run(args: argparse.Namespace) -> int:
     from gateway.config import load_config
 
     try:
-        config = load_config(args.config).status
+        config = load_config(args.config).plc
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2

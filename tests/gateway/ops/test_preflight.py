@@ -186,7 +186,7 @@ def test_interface_addresses_parses_ip_output():
 def test_service_listen(cell):
     addresses = {"enp1s0": ["10.0.0.10"], "enp2s0": ["192.168.1.10"]}
     assert [r.level for r in preflight.check_service_listen(cell, addresses)] == [Level.PASS, Level.PASS]
-    on_robot = dataclasses.replace(cell, status=dataclasses.replace(cell.status, listen="192.168.1.10"))
+    on_robot = dataclasses.replace(cell, plc=dataclasses.replace(cell.plc, listen="192.168.1.10"))
     assert preflight.check_service_listen(on_robot, addresses)[0].level is Level.WARN
     assert preflight.check_service_listen(cell, {})[0].level is Level.FAIL
 

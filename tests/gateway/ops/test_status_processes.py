@@ -29,7 +29,7 @@ def _cell(tmp_path, status_port, metrics_port):
     path.write_text(f"""
 [rsi]
 robot_ip = "127.0.0.1"
-[status]
+[plc]
 enabled = true
 listen = "127.0.0.1"
 port = {status_port}
