@@ -14,7 +14,7 @@ import logging
 import os
 import sys
 
-from cli.help import HelpFormatter, apply_conventions
+from cli.help import HelpFormatter, apply_conventions, walk
 from gateway import __version__
 
 DESCRIPTION = """\
@@ -26,8 +26,9 @@ cell file and `hilgw stream` its gratings before going live.
 
 EPILOG = """\
 conventions: joints (--joints 1,2, --joint 1) and poses (--pose 1) count from 1, as A1..A6;
-durations are --seconds; an address a command listens on or sends to is HOST:PORT, a device
-is the driver's URL (socket://HOST:PORT, /dev/ttyUSB0, tcp://HOST:PORT for Modbus TCP).
+durations are --seconds; an address an emulator listens on or sends to is HOST:PORT, a device
+is the driver's URL (socket://HOST:PORT, /dev/ttyUSB0, tcp://HOST:PORT for Modbus TCP), and
+an option that overrides the cell file takes its keys' form (--listen HOST --port N).
 Information goes to stdout, warnings and errors to stderr; -q keeps only warnings and
 errors, -v adds debug lines. Every command has its own --help.
 """
@@ -135,13 +136,6 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         prog="hilgw", description=DESCRIPTION, epilog=EPILOG, formatter_class=HelpFormatter
     )
     parser.add_argument("--version", action="version", version=f"hil-gateway {__version__}")
-    loudness = parser.add_mutually_exclusive_group()
-    loudness.add_argument(
-        "-v", "--verbose", action="store_const", dest="verbosity", const=1, default=0, help="also debug lines"
-    )
-    loudness.add_argument(
-        "-q", "--quiet", action="store_const", dest="verbosity", const=-1, help="only warnings and errors"
-    )
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     demo = commands.add_parser(
@@ -203,8 +197,27 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     )
     completion.add_argument("shell", choices=("bash", "zsh"), help="the shell the script is for")
     completion.set_defaults(handler=_completion)
+    for path, sub in walk(parser):  # `hilgw -q run` and `hilgw run -q` alike
+        _add_loudness(sub, default=0 if not path else argparse.SUPPRESS)
     apply_conventions(parser)
     return parser
+
+
+def _add_loudness(parser: argparse.ArgumentParser, default: object) -> None:
+    """-v/-q; a subcommand's default is SUPPRESS, so one given before the command stays."""
+    loudness = parser.add_mutually_exclusive_group()
+    loudness.add_argument(
+        "-v", "--verbose", action="store_const", dest="verbosity", const=1, default=default, help="also debug lines"
+    )
+    loudness.add_argument(
+        "-q",
+        "--quiet",
+        action="store_const",
+        dest="verbosity",
+        const=-1,
+        default=default,
+        help="only warnings and errors",
+    )
 
 
 #: (device name, module with add_arguments/run, help)

@@ -223,7 +223,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = "Serve the loop's status as Prometheus metrics on /metrics."
     parser.add_argument("--config", required=True, help="cell file ([metrics] section; joints from [[encoders]])")
     parser.add_argument("--status-block", required=True, help="shared-memory name of the loop's status block")
-    parser.add_argument("--listen", help="override [metrics] listen")
+    parser.add_argument("--listen", metavar="HOST", help="override [metrics] listen (the port is --port)")
     parser.add_argument("--port", type=int, help="override [metrics] port")
 
 

@@ -296,7 +296,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = "Serve the loop's status to the cell PLC over Modbus TCP (register map: deploy/README.md)."
     parser.add_argument("--config", required=True, help="cell file ([plc] section)")
     parser.add_argument("--status-block", required=True, help="shared-memory name of the loop's status block")
-    parser.add_argument("--listen", help="override [plc] listen")
+    parser.add_argument("--listen", metavar="HOST", help="override [plc] listen (the port is --port)")
     parser.add_argument("--port", type=int, help="override [plc] port")
 
 

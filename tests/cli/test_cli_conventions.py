@@ -3,6 +3,7 @@ examples, one spelling per idea, joints and poses typed 1-based, -v/-q, errors o
 
 import argparse
 import logging
+import os
 import shlex
 
 import pytest
@@ -144,11 +145,21 @@ def test_errors_go_to_stderr_and_nothing_to_stdout(argv, message, capsys, quiet_
     assert code == 2 and out == "" and message in err, (code, out, err)
 
 
-def test_quiet_and_verbose_set_the_level(capsys, quiet_level):
-    for flag, level in (("-q", logging.WARNING), ("-v", logging.DEBUG), (None, logging.INFO)):
-        main([flag, "config", "check", "/nonexistent/cell.toml"] if flag else ["config", "check", "/nonexistent"])
-        assert console.level() == level
-    capsys.readouterr()
+@pytest.mark.parametrize(
+    "argv, level",
+    [
+        (["-q", "config", "check", "/nonexistent/cell.toml"], logging.WARNING),
+        (["config", "check", "-q", "/nonexistent/cell.toml"], logging.WARNING),  # after the command too
+        (["-v", "config", "check", "/nonexistent/cell.toml"], logging.DEBUG),
+        (["-v", "config", "check", "-q", "/nonexistent/cell.toml"], logging.WARNING),  # the last one given
+        (["config", "check", "/nonexistent/cell.toml"], logging.INFO),
+    ],
+)
+def test_quiet_and_verbose_set_the_level(argv, level, capsys, quiet_level):
+    main(argv)
+    assert console.level() == level
+    assert os.environ[console.LEVEL_VARIABLE] == logging.getLevelName(level)  # for the processes it starts
+    assert "error" in capsys.readouterr().err
 
 
 def test_the_supervisor_log_hides_information_with_quiet(capsys, quiet_level):
