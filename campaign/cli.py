@@ -90,7 +90,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     fit.add_argument("--measured", required=True, help="tracker export (name, X, Y, Z mm, timestamp)")
     fit.add_argument("--budget", help="budget TOML for [kriging] (default: shipped copy or the built-in settings)")
     fit.add_argument("--out", help="output directory (default: the plan's directory)")
-    fit.add_argument("--n-starts", type=int, help="optimiser starts for theta (default [kriging] n_starts)")
+    fit.add_argument("--kriging-starts", type=int, help="optimiser starts for theta (default [kriging] n_starts)")
     fit.add_argument(
         "--theta-per-axis", action="store_true", help="one theta per axis x, y, z instead of one shared (DACE)"
     )
@@ -280,8 +280,8 @@ def _fit(args: argparse.Namespace) -> int:
         "approach_joints": args.approach_joints,
         "shared_theta": not args.theta_per_axis,
     }
-    if args.n_starts is not None:
-        overrides["n_starts"] = args.n_starts
+    if args.kriging_starts is not None:
+        overrides["n_starts"] = args.kriging_starts
     settings = replace(settings_file.kriging, **overrides)
     approach = _approach(plan, "samples", samples.plan_rows)
     model = fit_error_model(samples.q_deg, errors, settings, approach=approach, progress=_progress)

@@ -37,6 +37,8 @@ errors, -v adds debug lines. Every command has its own --help.
 RENAMED_OPTIONS: dict[tuple[str, ...], dict[str, str]] = {
     ("run",): {"--duration-s": "--seconds"},
     ("emulate", "e201"): {"--duration-s": "--seconds"},
+    ("emulate", "modbus"): {"--update-hz": "--rate-hz"},  # as biss-can says it
+    ("campaign", "fit"): {"--n-starts": "--kriging-starts"},  # as sim experiment and twin-check say it
 }
 
 #: -q / (none) / -v: the level of the `hilgw` logger (gateway.console reads it, children via the environment).

@@ -247,7 +247,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     where.add_argument("--pty", action="store_true", help="Modbus RTU on a fresh pty pair; prints the driver's end")
     parser.add_argument("--baudrate", type=int, default=19200)
     parser.add_argument("--device-id", type=int, default=1)
-    parser.add_argument("--update-hz", type=float, default=1000.0, help="module acquisition rate")
+    parser.add_argument("--rate-hz", type=float, default=1000.0, help="module acquisitions per second")
     parser.add_argument("--word-order", choices=regmap.WORD_ORDERS, default="msw_first")
     add_readhead_arguments(parser)
     faults = parser.add_argument_group("faults")
@@ -282,7 +282,7 @@ def run(args: argparse.Namespace) -> int:
             readhead_from_args(args),
             baudrate=args.baudrate,
             device_id=args.device_id,
-            update_hz=args.update_hz,
+            update_hz=args.rate_hz,
             word_order=args.word_order,
             faults=faults,
             **kwargs,

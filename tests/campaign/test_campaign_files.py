@@ -299,7 +299,7 @@ def test_cli_plan_fit_validate_report(tmp_path: Path, budget: Path, capsys) -> N
             str(out / "plan.csv"),
             "--measured",
             str(out / "samples.csv"),
-            "--n-starts",
+            "--kriging-starts",
             "3",
             "--calibration",
         )
@@ -397,7 +397,7 @@ def test_cli_base_frame_measurements(tmp_path: Path) -> None:
             str(out / "samples.csv"),
             "--frame",
             "base",
-            "--n-starts",
+            "--kriging-starts",
             "3",
             "--approach-joints",
             "5",
@@ -445,5 +445,5 @@ def test_cli_fit_refuses_too_few_points(tmp_path: Path, capsys) -> None:
     plan = read_plan_csv(out / "plan.csv")
     rows = plan.select("samples")
     write_tracker_csv(out / "m.csv", [plan.names[i] for i in rows], plan.positions_mm[rows] + 0.1)
-    assert _cli("fit", "--plan", str(out / "plan.csv"), "--measured", str(out / "m.csv"), "--n-starts", "2") == 2
+    assert _cli("fit", "--plan", str(out / "plan.csv"), "--measured", str(out / "m.csv"), "--kriging-starts", "2") == 2
     assert "6 sample points are too few" in capsys.readouterr().err

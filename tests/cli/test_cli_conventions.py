@@ -85,14 +85,28 @@ def test_one_spelling_for_a_duration(parser):
     assert "--seconds" in names
 
 
-@pytest.mark.parametrize("old, new", [("--duration-s", "--seconds")])
-def test_an_old_spelling_still_works_with_a_warning(old, new, capsys):
+def test_an_old_spelling_still_works_with_a_warning(capsys):
     from cli.main import _renamed
 
-    assert _renamed(["run", "--config", "c.toml", old, "5"]) == ["run", "--config", "c.toml", new, "5"]
-    assert _renamed(["run", f"{old}=5"]) == ["run", f"{new}=5"]
-    assert f"{old} is deprecated, use {new}" in capsys.readouterr().err
-    assert _renamed(["stream", old, "5"]) == ["stream", old, "5"]  # only where it was spelled so
+    assert _renamed(["run", "--config", "c.toml", "--duration-s", "5"]) == [
+        "run",
+        "--config",
+        "c.toml",
+        "--seconds",
+        "5",
+    ]
+    assert _renamed(["run", "--duration-s=5"]) == ["run", "--seconds=5"]
+    assert "--duration-s is deprecated, use --seconds" in capsys.readouterr().err
+    assert _renamed(["stream", "--duration-s", "5"]) == ["stream", "--duration-s", "5"]  # only where it was spelled so
+
+
+def test_every_old_spelling_names_a_current_option(parser):
+    from cli.main import RENAMED_OPTIONS
+
+    options = {path: {n for a in sub._actions for n in a.option_strings} for path, sub in walk(parser)}
+    for path, renamed in RENAMED_OPTIONS.items():
+        for old, new in renamed.items():
+            assert new in options[path] and old not in options[path], (path, old, new)
 
 
 def test_emulator_listen_is_host_port_and_the_old_url_form_warns(capsys):
