@@ -15,7 +15,7 @@ import os
 import sys
 
 from cli.help import HelpFormatter, apply_conventions, walk
-from gateway import __version__
+from gateway import __version__, console
 
 DESCRIPTION = """\
 hil-gateway: closes a loop on absolute joint gratings of a KUKA robot through RSI.
@@ -301,9 +301,10 @@ def _renamed(argv: list[str]) -> list[str]:
 def _set_log_level(verbosity: int) -> None:
     """-v/-q: the `hilgw` logger's level, also for the processes this one starts (environment)."""
     level = LOG_LEVELS[verbosity]
-    logging.basicConfig(level=level, stream=sys.stderr, format="%(name)s: %(levelname)s: %(message)s")
-    logging.getLogger("hilgw").setLevel(level)
-    os.environ["HILGW_LOG_LEVEL"] = logging.getLevelName(level)
+    # Only the project's loggers follow -v: the libraries' (matplotlib, canopen) stay at warnings.
+    logging.basicConfig(stream=sys.stderr, format="%(name)s: %(levelname)s: %(message)s")
+    logging.getLogger(console.LOGGER_NAME).setLevel(level)
+    os.environ[console.LEVEL_VARIABLE] = logging.getLevelName(level)
 
 
 def main(argv: list[str] | None = None) -> int:
