@@ -90,7 +90,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     fit.add_argument("--measured", required=True, help="tracker export (name, X, Y, Z mm, timestamp)")
     fit.add_argument("--budget", help="budget TOML for [kriging] (default: shipped copy or the built-in settings)")
     fit.add_argument("--out", help="output directory (default: the plan's directory)")
-    fit.add_argument("--n-starts", type=int, help="optimiser starts for theta (default [kriging] n_starts)")
+    fit.add_argument("--kriging-starts", type=int, help="optimiser starts for theta (default [kriging] n_starts)")
     fit.add_argument(
         "--theta-per-axis", action="store_true", help="one theta per axis x, y, z instead of one shared (DACE)"
     )
@@ -151,7 +151,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="validation JSON (repeat per condition); KEY overrides its condition key",
     )
     rep.add_argument("--trace", help="cycle trace CSV or directory (hilgw trace format) for the convergence figure")
-    rep.add_argument("--pose", type=int, default=0, help="pose window of the trace to plot (0-based, default 0)")
+    rep.add_argument(
+        "--pose", type=_pose_number, default=1, metavar="K", help="K-th pose window of the trace to plot (1: first)"
+    )
     rep.add_argument(
         "--tolerance-deg", type=float, default=0.0005, help="settle tolerance drawn in the convergence figure"
     )
@@ -278,8 +280,8 @@ def _fit(args: argparse.Namespace) -> int:
         "approach_joints": args.approach_joints,
         "shared_theta": not args.theta_per_axis,
     }
-    if args.n_starts is not None:
-        overrides["n_starts"] = args.n_starts
+    if args.kriging_starts is not None:
+        overrides["n_starts"] = args.kriging_starts
     settings = replace(settings_file.kriging, **overrides)
     approach = _approach(plan, "samples", samples.plan_rows)
     model = fit_error_model(samples.q_deg, errors, settings, approach=approach, progress=_progress)
@@ -462,7 +464,7 @@ def _report(args: argparse.Namespace) -> int:
         errors,
         point_names=names if same_length else None,
         trace=trace,
-        trace_pose=args.pose,
+        trace_pose=args.pose - 1,  # typed 1-based (first pose = 1); write_report takes the window index
         tolerance_deg=args.tolerance_deg,
         coarse_threshold_deg=args.coarse_threshold_deg,
     )
@@ -581,6 +583,17 @@ def _joint_list(text: str) -> tuple[int, ...]:
     if any(j not in JOINT_NUMBERS for j in joints) or len(set(joints)) != len(joints):
         raise argparse.ArgumentTypeError(f"{text!r}: joints must be distinct numbers 1..6")
     return joints
+
+
+def _pose_number(text: str) -> int:
+    """argparse type of a pose typed by a user: 1 is the first; 0 is refused."""
+    try:
+        pose = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a pose number, 1 for the first") from None
+    if pose < 1:
+        raise argparse.ArgumentTypeError(f"{pose}: poses count from 1 (1 = the first pose window)")
+    return pose
 
 
 def _renamed(new_option: str):
