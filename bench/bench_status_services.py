@@ -98,7 +98,7 @@ def main() -> int:
         cell = Path(tmp) / "cell.toml"
         cell.write_text(
             f'[rsi]\nrobot_ip = "127.0.0.1"\n'
-            f'[status]\nenabled = true\nlisten = "127.0.0.1"\nport = {status_port}\n'
+            f'[plc]\nenabled = true\nlisten = "127.0.0.1"\nport = {status_port}\n'
             f'[metrics]\nenabled = true\nlisten = "127.0.0.1"\nport = {metrics_port}\n'
         )
         args = ["--config", str(cell), "--status-block", block.name]

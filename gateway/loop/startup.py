@@ -97,6 +97,7 @@ def validate_cell(source: str | Path | Mapping[str, Any]) -> CellReport:
     report.checks.append("sections")
     config, errors = parse_config_problems(document, path, sha256)
     report.problems += [Problem.from_error(e) for e in errors]
+    report.problems += list(config.warnings)  # e.g. a [status] section read under its new name [plc]
     failed_keys = {e.key for e in errors}
     report.sections_ok = not errors
 

@@ -432,7 +432,7 @@ def check_service_listen(config: CellConfig, addresses: dict[str, list[str]]) ->
     """The status server and the metrics endpoint bind a management address, not the robot NIC."""
     results = []
     assigned = {address for addrs in addresses.values() for address in addrs}
-    for name, section in (("status server listen", config.status), ("metrics listen", config.metrics)):
+    for name, section in (("status server listen", config.plc), ("metrics listen", config.metrics)):
         if not section.enabled:
             continue
         where = f"{section.listen}:{section.port}"

@@ -61,17 +61,17 @@ class SideProcess:
 
 
 def side_processes(cell: CellConfig, block_name: str) -> list[SideProcess]:
-    """The helpers the cell file enables ([status] and [metrics]), not started yet."""
+    """The helpers the cell file enables ([plc] and [metrics]), not started yet."""
     from gateway.ops import metrics, plc_status
 
     helpers = []
-    if cell.status.enabled:
+    if cell.plc.enabled:
         helpers.append(
             SideProcess(
                 "plc-status",
                 plc_status.run_process,
-                (block_name, cell.status),
-                keep_capabilities=_port_capabilities(cell.status.port),
+                (block_name, cell.plc),
+                keep_capabilities=_port_capabilities(cell.plc.port),
             )
         )
     if cell.metrics.enabled:

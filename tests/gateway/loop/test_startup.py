@@ -205,3 +205,12 @@ def test_run_starts_with_warnings_and_logs_them(tmp_path: Path) -> None:
     config = config_for_run(cell_file(tmp_path, f'ethernet_config = "{FZI_ETHERNET}"\nrobot_ip = "x"'), logged.append)
     assert config.rsi.sentype == "KukaRsiDriver" and config.rsi.port == 49152
     assert [line.split(":")[0] for line in logged] == ["config warning", "config warning"]
+
+
+def test_a_status_section_is_read_as_plc_with_a_warning_every_path_shows() -> None:
+    from gateway.loop.startup import validate_cell
+
+    document = {"rsi": {"robot_ip": "192.168.1.1"}, "status": {"enabled": False}}
+    report = validate_cell(document)
+    warnings = [p for p in report.problems if p.severity == "warning" and p.key == "status"]
+    assert warnings and "plc" in (warnings[0].hint or "") + warnings[0].expectation
