@@ -1,5 +1,9 @@
 """`hilgw trace plot`: PNG figures of a cycle trace that a commissioning engineer can read.
 
+The x axis is robot time by default: RSI cycles (from the IPOC) times the sidecar's cycle_ms,
+so a lockstep trace, whose cycles take what the stack needs, shows seconds a robot would
+live; `--time wall` draws the receive clock. Each figure's axis label says which.
+
 Two kinds of figure:
 * the overview (`plot_overview`): per-joint error with the tolerance band and the coarse
   threshold, corrections against their limits with clamps marked, gateway state, the robot's
@@ -42,6 +46,14 @@ SLOW_SERVICE_MS = (
     2.0  # the loop's `late` counter counts service times above this (gateway.loop.after_reply.SLOW_SERVICE_NS)
 )
 DPI = 90  # with these figure sizes: readable text, PNGs well under 200 KB
+#: x axis of the plots: robot time (RSI cycles x cycle_ms) or the wall-clock receive time.
+TIME_BASES = ("robot", "wall")
+#: An IPOC advance up to this many cycles is counted as elapsed robot time (a pause with the
+#: IPOC running on); a larger one is a new session's IPOC and counts as the records in between.
+MAX_IPOC_GAP_CYCLES = 100_000
+#: Offsets (points below the top of the joint-error panel) of the rows the "pose k" labels
+#: are staggered over; a label that fits in no row is left out (its dotted line stays).
+POSE_LABEL_ROWS_PT = (-12, -23, -34)
 #: Colour of each joint number (A1 first), the same in every figure.
 JOINT_COLOURS = dict(zip(JOINT_NUMBERS, ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")))
 STATE_COLOURS = {
@@ -109,9 +121,57 @@ def grating_joints(trace: Mapping[str, np.ndarray]) -> list[int]:
 
 
 def time_axis_s(trace: Mapping[str, np.ndarray]) -> np.ndarray:
-    """Seconds since the first record, from the monotonic receive time."""
+    """Wall seconds since the first record, from the monotonic receive time."""
     recv = trace["recv_ns"].astype(np.int64)
     return (recv - recv[0]) / 1e9 if len(recv) else np.zeros(0)
+
+
+def cycles_since_start(trace: Mapping[str, np.ndarray]) -> np.ndarray:
+    """RSI cycles from the first record to each record (0 for the first).
+
+    One IPOC step is the commonest positive IPOC difference (+1 in the emulator, +cycle_ms on
+    a KRC whose IPOC is a millisecond clock, docs/rsi-sessions.md). A difference that is a whole
+    number of steps, up to MAX_IPOC_GAP_CYCLES, is that many cycles: missed packets and an
+    RSI_OFF/RSI_ON pause with the IPOC running on keep their length. Any other difference (an
+    IPOC restart or jump at a new session, a duplicate) counts as the records in between (the
+    seq difference, at least 1), as does every step of a trace without an `ipoc` column.
+    """
+    seq = trace["seq"].astype(np.int64)
+    if len(seq) < 2:
+        return np.zeros(len(seq))
+    steps = np.maximum(np.diff(seq), 1)
+    if "ipoc" in trace:
+        ipoc_steps = np.diff(trace["ipoc"].astype(np.int64))
+        positive = ipoc_steps[ipoc_steps > 0]
+        if len(positive):
+            values, counts = np.unique(positive, return_counts=True)
+            one_cycle = int(values[np.argmax(counts)])
+            whole = (ipoc_steps > 0) & (ipoc_steps % one_cycle == 0) & (ipoc_steps <= one_cycle * MAX_IPOC_GAP_CYCLES)
+            steps = np.where(whole, ipoc_steps // one_cycle, steps)
+    return np.concatenate(([0], np.cumsum(steps))).astype(np.float64)
+
+
+def trace_time_s(trace: Mapping[str, np.ndarray], time_base: str, cycle_ms: float | None) -> np.ndarray:
+    """The x axis of the plots: "robot" = RSI cycles x cycle_ms, "wall" = the receive clock.
+
+    Robot time is what a cell lives in: in lockstep a 12 ms cycle takes what the stack needs,
+    so wall seconds say nothing about settle times. Raises ValueError for an unknown base or
+    robot time without a positive cycle_ms.
+    """
+    if time_base == "wall":
+        return time_axis_s(trace)
+    if time_base != "robot":
+        raise ValueError(f"time base {time_base!r}: expected one of {', '.join(TIME_BASES)}")
+    if not (cycle_ms and cycle_ms > 0):
+        raise ValueError(f"robot time needs the RSI cycle: cycle_ms {cycle_ms!r}, expected a positive number of ms")
+    return cycles_since_start(trace) * (cycle_ms / 1000.0)
+
+
+def time_label(time_base: str, cycle_ms: float | None, since: str) -> str:
+    """Axis label naming the time base, e.g. "robot time since arrival [s] (RSI cycles x 12 ms)"."""
+    if time_base == "robot":
+        return f"robot time since {since} [s]   (RSI cycles × {cycle_ms:g} ms)"
+    return f"wall time since {since} [s]   (receive clock" + (f"; {cycle_ms:g} ms RSI cycle)" if cycle_ms else ")")
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -133,6 +193,29 @@ def _check_joints(trace: Mapping[str, np.ndarray], joints: Sequence[int] | None)
     if missing:
         raise ValueError(f"joint(s) {missing}: the trace has grating columns only for joints {available}")
     return list(joints)
+
+
+def _place_without_overlap(figure: Figure, labels: Sequence[Any]) -> None:
+    """Stagger labels over POSE_LABEL_ROWS_PT so none overlaps another; hide those that fit nowhere.
+
+    Measures the real text extents on the laid-out figure; savefig lays it out the same way
+    (same size and dpi), so they stay apart in the PNG.
+    """
+    if not labels:
+        return
+    canvas = FigureCanvasAgg(figure)
+    figure.draw_without_rendering()  # runs the layout; no pixels
+    renderer = canvas.get_renderer()
+    placed: list[Any] = []
+    for label in labels:
+        for row_pt in POSE_LABEL_ROWS_PT:
+            label.set_position((label.xyann[0], row_pt))
+            box = label.get_window_extent(renderer)  # measured while visible (hidden text has no extent)
+            if not any(box.overlaps(other) for other in placed):
+                placed.append(box)
+                break
+        else:
+            label.set_visible(False)
 
 
 def _save(figure: Figure, out_path: str | Path, dpi: int = DPI) -> Path:
@@ -157,8 +240,12 @@ def plot_pose_convergence(
     coarse_threshold_deg: float | None = 0.01,
     cycle_ms: float | None = None,
     dpi: int = DPI,
+    time_base: str | None = None,
 ) -> Path:
     """Joint error convergence at one pose: the `pose_index`-th arrival (0-based) of the trace.
+
+    `time_base` "robot" (the default when `cycle_ms` is given) draws RSI cycles x cycle_ms,
+    "wall" (the default without it) the receive clock.
 
     Top: error in mdeg on a linear scale with the tolerance band; bottom: |error| on a log
     scale with the tolerance and the coarse threshold, where the coarse phase shows as a
@@ -173,13 +260,14 @@ def plot_pose_convergence(
         )
     joints = _check_joints(trace, joints)
     start, end = runs[pose_index]
-    time_s = time_axis_s(trace)
+    time_base = time_base or ("robot" if cycle_ms else "wall")
+    time_s = trace_time_s(trace, time_base, cycle_ms)
     t = time_s[start:end] - time_s[start]
     settled = (trace["flags"][start:end].astype(np.int64) & TraceFlags.SETTLED) != 0
     aspos = [float(trace[f"aspos.a{j}_deg"][start]) for j in joints if f"aspos.a{j}_deg" in trace]
     tol_mdeg = tolerance_deg * 1000.0
 
-    figure = Figure(figsize=(10.0, 7.0), layout="constrained")
+    figure = Figure(figsize=(10.0, 7.0), dpi=dpi, layout="constrained")
     linear, logarithmic = figure.subplots(2, 1, sharex=True, height_ratios=(1.0, 1.2))
     pose_text = ", ".join(f"A{j} {v:.2f}" for j, v in zip(joints, aspos))
     figure.suptitle(f"Pose {pose_index + 1}: joint error convergence after arrival ({pose_text} deg)", fontsize=12)
@@ -223,7 +311,7 @@ def plot_pose_convergence(
         for axis in (linear, logarithmic):
             axis.axvline(first, color="black", lw=1.0, ls=":")
         logarithmic.annotate(
-            f"Settled at {first:.2f} s",
+            f"Settled at {first:.2f} s ({time_base} time)",
             (first, tol_mdeg),
             xytext=(-6, 10),
             ha="right",
@@ -234,7 +322,7 @@ def plot_pose_convergence(
     logarithmic.set_ylim(bottom=floor_mdeg * 0.8)
     linear.set_ylabel("error (target − grating) [mdeg]")
     logarithmic.set_ylabel("|error| [mdeg], log")
-    logarithmic.set_xlabel("time since arrival [s]" + (f"   ({cycle_ms:g} ms RSI cycle)" if cycle_ms else ""))
+    logarithmic.set_xlabel(time_label(time_base, cycle_ms, "arrival"))
     linear.legend(loc="upper right", fontsize=9, ncols=2)
     logarithmic.legend(loc="upper right", fontsize=9)
     for axis in (linear, logarithmic):
@@ -271,22 +359,40 @@ def plot_overview(
     joints: Sequence[int] | None = None,
     title: str = "",
     dpi: int = DPI,
+    time_base: str = "robot",
 ) -> Path:
-    """The whole trace on one page (see the module docstring); returns the PNG's path."""
+    """The whole trace on one page (see the module docstring); returns the PNG's path.
+
+    `time_base`: "robot" (RSI cycles x limits.cycle_ms) or "wall" (the receive clock).
+    """
+    return _save(overview_figure(trace, limits, joints, title, dpi, time_base), out_path, dpi)
+
+
+def overview_figure(
+    trace: Mapping[str, np.ndarray],
+    limits: PlotLimits,
+    joints: Sequence[int] | None = None,
+    title: str = "",
+    dpi: int = DPI,
+    time_base: str = "robot",
+) -> Figure:
+    """The overview as a Figure on an Agg canvas, drawn once so the pose labels are placed."""
     joints = _check_joints(trace, joints)
     if len(trace["seq"]) < 2:
         raise ValueError(f"the trace has {len(trace['seq'])} record(s): nothing to plot")
-    time_s = time_axis_s(trace)
+    time_s = trace_time_s(trace, time_base, limits.cycle_ms)
     state = trace["state"]
     tol_mdeg = limits.tolerance_deg * 1000.0
-    figure = Figure(figsize=(11.0, 12.5), layout="constrained")
+    figure = Figure(figsize=(11.0, 12.5), dpi=dpi, layout="constrained")
     grid = figure.add_gridspec(4, 1, height_ratios=(3.0, 2.4, 1.8, 2.0))
     error_axis = figure.add_subplot(grid[0])
     corr_axis = figure.add_subplot(grid[1], sharex=error_axis)
     delay_axis = figure.add_subplot(grid[2], sharex=error_axis)
     hist_axis = figure.add_subplot(grid[3])
     figure.suptitle(
-        title or f"Cycle trace: {len(time_s)} cycles, {time_s[-1]:.1f} s, {limits.cycle_ms:g} ms RSI cycle", fontsize=13
+        title
+        or f"Cycle trace: {len(time_s)} cycles, {time_s[-1]:.1f} s {time_base} time, {limits.cycle_ms:g} ms RSI cycle",
+        fontsize=13,
     )
 
     # 1. Error convergence: |error| on a log scale shows the coarse phase (tens of mdeg) and the
@@ -307,16 +413,19 @@ def plot_overview(
     settled = (trace["flags"].astype(np.int64) & TraceFlags.SETTLED) != 0
     for a, b in _runs(settled):
         error_axis.axvspan(time_s[a], time_s[min(b, len(time_s) - 1)], color="black", alpha=0.12, lw=0)
+    pose_labels = []
     for k, (a, _b) in enumerate(arrival_runs(trace)):
         error_axis.axvline(time_s[a], color="0.5", lw=0.8, ls=":")
-        error_axis.annotate(
-            f"pose {k + 1}",
-            (time_s[a], 1.0),
-            xycoords=("data", "axes fraction"),
-            xytext=(3, -12),
-            textcoords="offset points",
-            fontsize=8,
-            color="0.3",
+        pose_labels.append(
+            error_axis.annotate(
+                f"pose {k + 1}",
+                (time_s[a], 1.0),
+                xycoords=("data", "axes fraction"),
+                xytext=(3, POSE_LABEL_ROWS_PT[0]),
+                textcoords="offset points",
+                fontsize=8,
+                color="0.3",
+            )
         )
     error_axis.set_yscale("log")
     error_axis.set_ylim(bottom=floor_mdeg * 0.5)
@@ -391,7 +500,7 @@ def plot_overview(
         label=f"gateway slow cycles (service > {SLOW_SERVICE_MS:g} ms)",
     )
     delay_axis.set_ylabel("count since start")
-    delay_axis.set_xlabel("time since first record [s]")
+    delay_axis.set_xlabel(time_label(time_base, limits.cycle_ms, "first record"))
     delay_axis.set_title("Background: gateway state", fontsize=10)
     line_handles, _ = delay_axis.get_legend_handles_labels()
     delay_axis.legend(handles=line_handles + handles, loc="upper left", fontsize=8, ncols=2)
@@ -423,7 +532,8 @@ def plot_overview(
     hist_axis.legend(loc="upper right", fontsize=8)
     for axis in (error_axis, corr_axis, delay_axis, hist_axis):
         axis.grid(True, alpha=0.3)
-    return _save(figure, out_path, dpi)
+    _place_without_overlap(figure, pose_labels)
+    return figure
 
 
 # --------------------------------------------------------------------------------------
@@ -484,6 +594,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--step-deg", type=float, default=None, help="per-cycle step limit (default: the trace's cell file, else 0.005)"
     )
     parser.add_argument("--dpi", type=int, default=DPI, help="resolution (default: %(default)s)")
+    parser.add_argument(
+        "--time",
+        choices=TIME_BASES,
+        default="robot",
+        dest="time_base",
+        help="x axis: robot = RSI cycles x the sidecar's cycle_ms, counted from the IPOC (right for lockstep "
+        "traces too); wall = the receive clock (default: %(default)s)",
+    )
 
 
 def _trace_name(directory: str) -> str:
@@ -534,8 +652,9 @@ def run(args: argparse.Namespace) -> int:
                 out,
                 args.joint,
                 title=f"Cycle trace {_trace_name(args.directory)}: "
-                f"{len(trace['seq'])} cycles, {limits.cycle_ms:g} ms RSI cycle",
+                f"{len(trace['seq'])} cycles, {limits.cycle_ms:g} ms RSI cycle, {args.time_base} time",
                 dpi=args.dpi,
+                time_base=args.time_base,
             )
         ]
         for pose in args.pose or ():
@@ -549,6 +668,7 @@ def run(args: argparse.Namespace) -> int:
                     coarse_threshold_deg=limits.coarse_threshold_deg,
                     cycle_ms=limits.cycle_ms,
                     dpi=args.dpi,
+                    time_base=args.time_base,
                 )
             )
     except ValueError as exc:
