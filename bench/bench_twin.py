@@ -4,7 +4,7 @@
 
 Writes bench/results/twin.json and prints a table. Quasi-static twin (sim.twin_check),
 the paper's protocol with the shipped budget: no compensation, Kriging only, gratings A1-A3 +
-Kriging, gratings A1-A6 + Kriging; error-budget.md gives the reference model's figures
+Kriging, gratings A1-A6 + Kriging; docs/twin.md gives the reference model's figures
 (0.581 / 0.165 / 0.072 / 0.039 mm mean over 10 seeds). --quick: no Kriging conditions.
 """
 
@@ -27,7 +27,7 @@ from sim_devices.twin import KR210Twin  # noqa: E402
 from sim.twin_check import parse_seeds, run_check, run_compensated  # noqa: E402
 from sim_devices.twin_plant import TwinAxisPlant  # noqa: E402
 
-REFERENCE = {  # error-budget.md, quasi-static reference model, 10 seeds: mean, max
+REFERENCE = {  # quasi-static reference model of the budget (docs/twin.md), 10 seeds: mean, max
     "none": (0.581, 1.01),
     "similarity": (0.165, 0.363),
     "feedback_kriging": (0.072, 0.183),

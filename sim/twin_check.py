@@ -12,7 +12,7 @@ validation pose is the norm of (registered measurement - nominal SMR position).
 --kriging adds the paper's compensation (run_compensated: Kriging fitted on n_samples
 registered sample errors, validation poses commanded through the error mapping). This is
 not the experiment (no RSI, no per-cycle loop): it checks that the twin is as wrong, and as
-correctable, as error-budget.md says a twin of this budget should be.
+correctable, as the quasi-static reference of this budget says it should be (docs/twin.md).
 """
 
 from __future__ import annotations

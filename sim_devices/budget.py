@@ -1,4 +1,4 @@
-"""The digital twin's error budget: a TOML file (error-budget.md) as typed, frozen dataclasses.
+"""The digital twin's error budget: a TOML file (data/kr210_budget.toml) as typed, frozen dataclasses.
 
 Every key of the format is required and every key is checked (type, list length, range);
 an unknown or missing key is an error that names its section and key. The loaded budget

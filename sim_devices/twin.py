@@ -1,4 +1,4 @@
-"""The digital twin's "true" KR210 R2700 extra, drawn from an error budget (error-budget.md).
+"""The digital twin's "true" KR210 R2700 extra, drawn from an error budget (docs/twin.md).
 
 One `KR210Twin(budget, seed)` is one real robot: its geometry, zero offsets, SMR, tracker
 placement, gratings and transmission phases are drawn once from the budget's seeded streams.
@@ -21,7 +21,7 @@ Model (per joint i, deg; tau_i the gravity torque the joint holds, Nm):
     hysteresis   = -(lost / 2) (w s + (1 - w) sign(tau))                  (s: last approach)
     twist        = -reducer_fraction tau / K   (- the same at the mastering pose when
                                                 load-corrected mastering is on)
-tau comes from Pinocchio gravity of the nominal model carrying the link masses (kr210.md),
+tau comes from Pinocchio gravity of the nominal model carrying the link masses (kroshu's KR210 description),
 the wrist mass and the payload, with the A2 balancer carrying a2_balancer_fraction of the
 unloaded arm's A2 torque evaluated at the elbow angle a2_balancer_q3_deg.
 
@@ -106,11 +106,11 @@ class LinkMass:
     com_mm: tuple[float, float, float]
 
 
-#: Masses from kr210.md (kroshu description); the centres of mass are this twin's estimate
+#: Masses from kroshu's public KR210 description (kuka_robot_descriptions); the centres of mass are this twin's estimate
 #: (link frames have x along the arm at q = 0): upper arm at mid-length, the A3 housing with
 #: the wrist motors near the elbow, link 4's mass at the wrist centre (budget: "kroshu
 #: link-4 mass already sits at the wrist"). They give A2 about -3.4..-1.1 kNm and A3 about
-#: -1.02..-0.82 kNm over the paper's box without payload (kr210.md: -3.1..-0.9 / -1.0..-0.7).
+#: -1.02..-0.82 kNm over the paper's box without payload (the estimate made with the budget: -3.1..-0.9 / -1.0..-0.7).
 KR210_LINK_MASSES: tuple[LinkMass, ...] = (
     LinkMass(377.29, (100.0, 0.0, 200.0)),
     LinkMass(231.49, (575.0, 0.0, 0.0)),

@@ -1,7 +1,7 @@
 """A process that runs encoder drivers and publishes their samples into shared memory.
 
 The loop process never runs a driver: drivers poll serial lines and buses on their own
-clocks, and their Python threads would steal the GIL from the reply path (realtime.md).
+clocks, and their Python threads would steal the GIL from the reply path.
 One host runs the drivers of one adapter or bus; the supervisor starts and watches it.
 """
 

@@ -1,6 +1,6 @@
 """Prometheus exporter process: the loop's StatusBlock as metrics, read at each scrape.
 
-The loop itself never does HTTP or metric bookkeeping (GIL jitter, see realtime.md): it
+The loop itself never does HTTP or metric bookkeeping (it would be GIL jitter on the reply path): it
 counts in its status block, and this process turns a consistent read of that block into
 metric families with a custom collector. The service-time histogram uses the loop's own
 buckets (SERVICE_BUCKETS_US, around the 4 ms deadline), converted to cumulative `le`

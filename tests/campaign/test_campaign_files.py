@@ -31,7 +31,7 @@ from campaign.files import (
 from campaign.plots import plot_joint_convergence, pose_windows
 from campaign.report import markdown_table, write_report
 
-#: The campaign's sections of the shipped budget (shared/data/kr210_budget.toml); the other
+#: The campaign's sections of the shipped budget (sim_devices/data/kr210_budget.toml); the other
 #: sections belong to the twin and are not read by campaigns.
 BUDGET_TEXT = """
 [meta]
