@@ -14,9 +14,7 @@ from pathlib import Path
 
 from tests.support.paths import REPO_ROOT
 
-DOCUMENTS = sorted(
-    [REPO_ROOT / "README.md", *(REPO_ROOT / "docs").glob("*.md"), *(REPO_ROOT / "deploy").rglob("*.md")]
-)
+DOCUMENTS = sorted([REPO_ROOT / "README.md", *(REPO_ROOT / "docs").glob("*.md"), *(REPO_ROOT / "deploy").rglob("*.md")])
 #: `[text](target)` and `![alt](target "title")`.
 LINK = re.compile(r"!?\[[^\]]*\]\(\s*([^)\s]+)(?:\s+\"[^\"]*\")?\s*\)")
 EXTERNAL_LINK = re.compile(r"\[[^\]]*\]\(\s*https?://[^)]*\)")
@@ -32,7 +30,9 @@ MD_NAME = re.compile(r"(?<![\w/.\-])([\w\-]+\.md)\b")
 SYSTEM_PREFIXES = ("/etc/", "/var/", "/opt/", "/usr/", "/dev/", "/run/", "/sys/", "/proc/", "/lib/", "/tmp/")
 #: Written by the tools, not tracked: `make bench` (bench/results/), `make fuzz` and `make demo` (out/).
 GENERATED_PREFIXES = ("bench/results/", "out/")
-REPO_MD_NAMES = {path.name for path in REPO_ROOT.rglob("*.md") if ".venv" not in path.parts}
+#: Markdown files the tools write: `hilgw campaign report` and `hilgw sim experiment` (table.md).
+GENERATED_MD_NAMES = {"table.md"}
+REPO_MD_NAMES = {path.name for path in REPO_ROOT.rglob("*.md") if ".venv" not in path.parts} | GENERATED_MD_NAMES
 
 
 def _prose_and_spans(text: str) -> tuple[list[tuple[int, str]], list[tuple[int, str]]]:
@@ -122,7 +122,9 @@ def test_every_named_document_is_one_of_the_repository() -> None:
                 line = re.sub(r"https?://\S+", "", line)
             for name in MD_NAME.findall(line):
                 if name not in REPO_MD_NAMES:
-                    problems.append(f"{document.relative_to(REPO_ROOT)}:{number}: {name}: not a document of the repository")
+                    problems.append(
+                        f"{document.relative_to(REPO_ROOT)}:{number}: {name}: not a document of the repository"
+                    )
     assert not problems, "\n".join(problems)
 
 
@@ -133,7 +135,9 @@ def test_the_checks_catch_what_they_are_for() -> None:
     assert _path_problem(document, "tests/test_trace_tools.py") == "no such file in the repository"
     assert _path_problem(document, "/work/shared/reference/rsi.md") == "an absolute path outside the repository"
     assert "shared notes" in (_path_problem(document, "shared/reference/rsi.md") or "")
-    assert _anchor("8 Sampling campaign: fit and validate the model") == "8-sampling-campaign-fit-and-validate-the-model"
+    assert (
+        _anchor("8 Sampling campaign: fit and validate the model") == "8-sampling-campaign-fit-and-validate-the-model"
+    )
     assert LINK.findall('see [the fig](img/a.png "Fig. 4") and ![x](../README.md)') == ["img/a.png", "../README.md"]
     assert ABSOLUTE_PATH.match("/work/notes/x") and not ABSOLUTE_PATH.match("/metrics")
     assert MD_NAME.findall("as rsi.md says, see docs/trace.md") == ["rsi.md"]

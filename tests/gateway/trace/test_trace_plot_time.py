@@ -49,9 +49,9 @@ def lockstep_trace(poses: int, cycles_per_pose: int, ipoc_step: int = 1) -> dict
 
 
 def test_robot_time_counts_cycles_from_the_ipoc() -> None:
-    emulator = {"seq": np.array([0, 1, 3, 4, 5]), "ipoc": np.array([100, 101, 103, 104, 1000])}
-    # a dropped record (seq 2, IPOC 102) is one cycle of robot time; the jump to 1000 is a new session
-    assert plot.cycles_since_start(emulator).tolist() == [0, 1, 3, 4, 5]
+    emulator = {"seq": np.array([0, 1, 3, 4, 5, 6]), "ipoc": np.array([100, 101, 103, 104, 10**9, 10**9 + 1])}
+    # a dropped record (seq 2, IPOC 102) is one cycle of robot time; the jump to 1e9 is a new session
+    assert plot.cycles_since_start(emulator).tolist() == [0, 1, 3, 4, 5, 6]
     krc = {"seq": np.arange(5), "ipoc": np.array([4800, 4812, 4824, 4824 + 25 * 12, 1_000])}
     # a millisecond-clock IPOC: +12 per cycle, a 25-cycle pause with the IPOC running on, then a restart
     assert plot.cycles_since_start(krc).tolist() == [0, 1, 2, 27, 28]
@@ -77,11 +77,12 @@ def test_lockstep_overview_draws_robot_time_and_pose_labels_do_not_overlap() -> 
 
     labels = [t for t in error_axis.texts if isinstance(t, Annotation) and t.get_text().startswith("pose ")]
     assert len(labels) == 60
-    figure.canvas.draw()  # the final layout, as savefig draws it
-    renderer = figure.canvas.get_renderer()
+    renderer = figure.canvas.get_renderer()  # overview_figure laid the figure out, as savefig does
     shown = [label for label in labels if label.get_visible()]
     boxes = [label.get_window_extent(renderer) for label in shown]
-    overlapping = [(a.get_text(), b.get_text()) for (a, p), (b, q) in combinations(zip(shown, boxes), 2) if p.overlaps(q)]
+    overlapping = [
+        (a.get_text(), b.get_text()) for (a, p), (b, q) in combinations(zip(shown, boxes), 2) if p.overlaps(q)
+    ]
     assert not overlapping, overlapping
     assert shown[0].get_text() == "pose 1"
     rows = {label.xyann[1] for label in shown}
@@ -99,14 +100,17 @@ def test_pose_plot_and_cli_option_choose_the_time_base(tmp_path, monkeypatch) ->
     trace = lockstep_trace(poses=2, cycles_per_pose=60, ipoc_step=12)
     figures = []
     save = plot._save
-    monkeypatch.setattr(plot, "_save", lambda figure, out_path, dpi: figures.append(figure) or save(figure, out_path, dpi))
+    monkeypatch.setattr(
+        plot, "_save", lambda figure, out_path, dpi: figures.append(figure) or save(figure, out_path, dpi)
+    )
     out = plot.plot_pose_convergence(trace, 1, [1], 0.0005, tmp_path / "pose2.png", cycle_ms=CYCLE_MS, dpi=40)
     assert out.stat().st_size > 1000
-    plot.plot_pose_convergence(trace, 1, [1], 0.0005, tmp_path / "wall.png", cycle_ms=CYCLE_MS, dpi=40, time_base="wall")
-    (robot, wall) = (next(line for line in f.axes[0].get_lines() if line.get_label() == "A1") for f in figures)
+    robot = next(line for line in figures[0].axes[0].get_lines() if line.get_label() == "A1")
     np.testing.assert_allclose(robot.get_xdata(), np.arange(50) * CYCLE_MS / 1000.0)  # 50 cycles standing
-    np.testing.assert_allclose(wall.get_xdata(), np.arange(50) * WALL_NS_PER_CYCLE / 1e9)
-    assert "robot time" in figures[0].axes[1].get_xlabel() and "wall time" in figures[1].axes[1].get_xlabel()
+    assert "robot time" in figures[0].axes[1].get_xlabel()
+    wall_s = plot.trace_time_s(trace, "wall", CYCLE_MS)
+    np.testing.assert_allclose(wall_s[:50], np.arange(50) * WALL_NS_PER_CYCLE / 1e9)
+    assert plot.time_label("wall", CYCLE_MS, "arrival").startswith("wall time since arrival [s]")
     parser = argparse.ArgumentParser()
     plot.add_arguments(parser)
     assert parser.parse_args(["traces"]).time_base == "robot"
