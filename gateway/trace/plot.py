@@ -54,6 +54,7 @@ MAX_IPOC_GAP_CYCLES = 100_000
 #: Offsets (points below the top of the joint-error panel) of the rows the "pose k" labels
 #: are staggered over; a label that fits in no row is left out (its dotted line stays).
 POSE_LABEL_ROWS_PT = (-12, -23, -34)
+LABEL_GAP_PX = 2.0
 #: Colour of each joint number (A1 first), the same in every figure.
 JOINT_COLOURS = dict(zip(JOINT_NUMBERS, ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")))
 STATE_COLOURS = {
@@ -210,7 +211,8 @@ def _place_without_overlap(figure: Figure, labels: Sequence[Any]) -> None:
     for label in labels:
         for row_pt in POSE_LABEL_ROWS_PT:
             label.set_position((label.xyann[0], row_pt))
-            box = label.get_window_extent(renderer)  # measured while visible (hidden text has no extent)
+            # measured while visible (hidden text has no extent), with a gap so neighbours do not touch
+            box = label.get_window_extent(renderer).padded(LABEL_GAP_PX)
             if not any(box.overlaps(other) for other in placed):
                 placed.append(box)
                 break
