@@ -28,7 +28,7 @@ from control.registration import error_stats
 from control.robot_description import GeometryErrors, RobotDescription, perturbed_description
 from control.rotations import rpy_to_matrix
 
-#: Typical sizes used to scale parameters (kr210.md error magnitudes): deg, mm, deg, mm.
+#: Typical sizes used to scale parameters (typical error magnitudes of this robot class): deg, mm, deg, mm.
 PARAMETER_SCALES = {"zero": 0.01, "trans": 0.2, "rot": 0.01, "tool": 0.15}
 
 

@@ -1,4 +1,4 @@
-"""Universal Kriging, computed as the DACE toolbox does (see shared/reference/kriging.md).
+"""Universal Kriging, computed as the DACE toolbox does (Lophaven, Nielsen, Sondergaard 2002, IMM-TR-2002-12).
 
     model = Kriging(regression="linear", correlation="gauss", theta0=0.1,
                     theta_bounds=(1e-3, 20), shared_theta=True, n_starts=10, seed=0, n_screen=100)

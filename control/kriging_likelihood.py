@@ -1,6 +1,6 @@
 """The function Kriging's theta search minimises: log psi(theta) and its gradient in log theta.
 
-psi(theta) = |R|^(1/m) * sum_k sigma2_k (DACE, see shared/reference/kriging.md) for fixed
+psi(theta) = |R|^(1/m) * sum_k sigma2_k (DACE, Lophaven et al. 2002, IMM-TR-2002-12) for fixed
 standardised samples. This is the optimiser's inner loop (hundreds of calls per fit on
 200 x 200 matrices), so it calls LAPACK directly on preallocated Fortran-ordered buffers
 instead of going through scipy.linalg's checking wrappers:

@@ -79,7 +79,7 @@ def test_damped_form(robot) -> None:
 
 
 def test_workspace_condition_numbers_match_reference(robot) -> None:
-    # kr210.md: over the paper's workspace cond(Jp[:, A1..A3]) is 2.2-3.7.
+    # over the paper's workspace cond(Jp[:, A1..A3]) is 2.2-3.7.
     conds = [
         condition_number(robot.position_jacobian(q))
         for q in (Q_WORK, [0, -60, 80, 0, 75, 0], [-18, -88, 112, -5, 40, 10])

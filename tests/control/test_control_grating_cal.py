@@ -1,4 +1,4 @@
-"""Grating calibration on readings from the twin's scale model (error-budget.md)."""
+"""Grating calibration on readings from the twin's scale model (the shipped error budget)."""
 
 from __future__ import annotations
 

@@ -24,7 +24,7 @@ from control.robot_description import (
 )
 from control.rotations import abc_to_matrix, matrix_to_abc, rot_x, rot_y, rot_z, rotation_angle_deg
 
-# Standard DH of kr210.md (theta = sign * q + offset).
+# Standard DH of the KR210 R2700 extra, derived by hand from its URDF (theta = sign * q + offset).
 KR210_DH = [
     DhRow(675, 350, -90, 0, sign=-1),
     DhRow(0, 1150, 0),

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from drivers import biss
 from drivers.biss import CrcSpec, SloStatus
 
-# (position bits, position, nE, nW, raw CRC, transmitted CRC, canonical word), biss-c.md
+# (position bits, position, nE, nW, raw CRC, transmitted CRC, canonical word), BiSS-C vectors
 VECTORS = [
     (26, 0x0000000, 1, 1, 0x05, 0x3A, 0xFA),
     (26, 0x1234567, 1, 1, 0x14, 0x2B, 0x1234567EB),

@@ -22,9 +22,9 @@ from tests.support.waiting import wait_for
 
 def test_payload_is_little_endian_word_then_seq_then_status() -> None:
     word = encode(0x1234567, 26)
-    assert word == 0x1234567EB  # biss-c.md test vector
+    assert word == 0x1234567EB  # BiSS-C test vector (CRC-6 0x43, inverted)
     assert pack_frame(word, 5).hex() == "eb67452301000500"
-    assert encode(0x123456789, 36) == 0x123456789F4  # biss-c.md test vector
+    assert encode(0x123456789, 36) == 0x123456789F4  # BiSS-C test vector (CRC-6 0x43, inverted)
     payload = pack_frame(0x123456789F4, 255, 0x02)
     assert payload.hex() == "f48967452301ff02"
     assert unpack_frame(payload) == unpack_frame(bytearray(payload))

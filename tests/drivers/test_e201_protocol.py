@@ -18,7 +18,7 @@ from drivers.e201_protocol import (
 
 
 def test_reply_is_the_canonical_word_left_aligned():
-    word = 0x1234567EB  # biss-c.md vector: 26 bits, position 0x1234567, nE = nW = 1
+    word = 0x1234567EB  # BiSS-C vector: 26 bits, position 0x1234567, nE = nW = 1
     reply = format_position_reply(word, 26)
     assert reply == b"%016X\r" % (word << (64 - 34))
     assert reply == b"48D159FAC0000000\r"

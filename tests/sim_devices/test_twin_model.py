@@ -126,7 +126,7 @@ def test_balancer_carries_its_share_of_the_unloaded_arm_torque() -> None:
     expected = BUDGET.compliance.a2_balancer_fraction * twin.gravity.arm_torque_Nm(at_balancer_elbow)[1]
     assert twin.gravity.balancer_torque_Nm(q[1]) == pytest.approx(expected, rel=1e-12)
     arm = twin.gravity.arm_torque_Nm(q)
-    assert -3500 < arm[1] < -900 and -1100 < arm[2] < -700  # kr210.md's unloaded ranges
+    assert -3500 < arm[1] < -900 and -1100 < arm[2] < -700  # the KR210's unloaded torque ranges
 
 
 def test_transmission_error_follows_its_harmonics() -> None:
@@ -212,7 +212,7 @@ def test_session_approach_follows_the_point_order() -> None:
 
 def test_uncompensated_error_of_the_shipped_seed_is_in_the_budget_range() -> None:
     result = run_check(BUDGET, seed=3).summary()
-    # error-budget.md: 0.42-0.82 mm mean across seeds; ideal best fit about 0.26 mm.
+    # the shipped budget: 0.42-0.82 mm mean across seeds; ideal best fit about 0.26 mm.
     assert 0.35 < result["mean_mm"] < 0.9
     assert 0.15 < result["ideal_fit_mean_mm"] < 0.4
     assert result["max_mm"] < 2.0
