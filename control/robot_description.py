@@ -111,7 +111,9 @@ KR210_HOME_DEG = (0.0, -90.0, 90.0, 0.0, 0.0, 0.0)
 
 
 def kr210_r2700_extra_description(tool: Placement | None = None) -> RobotDescription:
-    """Joint table of the KR210 R2700 extra (ROS-Industrial kuka_experimental, kr210r2700extra macro); flange = tool0 (link 6 rpy 0, 90, 0)."""
+    """Joint table of the KR210 R2700 extra (ROS-Industrial kuka_experimental, kr210r2700extra macro).
+
+    flange = tool0 (link 6 rpy 0, 90, 0)."""
     rows = [
         ("A1", (0.0, 0.0, 675.0), (0.0, 0.0, -1.0), -185.0, 185.0, 123.0),
         ("A2", (350.0, 0.0, 0.0), (0.0, 1.0, 0.0), -140.0, -5.0, 115.0),

@@ -1,4 +1,4 @@
-"""The loop process: the RSI socket and nothing else busy (the GIL: one busy thread beside the loop makes it miss deadlines).
+"""The loop process: the RSI socket and nothing else busy (the GIL: a busy thread beside it misses deadlines).
 
 Started by the supervisor with the names of the shared blocks; builds everything, binds the
 socket, applies the [rt] settings, freezes the heap, says ready, and serves until told to
