@@ -204,7 +204,12 @@ def test_hilgw_arm_and_status_against_a_running_gateway_and_an_emulated_robot(ga
     thread.start()
     try:
         common = ["--config", str(config), "--runtime-dir", name]
-        wait_for(lambda: gateway.read_status() and gateway.read_status().counters["replies"] > 5, what="replies")
+
+        def status_is(check) -> bool:  # read() gives None when no consistent copy came in time (a loaded machine)
+            status = gateway.read_status()
+            return status is not None and check(status)
+
+        wait_for(lambda: status_is(lambda s: s.counters["replies"] > 5), what="replies")
         assert command_socket.main(["arm", *common]) == command_socket.EXIT_DONE
         assert "hilgw arm: done: armed, state ARMED" in capsys.readouterr().out
         assert status_cli.main([*common, "--json"]) == 0
@@ -212,7 +217,7 @@ def test_hilgw_arm_and_status_against_a_running_gateway_and_an_emulated_robot(ga
         assert document["state"] == "ARMED" and document["armed"] is True and document["last_ipoc"] > 5000
         stop.set()
         thread.join(2)
-        wait_for(lambda: gateway.read_status().state == GatewayState.LOST, what="LOST once the robot is silent")
+        wait_for(lambda: status_is(lambda s: s.state == GatewayState.LOST), what="LOST once the robot is silent")
         assert command_socket.main(["disarm", *common]) == command_socket.EXIT_DONE
         assert command_socket.main(["arm", *common]) == command_socket.EXIT_REFUSED
         assert "the robot is silent (LOST)" in capsys.readouterr().out

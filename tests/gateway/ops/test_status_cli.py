@@ -70,7 +70,7 @@ def running(tmp_path):
             version="test",
         )
         write_instance(instance_path(tmp_path, cell, 49152), instance)
-        wait_for(lambda: (live.status.read() or None) and live.status.read().counters["replies"] > 3, what="replies")
+        wait_for(lambda: (s := live.status.read()) is not None and s.counters["replies"] > 3, what="replies")
         yield cell, live
     samples.close()
     counters.close()
