@@ -105,6 +105,12 @@ def bucket_index(service_ns: int) -> int:
     return N_BUCKETS - 1
 
 
+#: How long a reader waits for a writer that is mid-write before it gives up (returns None).
+READ_WAIT_S = 0.05
+_SPIN_ATTEMPTS = 200
+_RETRY_SLEEP_S = 0.0002
+
+
 class StatusBlock(SharedBlock):
     """The shared block. `create()` in the supervisor; `attach(name)` everywhere else."""
 
@@ -174,13 +180,24 @@ class StatusBlock(SharedBlock):
 
     # --- reader side -------------------------------------------------------------------
     def read(self) -> LoopStatus | None:
-        """The newest consistent status, None before the loop's first write.
+        """The newest consistent status; None before the loop's first write, or when the writer
+        stayed mid-write for READ_WAIT_S (it died there).
 
+        Spins briefly, then sleeps between tries: a writer preempted mid-write on a loaded
+        machine can be off its CPU for milliseconds. Only readers outside the loop call this.
         Raises StatusLayoutError when the writer uses another layout version."""
         buf = self._buf
-        for attempt in range(2000):
-            if attempt and attempt % 50 == 0:
-                time.sleep(0)  # the writer was preempted mid-write: let it finish
+        deadline = 0.0
+        attempt = 0
+        while True:
+            attempt += 1
+            if attempt > _SPIN_ATTEMPTS:
+                now = time.monotonic()
+                if not deadline:
+                    deadline = now + READ_WAIT_S
+                elif now > deadline:
+                    return None
+                time.sleep(_RETRY_SLEEP_S)
             header = _HEADER.unpack_from(buf, 0)
             if header[0] & 1 or header[0] == 0:
                 if header[0] == 0:
@@ -210,7 +227,6 @@ class StatusBlock(SharedBlock):
                     tuple(histogram),
                     service_sum_ns,
                 )
-        return None
 
     def send_command(self, command: Command) -> None:
         """Post a command (supervisor / status server side; one poster at a time)."""

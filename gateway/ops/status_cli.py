@@ -246,11 +246,6 @@ class StatusSource:
 
     def document(self, check_heartbeat: bool = True) -> dict[str, Any]:
         first = self.block.read()
-        deadline = time.monotonic() + HEARTBEAT_WAIT_S
-        while first is None and time.monotonic() < deadline:
-            # None: no write yet, or the writer was preempted mid-write on a loaded machine.
-            time.sleep(0.01)
-            first = self.block.read()
         stale = None
         if check_heartbeat and first is not None:
             deadline = time.monotonic() + HEARTBEAT_WAIT_S

@@ -79,3 +79,47 @@ def test_service_sum_round_trip_and_older_layouts_are_refused():
     finally:
         older.close()
         older.unlink()
+
+
+def _written_block() -> tuple[StatusBlock, StatusBlock]:
+    block = StatusBlock.create()
+    block.write(7, 1000, 1, False, False, 0, 0, [0] * len(COUNTER_NAMES), [(0.0, 0.0, 0, 0)] * 6, [0] * N_BUCKETS)
+    return block, StatusBlock.attach(block.name)
+
+
+def test_a_reader_waits_out_a_writer_preempted_mid_write():
+    import threading
+    import time
+
+    block, reader = _written_block()
+    try:
+        seq = struct.unpack_from("<Q", block._buf, 0)[0]
+        struct.pack_into("<Q", block._buf, 0, seq + 1)  # odd: a write has begun
+        # The writer is off its CPU for 10 ms (a loaded machine), then finishes the write.
+        finisher = threading.Timer(0.01, lambda: struct.pack_into("<Q", block._buf, 0, seq + 2))
+        finisher.start()
+        started = time.monotonic()
+        status = reader.read()
+        finisher.join()
+        assert status is not None and status.heartbeat == 7
+        assert time.monotonic() - started >= 0.009
+    finally:
+        reader.close()
+        block.close()
+
+
+def test_a_writer_that_died_mid_write_gives_none_after_the_wait():
+    import time
+
+    from gateway.ipc.status_block import READ_WAIT_S
+
+    block, reader = _written_block()
+    try:
+        seq = struct.unpack_from("<Q", block._buf, 0)[0]
+        struct.pack_into("<Q", block._buf, 0, seq + 1)
+        started = time.monotonic()
+        assert reader.read() is None
+        assert READ_WAIT_S <= time.monotonic() - started < READ_WAIT_S + 0.5
+    finally:
+        reader.close()
+        block.close()

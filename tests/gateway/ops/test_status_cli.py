@@ -173,24 +173,3 @@ def test_a_user_who_may_not_open_the_blocks_gets_the_status_through_the_socket(r
             server.stop()
         code, _, err = run_status(capsys, "--runtime-dir", str(tmp_path), "--json")  # no socket any more
         assert code == status_cli.EXIT_UNREADABLE and "members of hilgw-operators get the status" in err
-
-
-def test_a_read_that_found_no_consistent_copy_is_retried(running):
-    _, live = running
-    real = live.status
-
-    class Flaky:
-        def __init__(self) -> None:
-            self.misses = 2
-
-        def read(self):
-            if self.misses:
-                self.misses -= 1
-                return None  # what StatusBlock.read gives when the writer was preempted mid-write
-            return real.read()
-
-    source = object.__new__(status_cli.StatusSource)
-    source.block, source.samples, source.counters = Flaky(), None, None
-    source.grating_joints, source.to_angle_deg, source.instance = (), {}, None
-    document = source.document(check_heartbeat=False)
-    assert document["state"] in ("PASSIVE", "ARMED", "DEGRADED", "LOST", "FAULT")
